@@ -1,0 +1,337 @@
+//! Adapter choice and device creation: the [`Gpu`] every op runs on.
+
+use std::sync::{Arc, Mutex};
+
+use crate::gpu::pipeline::PipelineCache;
+use crate::{Error, Result};
+
+/// Environment variable that picks an adapter by name (like `--adapter`).
+pub const ADAPTER_ENV: &str = "AEGIS_ADAPTER";
+
+/// Environment variable that, when set to anything but `0`, opens devices without the optional
+/// features (subgroups, f32 atomics, f16, timestamps) so the fallback kernels run.
+pub const NO_OPTIONAL_ENV: &str = "AEGIS_NO_OPTIONAL_FEATURES";
+
+/// What aegis needs to know about an adapter, independent of wgpu's types.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AdapterDesc {
+    /// Adapter name, e.g. "llvmpipe (LLVM 19.1.7, 256 bits)".
+    pub name: String,
+    /// Graphics API backend ("vulkan").
+    pub backend: String,
+    /// "discrete", "integrated", "virtual", "cpu" or "other".
+    pub device_type: String,
+    /// Driver name, e.g. "llvmpipe".
+    pub driver: String,
+    /// Driver version string, e.g. "Mesa 25.0.7-2~bpo12+1 (LLVM 19.1.7)".
+    pub driver_info: String,
+    /// The limits and features that matter to aegis.
+    pub caps: Caps,
+}
+
+/// Limits and optional features of an adapter (or of an opened device).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Caps {
+    /// Largest storage-buffer binding, bytes.
+    pub max_storage_binding: u64,
+    /// Largest buffer, bytes.
+    pub max_buffer: u64,
+    /// Alignment of storage-buffer binding offsets, bytes.
+    pub storage_offset_alignment: u32,
+    /// Workgroups per dispatch dimension.
+    pub max_workgroups_per_dim: u32,
+    /// Invocations per workgroup.
+    pub max_invocations_per_workgroup: u32,
+    /// Workgroup memory, bytes.
+    pub max_workgroup_storage: u32,
+    /// Storage buffers one shader may bind.
+    pub max_storage_buffers_per_stage: u32,
+    /// Subgroup operations (`subgroupBroadcast`, `subgroupAdd`, ...).
+    pub subgroups: bool,
+    /// Smallest and largest subgroup size the adapter reports.
+    pub subgroup_size: (u32, u32),
+    /// Float atomics on storage buffers.
+    pub f32_atomics: bool,
+    /// Half-precision arithmetic in shaders.
+    pub f16: bool,
+    /// Timestamp queries (device-side timing).
+    pub timestamps: bool,
+}
+
+impl Caps {
+    fn read(adapter: &wgpu::Adapter) -> Caps {
+        let l = adapter.limits();
+        let f = adapter.features();
+        let info = adapter.get_info();
+        Caps {
+            max_storage_binding: l.max_storage_buffer_binding_size,
+            max_buffer: l.max_buffer_size,
+            storage_offset_alignment: l.min_storage_buffer_offset_alignment,
+            max_workgroups_per_dim: l.max_compute_workgroups_per_dimension,
+            max_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
+            max_workgroup_storage: l.max_compute_workgroup_storage_size,
+            max_storage_buffers_per_stage: l.max_storage_buffers_per_shader_stage,
+            subgroups: f.contains(wgpu::Features::SUBGROUP),
+            subgroup_size: (info.subgroup_min_size, info.subgroup_max_size),
+            f32_atomics: f.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC),
+            f16: f.contains(wgpu::Features::SHADER_F16),
+            timestamps: f.contains(wgpu::Features::TIMESTAMP_QUERY),
+        }
+    }
+}
+
+fn device_type_name(t: wgpu::DeviceType) -> &'static str {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => "discrete",
+        wgpu::DeviceType::IntegratedGpu => "integrated",
+        wgpu::DeviceType::VirtualGpu => "virtual",
+        wgpu::DeviceType::Cpu => "cpu",
+        wgpu::DeviceType::Other => "other",
+    }
+}
+
+/// Default preference: discrete > integrated > virtual > CPU > other.
+fn rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    }
+}
+
+fn describe(adapter: &wgpu::Adapter) -> AdapterDesc {
+    let info = adapter.get_info();
+    AdapterDesc {
+        name: info.name.clone(),
+        backend: info.backend.to_str().to_string(),
+        device_type: device_type_name(info.device_type).to_string(),
+        driver: info.driver.clone(),
+        driver_info: info.driver_info.clone(),
+        caps: Caps::read(adapter),
+    }
+}
+
+fn instance() -> wgpu::Instance {
+    // Vulkan only: it is what every target (GPU or lavapipe) speaks, and the only backend built.
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = wgpu::Backends::VULKAN;
+    desc.flags = wgpu::InstanceFlags::empty();
+    wgpu::Instance::new(desc)
+}
+
+fn adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
+    let mut list = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::VULKAN));
+    list.sort_by_key(|a| rank(a.get_info().device_type));
+    list
+}
+
+/// Every adapter on this machine, best first.
+pub fn list_adapters() -> Vec<AdapterDesc> {
+    adapters(&instance()).iter().map(describe).collect()
+}
+
+/// Pick an adapter: `requested` (case-insensitive substring of the name), else `AEGIS_ADAPTER`,
+/// else the best by device type.
+fn choose(list: Vec<wgpu::Adapter>, requested: Option<&str>) -> Result<wgpu::Adapter> {
+    if list.is_empty() {
+        return Err(Error::NoAdapter);
+    }
+    let env = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty());
+    let Some(want) = requested.map(str::to_string).or(env) else {
+        return Ok(list.into_iter().next().expect("non-empty"));
+    };
+    let needle = want.to_lowercase();
+    let names: Vec<String> = list.iter().map(|a| a.get_info().name).collect();
+    match list
+        .into_iter()
+        .find(|a| a.get_info().name.to_lowercase().contains(&needle))
+    {
+        Some(a) => Ok(a),
+        None => Err(Error::AdapterNotFound {
+            requested: want,
+            available: names,
+        }),
+    }
+}
+
+/// The optional features aegis uses when the adapter has them.
+fn wanted_features(adapter: &wgpu::Adapter) -> wgpu::Features {
+    let optional = wgpu::Features::SUBGROUP
+        | wgpu::Features::SHADER_FLOAT32_ATOMIC
+        | wgpu::Features::SHADER_F16
+        | wgpu::Features::TIMESTAMP_QUERY;
+    adapter.features() & optional
+}
+
+/// The limits the kernels need: the defaults, with storage bindings and buffers raised to what
+/// the adapter allows.
+fn wanted_limits(adapter: &wgpu::Adapter) -> wgpu::Limits {
+    let have = adapter.limits();
+    let mut l = wgpu::Limits::default();
+    l.max_storage_buffer_binding_size = have.max_storage_buffer_binding_size;
+    l.max_buffer_size = have.max_buffer_size;
+    l.max_storage_buffers_per_shader_stage = have.max_storage_buffers_per_shader_stage.min(16);
+    l.max_compute_workgroup_storage_size = have.max_compute_workgroup_storage_size;
+    l.max_compute_invocations_per_workgroup = have.max_compute_invocations_per_workgroup;
+    l.max_compute_workgroup_size_x = have.max_compute_workgroup_size_x;
+    l.max_compute_workgroup_size_y = have.max_compute_workgroup_size_y;
+    l.max_compute_workgroups_per_dimension = have.max_compute_workgroups_per_dimension;
+    l.min_storage_buffer_offset_alignment = have.min_storage_buffer_offset_alignment;
+    l.min_uniform_buffer_offset_alignment = have.min_uniform_buffer_offset_alignment;
+    l
+}
+
+/// Options for opening a [`Gpu`].
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Adapter name (case-insensitive substring); `None` = `AEGIS_ADAPTER` or the best one.
+    pub adapter: Option<String>,
+    /// Open the device without the optional features (to test the fallback paths).
+    pub no_optional_features: bool,
+}
+
+/// An opened device with its queue, capabilities and pipeline cache. Cheap to share by
+/// reference; every op takes `&Gpu`.
+pub struct Gpu {
+    pub(crate) device: wgpu::Device,
+    pub(crate) queue: wgpu::Queue,
+    pub(crate) pipelines: PipelineCache,
+    desc: AdapterDesc,
+    caps: Caps,
+    lost: Arc<Mutex<Option<String>>>,
+    uncaptured: Arc<Mutex<Vec<String>>>,
+}
+
+impl std::fmt::Debug for Gpu {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Gpu").field("adapter", &self.desc.name).finish()
+    }
+}
+
+impl Gpu {
+    /// Open the default adapter (or `AEGIS_ADAPTER`).
+    pub fn new() -> Result<Gpu> {
+        Gpu::with_options(&GpuOptions::default())
+    }
+
+    /// Open the adapter `opts` asks for.
+    pub fn with_options(opts: &GpuOptions) -> Result<Gpu> {
+        let instance = instance();
+        let adapter = choose(adapters(&instance), opts.adapter.as_deref())?;
+        let desc = describe(&adapter);
+        let no_optional = opts.no_optional_features
+            || std::env::var(NO_OPTIONAL_ENV).is_ok_and(|v| !v.is_empty() && v != "0");
+        let features = if no_optional {
+            wgpu::Features::empty()
+        } else {
+            wanted_features(&adapter)
+        };
+        let limits = wanted_limits(&adapter);
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("aegis"),
+            required_features: features,
+            required_limits: limits,
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::DeviceRequest {
+            adapter: desc.name.clone(),
+            message: e.to_string(),
+        })?;
+
+        let lost = Arc::new(Mutex::new(None));
+        let lost_cb = lost.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            *lost_cb.lock().expect("lost flag") = Some(format!("{reason:?}: {message}"));
+        });
+        // Errors outside an error scope must not abort the process (wgpu's default handler
+        // panics); keep them and report them at the next readback.
+        let uncaptured = Arc::new(Mutex::new(Vec::new()));
+        let sink = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().expect("error sink").push(e.to_string());
+        }));
+
+        let mut caps = desc.caps.clone();
+        caps.subgroups &= features.contains(wgpu::Features::SUBGROUP);
+        caps.f32_atomics &= features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC);
+        caps.f16 &= features.contains(wgpu::Features::SHADER_F16);
+        caps.timestamps &= features.contains(wgpu::Features::TIMESTAMP_QUERY);
+        Ok(Gpu {
+            device,
+            queue,
+            pipelines: PipelineCache::default(),
+            desc,
+            caps,
+            lost,
+            uncaptured,
+        })
+    }
+
+    /// The adapter this device runs on.
+    pub fn adapter(&self) -> &AdapterDesc {
+        &self.desc
+    }
+
+    /// What the opened device may use (optional features only where requested and present).
+    pub fn caps(&self) -> &Caps {
+        &self.caps
+    }
+
+    /// True on a CPU adapter (lavapipe/llvmpipe), where kernels pick their CPU-friendly variant.
+    pub fn is_cpu(&self) -> bool {
+        self.desc.device_type == "cpu"
+    }
+
+    /// Run `f` inside validation and out-of-memory error scopes; a captured error becomes `Err`.
+    pub fn scoped<T>(&self, context: &str, f: impl FnOnce() -> T) -> Result<T> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = f();
+        let v = pollster::block_on(validation.pop());
+        let m = pollster::block_on(oom.pop());
+        if let Some(e) = m {
+            let _ = e;
+            return Err(Error::OutOfMemory {
+                context: context.to_string(),
+            });
+        }
+        if let Some(e) = v {
+            return Err(Error::Gpu {
+                context: context.to_string(),
+                message: e.to_string(),
+            });
+        }
+        Ok(out)
+    }
+
+    /// Err if the device was lost or an error escaped every scope.
+    pub(crate) fn check_health(&self) -> Result<()> {
+        if let Some(m) = self.lost.lock().expect("lost flag").clone() {
+            return Err(Error::DeviceLost { message: m });
+        }
+        let mut errs = self.uncaptured.lock().expect("error sink");
+        if !errs.is_empty() {
+            let message = errs.join("; ");
+            errs.clear();
+            return Err(Error::Gpu {
+                context: "an earlier GPU command".into(),
+                message,
+            });
+        }
+        Ok(())
+    }
+
+    /// Wait for all submitted work (the one place that blocks on the device besides readback).
+    pub fn wait(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::DeviceLost {
+                message: e.to_string(),
+            })?;
+        self.check_health()
+    }
+}

@@ -1,0 +1,266 @@
+//! Recording work: a [`Recorder`] collects dispatches and copies into one command encoder that
+//! is submitted once. Grids past the per-dimension workgroup limit are split into 2-D grids, and
+//! [`Gpu::chunks`] plans bindings of tensors larger than one storage binding.
+
+use bytemuck::Pod;
+use wgpu::util::DeviceExt;
+
+use crate::gpu::pipeline::{Access, Kernel};
+use crate::gpu::tensor::{Bind, Tensor};
+use crate::gpu::Gpu;
+use crate::{Error, Result};
+
+/// Workgroup counts for `groups` 1-D workgroups under a per-dimension limit `max`: `(x, y)`
+/// with `x * y >= groups` and both within the limit. Shaders recover the linear id as
+/// `gid.x + gid.y * nwg.x * WG` and guard the tail.
+pub fn split_grid(groups: u32, max: u32) -> (u32, u32) {
+    if groups <= max {
+        (groups.max(1), 1)
+    } else {
+        let y = groups.div_ceil(max);
+        (groups.div_ceil(y), y)
+    }
+}
+
+/// An element range of a tensor that fits one storage binding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Chunk {
+    /// First element.
+    pub start: usize,
+    /// Number of elements.
+    pub len: usize,
+}
+
+impl Gpu {
+    /// Split `n` elements (each `elem_bytes` wide, in whole `row` elements so rows never
+    /// straddle two chunks) into ranges that each fit one storage binding and start at an offset
+    /// the device can bind.
+    pub fn chunks(&self, n: usize, row: usize, elem_bytes: usize) -> Result<Vec<Chunk>> {
+        let caps = self.caps();
+        let row_bytes = (row.max(1) * elem_bytes) as u64;
+        let align = caps.storage_offset_alignment.max(4) as u64;
+        // Rows per chunk: as many as fit, rounded down so each chunk start stays aligned.
+        let mut rows = caps.max_storage_binding / row_bytes;
+        let step = align / gcd(align, row_bytes);
+        rows -= rows % step;
+        if rows == 0 {
+            return Err(Error::TooLarge {
+                what: format!("one row of {row} elements"),
+                bytes: row_bytes,
+                limit: caps.max_storage_binding,
+                remedy: "this row width cannot be bound on this device".into(),
+            });
+        }
+        let per = rows as usize * row.max(1);
+        let mut out = Vec::new();
+        let mut start = 0;
+        while start < n {
+            let len = per.min(n - start);
+            out.push(Chunk { start, len });
+            start += len;
+        }
+        if out.is_empty() {
+            out.push(Chunk { start: 0, len: 0 });
+        }
+        Ok(out)
+    }
+
+    /// A new recorder on this device.
+    pub fn recorder(&self, label: &str) -> Recorder<'_> {
+        Recorder {
+            gpu: self,
+            encoder: self
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) }),
+            label: label.to_string(),
+            dispatches: 0,
+        }
+    }
+
+    /// Record and submit a single dispatch (convenience for tests and one-off kernels).
+    pub fn run<P: Pod>(
+        &self,
+        kernel: &Kernel,
+        constants: &[(&'static str, u32)],
+        params: &P,
+        binds: &[Bind<'_>],
+        invocations: u32,
+    ) -> Result<()> {
+        let mut r = self.recorder(kernel.entry);
+        r.dispatch(kernel, constants, params, binds, invocations)?;
+        r.submit()
+    }
+}
+
+fn gcd(a: u64, b: u64) -> u64 {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+/// Collects dispatches into one command encoder; [`Recorder::submit`] sends them at once.
+pub struct Recorder<'g> {
+    gpu: &'g Gpu,
+    encoder: wgpu::CommandEncoder,
+    label: String,
+    dispatches: usize,
+}
+
+impl Recorder<'_> {
+    /// The device.
+    pub fn gpu(&self) -> &Gpu {
+        self.gpu
+    }
+
+    pub(crate) fn encoder(&mut self) -> &mut wgpu::CommandEncoder {
+        &mut self.encoder
+    }
+
+    /// Number of dispatches recorded so far.
+    pub fn dispatches(&self) -> usize {
+        self.dispatches
+    }
+
+    /// Record `kernel` over `invocations` 1-D invocations (split into a 2-D grid if needed).
+    /// `params` is the kernel's uniform block (binding 0 when the kernel declares one).
+    pub fn dispatch<P: Pod>(
+        &mut self,
+        kernel: &Kernel,
+        constants: &[(&'static str, u32)],
+        params: &P,
+        binds: &[Bind<'_>],
+        invocations: u32,
+    ) -> Result<()> {
+        let groups = invocations.div_ceil(kernel.workgroup);
+        let (x, y) = split_grid(groups, self.gpu.caps().max_workgroups_per_dim);
+        self.dispatch_groups(kernel, constants, params, binds, [x, y, 1])
+    }
+
+    /// Record `kernel` over an explicit workgroup grid.
+    pub fn dispatch_groups<P: Pod>(
+        &mut self,
+        kernel: &Kernel,
+        constants: &[(&'static str, u32)],
+        params: &P,
+        binds: &[Bind<'_>],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        let pipeline = self.gpu.pipeline(kernel, constants)?;
+        let has_uniform = kernel.bindings.first() == Some(&Access::Uniform);
+        let storage = &kernel.bindings[usize::from(has_uniform)..];
+        if binds.len() != storage.len() {
+            return Err(Error::Invalid(format!(
+                "{}: {} buffers bound, kernel declares {}",
+                kernel.entry,
+                binds.len(),
+                storage.len()
+            )));
+        }
+        let limit = self.gpu.caps().max_storage_binding;
+        for b in binds {
+            if b.size > limit {
+                return Err(Error::TooLarge {
+                    what: format!("a binding of {}", kernel.entry),
+                    bytes: b.size,
+                    limit,
+                    remedy: "bind it in chunks (Gpu::chunks)".into(),
+                });
+            }
+        }
+        let gpu = self.gpu;
+        let context = format!("{} in {}", kernel.entry, self.label);
+        let encoder = &mut self.encoder;
+        gpu.scoped(&context, || {
+            let uniform = has_uniform.then(|| {
+                let bytes = bytemuck::bytes_of(params);
+                // Uniform blocks are at least 16 bytes in WGSL's layout rules.
+                let mut padded = bytes.to_vec();
+                padded.resize(bytes.len().next_multiple_of(16).max(16), 0);
+                gpu.device
+                    .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                        label: Some("params"),
+                        contents: &padded,
+                        usage: wgpu::BufferUsages::UNIFORM,
+                    })
+            });
+            let mut entries = Vec::with_capacity(kernel.bindings.len());
+            if let Some(u) = &uniform {
+                entries.push(wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: u.as_entire_binding(),
+                });
+            }
+            for (i, b) in binds.iter().enumerate() {
+                entries.push(wgpu::BindGroupEntry {
+                    binding: (i + usize::from(has_uniform)) as u32,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: b.buffer,
+                        offset: b.offset,
+                        size: wgpu::BufferSize::new(b.size),
+                    }),
+                });
+            }
+            let group = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(kernel.entry),
+                layout: &pipeline.layout,
+                entries: &entries,
+            });
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(kernel.entry),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&pipeline.pipeline);
+            pass.set_bind_group(0, &group, &[]);
+            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        })?;
+        self.dispatches += 1;
+        Ok(())
+    }
+
+    /// Record a copy of `len` elements from `src[src_start..]` to `dst[dst_start..]`.
+    pub fn copy(&mut self, src: &Tensor, src_start: usize, dst: &Tensor, dst_start: usize, len: usize) -> Result<()> {
+        if src_start + len > src.len() || dst_start + len > dst.len() {
+            return Err(Error::Invalid(format!(
+                "copy of {len} elements out of range ({:?} -> {:?})",
+                src.shape(),
+                dst.shape()
+            )));
+        }
+        if len > 0 {
+            self.encoder.copy_buffer_to_buffer(
+                &src.buffer,
+                (src_start * 4) as u64,
+                &dst.buffer,
+                (dst_start * 4) as u64,
+                (len * 4) as u64,
+            );
+        }
+        Ok(())
+    }
+
+    /// Submit everything recorded.
+    pub fn submit(self) -> Result<()> {
+        let gpu = self.gpu;
+        let encoder = self.encoder;
+        gpu.scoped(&format!("submitting {}", self.label), || {
+            gpu.queue.submit([encoder.finish()]);
+        })?;
+        gpu.check_health()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::split_grid;
+
+    #[test]
+    fn grid_split_covers_and_respects_limit() {
+        for &(g, max) in &[(1u32, 65535u32), (65535, 65535), (65536, 65535), (200_000, 65535), (7, 3)] {
+            let (x, y) = split_grid(g, max);
+            assert!(x <= max && y <= max, "{g}: {x}x{y}");
+            assert!(x as u64 * y as u64 >= g as u64, "{g}: {x}x{y}");
+        }
+    }
+}

@@ -1,0 +1,69 @@
+//! The table of WGSL sources. Every file in `shaders/` is listed here exactly once, so that
+//! the naga validation test and the pipeline cache see the same set.
+
+/// One WGSL source file of `shaders/`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Shader {
+    /// Self-tests for `aegis doctor`: known values, loop counts, optional features.
+    Doctor,
+    /// Doctor self-test of subgroup builtins.
+    DoctorSubgroup,
+    /// Doctor self-test of float atomics.
+    DoctorAtomic,
+    /// Doctor self-test of half precision.
+    DoctorF16,
+    /// Element-wise utilities (fill, affine, axpy) used by every family.
+    Elementwise,
+}
+
+/// One row of the shader table: the variant, its file, its source and what it needs.
+macro_rules! shader_table {
+    ($($v:ident => $file:literal, $needs:expr;)*) => {
+        impl Shader {
+            /// Every shader, for validation.
+            pub const ALL: &'static [Shader] = &[$(Shader::$v),*];
+
+            /// The file name under `shaders/`.
+            pub fn file(self) -> &'static str {
+                match self { $(Shader::$v => $file),* }
+            }
+
+            /// The WGSL source.
+            pub fn source(self) -> &'static str {
+                match self { $(Shader::$v => include_str!(concat!("../../shaders/", $file))),* }
+            }
+
+            /// Optional device features the source needs to compile at all. Kernels that use
+            /// such a feature live in their own file so the fallback file always builds.
+            pub fn needs(self) -> Needs {
+                match self { $(Shader::$v => $needs),* }
+            }
+        }
+    };
+}
+
+const PLAIN: Needs = Needs {
+    subgroups: false,
+    f32_atomics: false,
+    f16: false,
+};
+
+shader_table! {
+    Doctor => "doctor.wgsl", PLAIN;
+    DoctorSubgroup => "doctor_subgroup.wgsl", Needs { subgroups: true, ..PLAIN };
+    DoctorAtomic => "doctor_atomic.wgsl", Needs { f32_atomics: true, ..PLAIN };
+    DoctorF16 => "doctor_f16.wgsl", Needs { f16: true, ..PLAIN };
+    Elementwise => "elementwise.wgsl", PLAIN;
+}
+
+
+/// Optional features a shader file needs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Needs {
+    /// Uses subgroup builtins.
+    pub subgroups: bool,
+    /// Uses `atomic<f32>`.
+    pub f32_atomics: bool,
+    /// Uses `f16`.
+    pub f16: bool,
+}

@@ -1,0 +1,5 @@
+//! Host launchers, one module per kernel family (same names as `shaders/` and `src/cpu/`).
+//! Each launcher records into a [`Recorder`](crate::gpu::Recorder) so a whole pass is one
+//! submission.
+
+pub mod elementwise;
