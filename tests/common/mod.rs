@@ -1,0 +1,40 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use aegis::rng::Rng;
+use aegis::Gpu;
+
+/// The test device. A Vulkan adapter is a prerequisite of the suite: its absence is an error
+/// with the install hint, never a silent skip.
+pub fn gpu() -> Gpu {
+    match Gpu::new() {
+        Ok(g) => g,
+        Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
+    }
+}
+
+/// A device opened without any optional feature, so the fallback kernels run.
+pub fn gpu_plain() -> Gpu {
+    match Gpu::with_options(&aegis::GpuOptions {
+        no_optional_features: true,
+        ..Default::default()
+    }) {
+        Ok(g) => g,
+        Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
+    }
+}
+
+/// burn's tolerance rule: |x - y| <= max(rel * |x + y|, abs).
+pub fn assert_close(got: &[f32], want: &[f32], rel: f32, abs: f32, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        assert!(!g.is_nan(), "{what}[{i}] is NaN (unwritten?)");
+        let tol = (rel * (g + w).abs()).max(abs);
+        assert!((g - w).abs() <= tol, "{what}[{i}]: got {g}, want {w} (tol {tol})");
+    }
+}
+
+/// Seeded uniform values in [lo, hi).
+pub fn uniform(rng: &mut Rng, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    (0..n).map(|_| lo + (hi - lo) * rng.f32()).collect()
+}

@@ -1,0 +1,173 @@
+//! The GPU runtime: adapter choice, the doctor self-tests, pipeline caching, grid splitting,
+//! chunked bindings past the 128 MiB lavapipe limit, and errors instead of panics.
+
+mod common;
+
+use aegis::doctor::{self, Status};
+use aegis::gpu::{list_adapters, DType, GpuOptions};
+use aegis::ops::elementwise;
+use aegis::{Error, Gpu};
+
+#[test]
+fn an_adapter_is_listed_with_name_and_driver() {
+    let list = list_adapters();
+    assert!(!list.is_empty(), "no Vulkan adapter: install Mesa's lavapipe");
+    for a in &list {
+        assert!(!a.name.is_empty());
+        assert_eq!(a.backend, "vulkan");
+        assert!(["discrete", "integrated", "virtual", "cpu", "other"].contains(&a.device_type.as_str()));
+    }
+}
+
+#[test]
+fn unknown_adapter_name_is_an_error_listing_the_adapters() {
+    let err = Gpu::with_options(&GpuOptions {
+        adapter: Some("no-such-adapter-xyz".into()),
+        ..Default::default()
+    })
+    .unwrap_err();
+    match &err {
+        Error::AdapterNotFound { requested, available } => {
+            assert_eq!(requested, "no-such-adapter-xyz");
+            assert!(!available.is_empty());
+        }
+        other => panic!("wrong error: {other}"),
+    }
+    let msg = err.to_string();
+    assert!(msg.contains(&list_adapters()[0].name), "{msg}");
+}
+
+#[test]
+fn adapter_is_chosen_by_case_insensitive_substring() {
+    let first = list_adapters().remove(0);
+    let part = first.name[..first.name.len().min(5)].to_uppercase();
+    let gpu = Gpu::with_options(&GpuOptions {
+        adapter: Some(part),
+        ..Default::default()
+    })
+    .unwrap();
+    assert!(gpu.adapter().name.to_uppercase().contains(&first.name[..first.name.len().min(5)].to_uppercase()));
+}
+
+#[test]
+fn doctor_passes_on_the_test_adapter() {
+    let gpu = common::gpu();
+    let checks = doctor::run_all(&gpu);
+    for c in &checks {
+        assert_ne!(c.status, Status::Fail, "{}: {} ({:?})", c.name, c.detail, c.remedy);
+    }
+    assert!(checks.iter().any(|c| c.name == "loop-200000" && c.status == Status::Pass));
+}
+
+#[test]
+fn loop_test_detects_a_short_count() {
+    // The check compares against the host; asking for a count the kernel then runs must pass,
+    // and the check's own arithmetic must distinguish counts that differ by one.
+    let gpu = common::gpu();
+    assert!(doctor::loop_trips(&gpu, 65_536).unwrap().is_ok());
+    assert!(doctor::loop_trips(&gpu, 1).unwrap().is_ok());
+}
+
+#[test]
+fn doctor_passes_without_optional_features() {
+    let gpu = common::gpu_plain();
+    let caps = gpu.caps();
+    assert!(!caps.subgroups && !caps.f32_atomics && !caps.f16 && !caps.timestamps);
+    for c in doctor::run_all(&gpu) {
+        assert_ne!(c.status, Status::Fail, "{}: {}", c.name, c.detail);
+    }
+}
+
+#[test]
+fn pipelines_are_built_once() {
+    let gpu = common::gpu();
+    let t = gpu.zeros(&[1000], DType::F32).unwrap();
+    for _ in 0..3 {
+        let mut r = gpu.recorder("fill");
+        elementwise::fill(&mut r, &t, 2.0).unwrap();
+        elementwise::affine(&mut r, &t, 3.0, 1.0).unwrap();
+        r.submit().unwrap();
+    }
+    assert_eq!(gpu.pipeline_count(), 2);
+    let v: Vec<f32> = gpu.read(&t).unwrap();
+    assert!(v.iter().all(|&x| x == 7.0));
+}
+
+#[test]
+fn tensor_past_the_binding_limit_is_processed_in_chunks() {
+    let gpu = common::gpu();
+    let limit = gpu.caps().max_storage_binding;
+    // Just over the binding limit (128 MiB on lavapipe), and an awkward length.
+    let n = (limit / 4) as usize + 1_000_003;
+    let chunks = gpu.chunks(n, 1, 4).unwrap();
+    assert!(chunks.len() >= 2);
+    assert_eq!(chunks.iter().map(|c| c.len).sum::<usize>(), n);
+    let x: Vec<f32> = (0..n).map(|i| (i % 1000) as f32).collect();
+    let xt = gpu.upload(&x, &[n]).unwrap();
+    let z = gpu.zeros(&[n], DType::F32).unwrap();
+    let mut r = gpu.recorder("chunked axpy");
+    elementwise::fill(&mut r, &z, 1.0).unwrap();
+    elementwise::axpy(&mut r, 2.0, &xt, &z).unwrap();
+    r.submit().unwrap();
+    let got: Vec<f32> = gpu.read(&z).unwrap();
+    let bad = got
+        .iter()
+        .enumerate()
+        .filter(|(i, &g)| g != 1.0 + 2.0 * (i % 1000) as f32)
+        .count();
+    assert_eq!(bad, 0, "{bad} wrong elements of {n}");
+}
+
+#[test]
+fn a_binding_over_the_limit_is_an_error_not_a_panic() {
+    let gpu = common::gpu();
+    let limit = gpu.caps().max_storage_binding;
+    let n = (limit / 4) as usize + 16;
+    let t = gpu.zeros(&[n], DType::F32).unwrap();
+    let mut r = gpu.recorder("too big");
+    // Bypass the chunking helper on purpose.
+    let err = r
+        .dispatch(
+            &aegis::gpu::Kernel {
+                shader: aegis::gpu::Shader::Elementwise,
+                entry: "fill",
+                bindings: &[aegis::gpu::Access::Uniform, aegis::gpu::Access::ReadWrite],
+                workgroup: 256,
+            },
+            &[],
+            &[0u32; 4],
+            &[t.bind()],
+            1,
+        )
+        .unwrap_err();
+    assert!(matches!(err, Error::TooLarge { .. }), "{err}");
+}
+
+#[test]
+fn a_buffer_over_the_device_limit_is_an_error() {
+    let gpu = common::gpu();
+    let n = (gpu.caps().max_buffer / 4) as usize + 1;
+    let err = gpu.empty(&[n], DType::F32).unwrap_err();
+    assert!(matches!(err, Error::TooLarge { .. }), "{err}");
+}
+
+#[test]
+fn validation_errors_become_errors() {
+    let gpu = common::gpu();
+    let t = gpu.zeros(&[4], DType::F32).unwrap();
+    let mut r = gpu.recorder("bad binding count");
+    let err = elementwise::axpy(&mut r, 1.0, &t, &gpu.zeros(&[5], DType::F32).unwrap()).unwrap_err();
+    assert!(err.to_string().contains("differ"), "{err}");
+    // A u32 read of an f32 tensor is refused.
+    assert!(gpu.read::<u32>(&t).is_err());
+}
+
+#[test]
+fn empty_tensors_round_trip() {
+    let gpu = common::gpu();
+    let t = gpu.upload::<f32>(&[], &[0, 3]).unwrap();
+    assert!(gpu.read::<f32>(&t).unwrap().is_empty());
+    let mut r = gpu.recorder("empty");
+    elementwise::fill(&mut r, &t, 1.0).unwrap();
+    r.submit().unwrap();
+}

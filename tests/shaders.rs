@@ -1,0 +1,72 @@
+//! Every WGSL file in shaders/ parses and validates with naga, without a GPU, and the shader
+//! table lists exactly the files that exist. Files that need no optional feature validate with
+//! no optional capability, which proves the fallback paths build everywhere.
+
+use std::collections::BTreeSet;
+
+use aegis::gpu::Shader;
+use naga::valid::{Capabilities, ValidationFlags, Validator};
+
+fn capabilities(shader: Shader) -> Capabilities {
+    let n = shader.needs();
+    let mut c = Capabilities::empty();
+    if n.subgroups {
+        c |= Capabilities::SUBGROUP;
+    }
+    if n.f32_atomics {
+        c |= Capabilities::SHADER_FLOAT32_ATOMIC;
+    }
+    if n.f16 {
+        c |= Capabilities::SHADER_FLOAT16;
+    }
+    c
+}
+
+#[test]
+fn every_shader_parses_and_validates() {
+    for &shader in Shader::ALL {
+        let module = naga::front::wgsl::parse_str(shader.source())
+            .unwrap_or_else(|e| panic!("{}: {}", shader.file(), e.emit_to_string(shader.source())));
+        Validator::new(ValidationFlags::all(), capabilities(shader))
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{}: {}", shader.file(), e.emit_to_string(shader.source())));
+        assert!(
+            !module.entry_points.is_empty(),
+            "{} has no entry point",
+            shader.file()
+        );
+    }
+}
+
+#[test]
+fn the_table_lists_every_file_in_shaders() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders");
+    let on_disk: BTreeSet<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.ends_with(".wgsl"))
+        .collect();
+    let listed: BTreeSet<String> = Shader::ALL.iter().map(|s| s.file().to_string()).collect();
+    assert_eq!(on_disk, listed);
+    for &s in Shader::ALL {
+        let disk = std::fs::read_to_string(format!("{dir}/{}", s.file())).unwrap();
+        assert_eq!(disk, s.source(), "{} differs from the embedded copy", s.file());
+    }
+}
+
+#[test]
+fn feature_shaders_need_their_feature() {
+    // A shader marked as needing a feature must fail without it, or the mark is wrong.
+    for &shader in Shader::ALL {
+        if capabilities(shader).is_empty() {
+            continue;
+        }
+        let module = naga::front::wgsl::parse_str(shader.source());
+        let ok = module.is_ok_and(|m| {
+            Validator::new(ValidationFlags::all(), Capabilities::empty())
+                .validate(&m)
+                .is_ok()
+        });
+        assert!(!ok, "{} validates without its optional feature", shader.file());
+    }
+}
