@@ -108,9 +108,9 @@ pub struct Recorder<'g> {
     dispatches: usize,
 }
 
-impl Recorder<'_> {
+impl<'g> Recorder<'g> {
     /// The device.
-    pub fn gpu(&self) -> &Gpu {
+    pub fn gpu(&self) -> &'g Gpu {
         self.gpu
     }
 

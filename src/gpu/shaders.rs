@@ -14,6 +14,12 @@ pub enum Shader {
     DoctorF16,
     /// Element-wise utilities (fill, affine, axpy) used by every family.
     Elementwise,
+    /// Prefix sums and the stable radix sort.
+    Scan,
+    /// Grid subsampling and per-cloud grids.
+    Voxel,
+    /// Radius neighbour search.
+    Neighbors,
 }
 
 /// One row of the shader table: the variant, its file, its source and what it needs.
@@ -54,6 +60,9 @@ shader_table! {
     DoctorAtomic => "doctor_atomic.wgsl", Needs { f32_atomics: true, ..PLAIN };
     DoctorF16 => "doctor_f16.wgsl", Needs { f16: true, ..PLAIN };
     Elementwise => "elementwise.wgsl", PLAIN;
+    Scan => "scan.wgsl", PLAIN;
+    Voxel => "voxel.wgsl", PLAIN;
+    Neighbors => "neighbors.wgsl", PLAIN;
 }
 
 

@@ -3,3 +3,6 @@
 //! submission.
 
 pub mod elementwise;
+pub mod neighbors;
+pub mod scan;
+pub mod voxel;

@@ -1,0 +1,97 @@
+//! Radius neighbours on the device (`shaders/neighbors.wgsl`): for each query, the supports of
+//! its cloud with `d < r`, nearest first (ties by index), truncated to a limit and padded with
+//! the shadow index. The CPU reference is [`crate::cpu::neighbors`].
+
+use crate::gpu::{Access, DType, Kernel, Recorder, Shader, Tensor};
+use crate::ops::voxel::{bin, Points};
+use crate::{Error, Result};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    q_cap: u32,
+    limit: u32,
+    radius2: f32,
+    inv_r: f32,
+}
+
+const U: Access = Access::Uniform;
+const R: Access = Access::Read;
+const W: Access = Access::ReadWrite;
+
+const QUERY: Kernel = Kernel {
+    shader: Shader::Neighbors,
+    entry: "radius_query",
+    bindings: &[U, R, R, R, R, R, R, R, R, R, R, R, W, W, W],
+    workgroup: 64,
+};
+
+/// A neighbour matrix on the device.
+#[derive(Clone, Debug)]
+pub struct Neighbors {
+    /// Row width (the limit); 0 for a count-only search.
+    pub width: usize,
+    /// `[q_cap * width]` u32 support indices; the shadow index is the number of supports.
+    pub index: Tensor,
+    /// `[q_cap]` u32: neighbours within the radius before truncation.
+    pub count: Tensor,
+    /// Grid of the supports' cells (overflow flags).
+    pub grid: Tensor,
+}
+
+/// Record a radius search of `queries` among `supports` (same clouds, same order).
+/// `limit` = 0 only counts.
+pub fn radius_search(
+    r: &mut Recorder<'_>,
+    queries: &Points,
+    supports: &Points,
+    radius: f32,
+    limit: usize,
+) -> Result<Neighbors> {
+    if queries.clouds != supports.clouds {
+        return Err(Error::Invalid(format!(
+            "radius search: {} query clouds but {} support clouds",
+            queries.clouds, supports.clouds
+        )));
+    }
+    let cells = bin(r, supports, radius)?;
+    let gpu = r.gpu();
+    let q_cap = queries.cap.max(1);
+    let index = gpu.zeros(&[(q_cap * limit).max(1)], DType::U32)?;
+    let dist = gpu.zeros(&[(q_cap * limit).max(1)], DType::F32)?;
+    let count = gpu.zeros(&[q_cap], DType::U32)?;
+    let p = Params {
+        q_cap: queries.cap as u32,
+        limit: limit as u32,
+        radius2: radius * radius,
+        inv_r: 1.0 / radius,
+    };
+    r.dispatch(
+        &QUERY,
+        &[],
+        &p,
+        &[
+            queries.count.bind(),
+            queries.xyz.bind(),
+            queries.cloud.bind(),
+            supports.count.bind(),
+            supports.xyz.bind(),
+            cells.grid.bind(),
+            cells.order.bind(),
+            cells.start.bind(),
+            cells.key.bind(),
+            cells.run_cloud.bind(),
+            cells.runs.bind(),
+            index.bind(),
+            dist.bind(),
+            count.bind(),
+        ],
+        queries.cap as u32,
+    )?;
+    Ok(Neighbors {
+        width: limit,
+        index,
+        count,
+        grid: cells.grid,
+    })
+}

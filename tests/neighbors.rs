@@ -1,0 +1,86 @@
+//! GPU radius neighbours against the CPU reference, exactly: order (nearest first, ties by
+//! index), truncation, shadow padding, counts before truncation; batches never cross clouds.
+
+mod common;
+
+use aegis::cpu::neighbors::radius_neighbors;
+use aegis::ops::neighbors::radius_search;
+use aegis::ops::voxel::Points;
+use aegis::rng::Rng;
+use aegis::Gpu;
+
+fn cloud(rng: &mut Rng, lengths: &[usize], extent: f32) -> Vec<[f32; 3]> {
+    let mut out = Vec::new();
+    for (b, &l) in lengths.iter().enumerate() {
+        for _ in 0..l {
+            // Clouds overlap in space on purpose: only the cloud ids may keep them apart.
+            out.push([0; 3].map(|_: i32| rng.f32() * extent + 0.01 * b as f32));
+        }
+    }
+    out
+}
+
+fn check(gpu: &Gpu, q: &[[f32; 3]], ql: &[usize], s: &[[f32; 3]], sl: &[usize], r: f32, limit: usize) {
+    let qp = Points::upload(gpu, q, ql).unwrap();
+    let sp = Points::upload(gpu, s, sl).unwrap();
+    let mut rec = gpu.recorder("neighbors test");
+    let nb = radius_search(&mut rec, &qp, &sp, r, limit).unwrap();
+    rec.submit().unwrap();
+    let want = radius_neighbors(q, ql, s, sl, r, limit);
+    let count: Vec<u32> = gpu.read(&nb.count).unwrap();
+    assert_eq!(&count[..q.len()], want.count.as_slice(), "counts");
+    if limit > 0 {
+        let index: Vec<u32> = gpu.read(&nb.index).unwrap();
+        assert_eq!(&index[..q.len() * limit], want.index.as_slice(), "indices");
+    }
+}
+
+#[test]
+fn self_neighbors_match_cpu() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(21);
+    for &(n, limit) in &[(1usize, 4usize), (7, 3), (65, 10), (1000, 17), (3001, 40)] {
+        let p = cloud(&mut rng, &[n], 1.0);
+        check(&gpu, &p, &[n], &p, &[n], 0.15, limit);
+    }
+}
+
+#[test]
+fn counts_only_and_no_truncation() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(22);
+    let p = cloud(&mut rng, &[2000], 1.0);
+    check(&gpu, &p, &[2000], &p, &[2000], 0.2, 0);
+    check(&gpu, &p, &[2000], &p, &[2000], 0.2, 200);
+}
+
+#[test]
+fn batches_never_cross_clouds() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(23);
+    let lens = [500, 0, 3, 800];
+    let p = cloud(&mut rng, &lens, 0.7);
+    check(&gpu, &p, &lens, &p, &lens, 0.12, 12);
+}
+
+#[test]
+fn queries_from_another_level() {
+    // Pool-style (coarse queries, fine supports) and upsample-style (fine queries outside the
+    // coarse supports' box).
+    let gpu = common::gpu();
+    let mut rng = Rng::new(24);
+    let fine = cloud(&mut rng, &[1500, 700], 1.0);
+    let coarse = cloud(&mut rng, &[90, 40], 0.8);
+    check(&gpu, &coarse, &[90, 40], &fine, &[1500, 700], 0.2, 25);
+    check(&gpu, &fine, &[1500, 700], &coarse, &[90, 40], 0.4, 1);
+    // A cloud with no supports: every row is shadow.
+    check(&gpu, &coarse, &[90, 40], &fine[..1500], &[1500, 0], 0.3, 5);
+}
+
+#[test]
+fn duplicates_tie_by_index() {
+    let gpu = common::gpu();
+    let mut p = vec![[0.5f32, 0.5, 0.5]; 50];
+    p.extend((0..50).map(|i| [0.5 + 0.001 * i as f32, 0.5, 0.5]));
+    check(&gpu, &p, &[100], &p, &[100], 0.03, 60);
+}
