@@ -10,8 +10,10 @@ pub mod cpu;
 pub mod data;
 pub mod doctor;
 pub mod error;
+pub mod eval;
 pub mod gpu;
 pub mod ops;
+pub mod pyramid;
 pub mod rng;
 
 pub use error::{Error, Result};

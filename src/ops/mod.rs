@@ -4,5 +4,6 @@
 
 pub mod elementwise;
 pub mod neighbors;
+pub mod pyramid;
 pub mod scan;
 pub mod voxel;

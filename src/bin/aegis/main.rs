@@ -1,6 +1,9 @@
 //! The `aegis` command line: one module per subcommand.
 
 mod device;
+mod info;
+mod pyramid;
+mod synth;
 
 use clap::{Parser, Subcommand};
 
@@ -18,6 +21,14 @@ enum Command {
     Devices(device::DevicesArgs),
     /// Self-test the chosen adapter; exits non-zero on any failure.
     Doctor(device::DoctorArgs),
+    /// Describe a PLY file: points, fields, colour and labels, bounding box.
+    Info(info::Args),
+    /// Grid-subsample a cloud on the device and write it in the ScanNetPR PLY layout.
+    Subsample(pyramid::SubsampleArgs),
+    /// Build the 5-level KPConv input pyramid of a cloud on the device and report it.
+    Pyramid(pyramid::PyramidArgs),
+    /// Generate synthetic indoor rooms in the ScanNetPR layout.
+    Synth(synth::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -25,6 +36,10 @@ fn main() -> std::process::ExitCode {
     let result = match &cli.command {
         Command::Devices(a) => device::devices(a),
         Command::Doctor(a) => device::doctor(a),
+        Command::Info(a) => info::run(a).map(|_| std::process::ExitCode::SUCCESS),
+        Command::Subsample(a) => pyramid::subsample(a).map(|_| std::process::ExitCode::SUCCESS),
+        Command::Pyramid(a) => pyramid::pyramid(a).map(|_| std::process::ExitCode::SUCCESS),
+        Command::Synth(a) => synth::run(a).map(|_| std::process::ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

@@ -1,0 +1,131 @@
+//! `aegis subsample` and `aegis pyramid`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use aegis::data::ply::{read_ply, write_ply, ReadOptions};
+use aegis::ops::pyramid::{build, level0, subsample_clouds, PyramidConfig};
+use aegis::pyramid::{PyramidSpec, LEVELS};
+
+use crate::device::AdapterArgs;
+
+/// `aegis subsample`
+#[derive(clap::Args)]
+pub struct SubsampleArgs {
+    /// Input cloud (PLY).
+    input: PathBuf,
+    /// Output cloud, written in the ScanNetPR layout (binary PLY, x y z float, red green blue
+    /// uchar, class int).
+    output: PathBuf,
+    /// Voxel side in metres.
+    #[arg(long, default_value_t = 0.04)]
+    voxel: f32,
+    /// Drop points with NaN or infinite coordinates instead of failing.
+    #[arg(long)]
+    drop_invalid: bool,
+    #[command(flatten)]
+    adapter: AdapterArgs,
+}
+
+/// `aegis pyramid`
+#[derive(clap::Args)]
+pub struct PyramidArgs {
+    /// Input cloud (PLY).
+    input: PathBuf,
+    /// Model preset: `paper` caps clouds at 9000 points, `tiny` at 2000.
+    #[arg(long, default_value = "paper", value_parser = ["paper", "tiny"])]
+    preset: String,
+    /// Neighbour limits per level, e.g. 40,40,60,60,60 (default: no truncation).
+    #[arg(long, value_delimiter = ',')]
+    limits: Option<Vec<usize>>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+    /// Drop points with NaN or infinite coordinates instead of failing.
+    #[arg(long)]
+    drop_invalid: bool,
+    #[command(flatten)]
+    adapter: AdapterArgs,
+}
+
+pub fn subsample(args: &SubsampleArgs) -> anyhow::Result<()> {
+    let cloud = read_ply(&args.input, &ReadOptions { drop_invalid: args.drop_invalid })?;
+    let gpu = args.adapter.open()?;
+    let out = subsample_clouds(&gpu, &[cloud.clone()], args.voxel)?.remove(0);
+    write_ply(&args.output, &out)?;
+    eprintln!(
+        "{} points -> {} voxels of {} m: {}",
+        cloud.len(),
+        out.len(),
+        args.voxel,
+        args.output.display()
+    );
+    Ok(())
+}
+
+/// Points cap per cloud of a preset (SPEC.md sections 2 and 7).
+pub fn preset_cap(preset: &str) -> usize {
+    if preset == "tiny" {
+        2000
+    } else {
+        9000
+    }
+}
+
+pub fn pyramid(args: &PyramidArgs) -> anyhow::Result<()> {
+    let cloud = read_ply(&args.input, &ReadOptions { drop_invalid: args.drop_invalid })?;
+    let gpu = args.adapter.open()?;
+    let limits = args
+        .limits
+        .as_ref()
+        .map(|v| -> anyhow::Result<[usize; LEVELS]> {
+            if v.len() != LEVELS || v.contains(&0) {
+                anyhow::bail!("--limits takes {LEVELS} positive numbers, e.g. 40,40,60,60,60");
+            }
+            Ok(std::array::from_fn(|i| v[i]))
+        })
+        .transpose()?;
+    let cfg = PyramidConfig {
+        spec: PyramidSpec::default(),
+        limits,
+        max_points: Some(preset_cap(&args.preset)),
+        seed: 0,
+    };
+    // Warm-up: shader compilation and device start are not part of the timing.
+    let l0 = level0(&gpu, std::slice::from_ref(&cloud), &cfg)?;
+    build(&gpu, &l0, &cfg)?.download(&gpu)?;
+    let t = Instant::now();
+    let l0 = level0(&gpu, std::slice::from_ref(&cloud), &cfg)?;
+    let p = build(&gpu, &l0, &cfg)?;
+    let n0 = p.level0_points(&gpu)?;
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let host = p.download(&gpu)?;
+    let stats = host.stats(&cfg.spec);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "levels": stats, "time_ms": ms }))?);
+        return Ok(());
+    }
+    println!(
+        "{}: {} points, level 0 = {} points ({} cap), on {}",
+        args.input.display(),
+        cloud.len(),
+        n0,
+        args.preset,
+        gpu.adapter().name
+    );
+    println!("level  points    dl     radius  limit  mean_nb  max_nb  truncated");
+    for (l, s) in stats.iter().enumerate() {
+        println!(
+            "{l:>5}  {:>6}  {:>5.2}  {:>6.2}  {:>5}  {:>7.1}  {:>6}  {:>8.1}%",
+            s.points,
+            s.dl,
+            s.radius,
+            s.limit,
+            s.mean_neighbors,
+            s.max_neighbors,
+            100.0 * s.truncated_fraction
+        );
+    }
+    println!("pyramid on the device: {ms:.1} ms (after warm-up)");
+    Ok(())
+}

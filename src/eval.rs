@@ -1,0 +1,188 @@
+//! The ScanNetPR place-recognition protocol (SPEC.md section 6) and a hand-crafted baseline.
+//!
+//! Per scan, the database starts with the scan's first keyframe (in frame order) and takes every
+//! later keyframe whose world centroid is at least 3 m from all database centroids of that scan.
+//! Every other keyframe is a query. Each query retrieves the 3 nearest database descriptors
+//! (Euclidean) over the whole database, all scans together; a retrieval is correct iff it is of
+//! the same scan and its centroid is less than 3 m from the query's. Recall@k is the share of
+//! queries with a correct retrieval among the first k (cumulative), in percent.
+//!
+//! Determinism: the database is ordered by scan name, then frame id; equal distances are broken
+//! by that database order (the earlier entry ranks first), and NaN distances rank last.
+
+use crate::data::Cloud;
+use crate::{Error, Result};
+
+/// Database spacing and correctness radius of the protocol, metres.
+pub const REVISIT_RADIUS: f64 = 3.0;
+
+/// How many retrievals are scored (recall@1..=TOP_K).
+pub const TOP_K: usize = 3;
+
+/// One keyframe as the protocol sees it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Keyframe {
+    /// Scan (scene) name, e.g. `scene0707_00`.
+    pub scan: String,
+    /// Frame id within the scan.
+    pub frame: u32,
+    /// World centroid, metres.
+    pub centroid: [f64; 3],
+}
+
+/// The outcome of [`evaluate`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Recall {
+    /// Number of queries.
+    pub queries: usize,
+    /// Number of database entries.
+    pub database: usize,
+    /// Recall@1, @2, @3 in percent (all 0 when there are no queries).
+    pub recall: [f64; TOP_K],
+}
+
+/// The split of keyframes into database and queries (indices into the keyframe list).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Database {
+    /// Database entries, ordered by scan name then frame id (the tie-break order).
+    pub entries: Vec<usize>,
+    /// Queries, in the same order.
+    pub queries: Vec<usize>,
+}
+
+fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Builds the database of SPEC.md section 6 from keyframes given in any order.
+pub fn build_database(keyframes: &[Keyframe]) -> Database {
+    let mut order: Vec<usize> = (0..keyframes.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (ka, kb) = (&keyframes[a], &keyframes[b]);
+        (ka.scan.as_str(), ka.frame, a).cmp(&(kb.scan.as_str(), kb.frame, b))
+    });
+    let mut db = Database {
+        entries: Vec::new(),
+        queries: Vec::new(),
+    };
+    // Entries of the current scan; the list is sorted by scan so one scan is one contiguous run.
+    let mut scan_start = 0;
+    for (pos, &i) in order.iter().enumerate() {
+        if pos == 0 || keyframes[order[pos - 1]].scan != keyframes[i].scan {
+            scan_start = db.entries.len();
+        }
+        let c = &keyframes[i].centroid;
+        let far = db.entries[scan_start..]
+            .iter()
+            .all(|&e| distance(&keyframes[e].centroid, c) >= REVISIT_RADIUS);
+        if far {
+            db.entries.push(i);
+        } else {
+            db.queries.push(i);
+        }
+    }
+    db
+}
+
+/// The `k` database positions nearest to `q` (Euclidean), ties to the earlier position.
+fn top_k(q: &[f32], db: &[&[f32]], k: usize) -> Vec<usize> {
+    let mut best: Vec<(f64, usize)> = Vec::with_capacity(k + 1);
+    for (pos, d) in db.iter().enumerate() {
+        let mut s = 0f64;
+        for (x, y) in q.iter().zip(d.iter()) {
+            s += (*x as f64 - *y as f64).powi(2);
+        }
+        let s = if s.is_nan() { f64::INFINITY } else { s };
+        // Strict `<` keeps earlier entries ahead of later ones at equal distance.
+        let at = best.iter().position(|&(b, _)| s < b).unwrap_or(best.len());
+        if at < k {
+            best.insert(at, (s, pos));
+            best.truncate(k);
+        }
+    }
+    best.into_iter().map(|(_, p)| p).collect()
+}
+
+/// Evaluates descriptors (`keyframes.len() * dim` values, row i for keyframe i) under the protocol.
+pub fn evaluate(keyframes: &[Keyframe], descriptors: &[f32], dim: usize) -> Result<Recall> {
+    if dim == 0 || descriptors.len() != keyframes.len() * dim {
+        return Err(Error::Invalid(format!(
+            "evaluate: {} keyframes x dim {dim} needs {} descriptor values, got {}",
+            keyframes.len(),
+            keyframes.len() * dim,
+            descriptors.len()
+        )));
+    }
+    let db = build_database(keyframes);
+    let row = |i: usize| &descriptors[i * dim..(i + 1) * dim];
+    let db_rows: Vec<&[f32]> = db.entries.iter().map(|&e| row(e)).collect();
+    let mut hits = [0usize; TOP_K];
+    for &q in &db.queries {
+        let found = top_k(row(q), &db_rows, TOP_K);
+        let first_correct = found.iter().position(|&pos| {
+            let e = &keyframes[db.entries[pos]];
+            e.scan == keyframes[q].scan
+                && distance(&e.centroid, &keyframes[q].centroid) < REVISIT_RADIUS
+        });
+        if let Some(r) = first_correct {
+            for h in hits.iter_mut().skip(r) {
+                *h += 1;
+            }
+        }
+    }
+    let n = db.queries.len();
+    let recall = hits.map(|h| {
+        if n == 0 {
+            0.0
+        } else {
+            100.0 * h as f64 / n as f64
+        }
+    });
+    Ok(Recall {
+        queries: n,
+        database: db.entries.len(),
+        recall,
+    })
+}
+
+/// Bins per channel of the colour histogram of [`handcrafted_descriptor`].
+const COLOR_BINS: usize = 4;
+/// Height bins of [`handcrafted_descriptor`], over [-HEIGHT_RANGE, HEIGHT_RANGE] metres.
+const HEIGHT_BINS: usize = 16;
+const HEIGHT_RANGE: f32 = 2.0;
+
+/// Length of [`handcrafted_descriptor`]'s output.
+pub const HANDCRAFTED_DIM: usize = COLOR_BINS * COLOR_BINS * COLOR_BINS + HEIGHT_BINS;
+
+/// A hand-crafted baseline descriptor: a joint RGB histogram (4 bins per channel) and a histogram
+/// of height, each normalised to sum 1, concatenated and L2-normalised.
+///
+/// Height is `-y` in the cloud's frame (ScanNet camera frames have y pointing down), relative to
+/// the cloud's mean, 16 bins over [-2, 2] m; points outside are clamped to the end bins. A cloud
+/// without colours has a zero colour block; an empty cloud gives the zero vector.
+pub fn handcrafted_descriptor(cloud: &Cloud) -> Vec<f32> {
+    let mut out = vec![0f32; HANDCRAFTED_DIM];
+    let n = cloud.len();
+    if n == 0 {
+        return out;
+    }
+    let (colour, height) = out.split_at_mut(COLOR_BINS.pow(3));
+    if let Some(cols) = &cloud.colors {
+        let bin = |v: f32| ((v.clamp(0.0, 1.0) * COLOR_BINS as f32) as usize).min(COLOR_BINS - 1);
+        for c in cols {
+            colour[bin(c[0]) * COLOR_BINS * COLOR_BINS + bin(c[1]) * COLOR_BINS + bin(c[2])] +=
+                1.0 / n as f32;
+        }
+    }
+    let mean_y = cloud.points.iter().map(|p| p[1] as f64).sum::<f64>() / n as f64;
+    for p in &cloud.points {
+        let h = -(p[1] - mean_y as f32);
+        let t = (h + HEIGHT_RANGE) / (2.0 * HEIGHT_RANGE) * HEIGHT_BINS as f32;
+        height[(t.max(0.0) as usize).min(HEIGHT_BINS - 1)] += 1.0 / n as f32;
+    }
+    let norm = out.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        out.iter_mut().for_each(|v| *v /= norm);
+    }
+    out
+}

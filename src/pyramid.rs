@@ -1,0 +1,142 @@
+//! The KPConv input pyramid of SPEC.md section 2: the grids, radii and limits of each level,
+//! and the host-side form of a built pyramid. The device builds it in [`crate::ops::pyramid`];
+//! [`crate::cpu::pyramid`] is the reference.
+
+/// Number of levels in the encoder.
+pub const LEVELS: usize = 5;
+
+/// Grid sizes and neighbourhood radii of the five levels.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PyramidSpec {
+    /// Grid size of level l (0.04 * 2^l).
+    pub dl: [f32; LEVELS],
+    /// Conv neighbourhood radius of level l: 2.5 dl for the rigid levels 0-1, 6.0 dl for the
+    /// deformable levels 2-4. Pool neighbours of l -> l+1 use the radius of level l, and
+    /// upsampling (l+1 -> l) searches within twice that.
+    pub radius: [f32; LEVELS],
+}
+
+impl Default for PyramidSpec {
+    fn default() -> Self {
+        let dl = [0.04f32, 0.08, 0.16, 0.32, 0.64];
+        let factor = [2.5f32, 2.5, 6.0, 6.0, 6.0];
+        PyramidSpec {
+            dl,
+            radius: [0, 1, 2, 3, 4].map(|l| dl[l] * factor[l]),
+        }
+    }
+}
+
+/// Neighbour limits per level (conv and pool neighbours of level l use `limits[l]`); `None`
+/// keeps every neighbour.
+pub type Limits = Option<[usize; LEVELS]>;
+
+/// A neighbour matrix on the host: `index[q * stride + j]`, shadow-padded with the number of
+/// supports. Only the first `width[cloud]` columns belong to a cloud's matrix (KPConv's width:
+/// min(limit, largest count in that cloud)).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct HostNeighbors {
+    /// Row stride.
+    pub stride: usize,
+    /// Support indices.
+    pub index: Vec<u32>,
+    /// Neighbours per query before truncation.
+    pub count: Vec<u32>,
+    /// Matrix width per cloud.
+    pub width: Vec<usize>,
+}
+
+/// One level of a pyramid on the host.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HostLevel {
+    /// Stacked points.
+    pub points: Vec<[f32; 3]>,
+    /// Points per cloud.
+    pub lengths: Vec<usize>,
+    /// Conv neighbours within the level.
+    pub neighbors: HostNeighbors,
+    /// Pool neighbours: for each point of the next level, points of this level (not on the last).
+    pub pools: Option<HostNeighbors>,
+    /// Upsampling: for each point of this level, the nearest point of the next level within
+    /// twice the pool radius, or the shadow index (stride 1; not on the last level).
+    pub upsamples: Option<HostNeighbors>,
+}
+
+/// A whole pyramid on the host, with the level-0 features' sources.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HostPyramid {
+    /// Levels 0..5.
+    pub levels: Vec<HostLevel>,
+    /// Level-0 colours, when the input had them.
+    pub colors: Option<Vec<[f32; 3]>>,
+    /// Level-0 labels, when the input had them.
+    pub labels: Option<Vec<i32>>,
+    /// The limits used.
+    pub limits: [usize; LEVELS],
+}
+
+/// Per-cloud widths: min(limit, largest count in the cloud).
+pub fn widths(count: &[u32], lengths: &[usize], limit: usize) -> Vec<usize> {
+    let mut out = Vec::with_capacity(lengths.len());
+    let mut start = 0;
+    for &l in lengths {
+        let m = count[start..start + l].iter().copied().max().unwrap_or(0) as usize;
+        out.push(m.min(limit));
+        start += l;
+    }
+    out
+}
+
+/// Statistics of one level's conv neighbourhoods (for `aegis pyramid` and calibration).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct LevelStats {
+    /// Points in the level.
+    pub points: usize,
+    /// Grid size.
+    pub dl: f32,
+    /// Neighbourhood radius.
+    pub radius: f32,
+    /// Limit applied.
+    pub limit: usize,
+    /// Mean neighbour count before truncation.
+    pub mean_neighbors: f64,
+    /// Largest neighbour count before truncation.
+    pub max_neighbors: u32,
+    /// Share of neighbourhoods the limit cut.
+    pub truncated_fraction: f64,
+}
+
+impl HostPyramid {
+    /// Per-level statistics of the conv neighbourhoods.
+    pub fn stats(&self, spec: &PyramidSpec) -> Vec<LevelStats> {
+        self.levels
+            .iter()
+            .enumerate()
+            .map(|(l, lv)| {
+                let c = &lv.neighbors.count;
+                let n = c.len().max(1) as f64;
+                LevelStats {
+                    points: lv.points.len(),
+                    dl: spec.dl[l],
+                    radius: spec.radius[l],
+                    limit: self.limits[l],
+                    mean_neighbors: c.iter().map(|&x| x as f64).sum::<f64>() / n,
+                    max_neighbors: c.iter().copied().max().unwrap_or(0),
+                    truncated_fraction: c.iter().filter(|&&x| x as usize > self.limits[l]).count() as f64 / n,
+                }
+            })
+            .collect()
+    }
+}
+
+/// The neighbour limit at which `ratio` of the neighbourhoods are not truncated: the smallest
+/// L with at least `ratio` of the counts <= L (KPConv's calibration).
+pub fn calibrate_limit(counts: &[u32], ratio: f64) -> usize {
+    if counts.is_empty() {
+        return 1;
+    }
+    let mut sorted = counts.to_vec();
+    sorted.sort_unstable();
+    let k = ((ratio * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+    (sorted[k - 1] as usize).max(1)
+}

@@ -1,0 +1,211 @@
+//! The place-recognition protocol on hand-built scans with known answers.
+
+use aegis::data::Cloud;
+use aegis::eval::{build_database, evaluate, handcrafted_descriptor, Keyframe, HANDCRAFTED_DIM};
+
+fn kf(scan: &str, frame: u32, x: f64) -> Keyframe {
+    Keyframe {
+        scan: scan.into(),
+        frame,
+        centroid: [x, 0.0, 0.0],
+    }
+}
+
+/// One-hot 4-d descriptors make "which entry is nearest" obvious.
+fn onehot(i: usize) -> Vec<f32> {
+    let mut v = vec![0.0; 4];
+    v[i] = 1.0;
+    v
+}
+
+#[test]
+fn database_spacing_frame_order_and_single_keyframe_scan() {
+    // Given out of frame order on purpose: the protocol sorts by frame within each scan.
+    let kfs = vec![
+        kf("a", 30, 3.5),
+        kf("a", 0, 0.0),
+        kf("a", 10, 1.0),
+        kf("b", 0, 0.0),
+        kf("a", 20, 2.0),
+        kf("a", 40, 5.0),
+        kf("a", 50, 7.0),
+    ];
+    let db = build_database(&kfs);
+    // a: frame 0 (x=0), frame 30 (x=3.5, >= 3 from 0), frame 50 (x=7, 3.5 from 3.5); b: its only frame.
+    assert_eq!(db.entries, vec![1, 0, 6, 3]);
+    assert_eq!(db.queries, vec![2, 4, 5]);
+}
+
+#[test]
+fn exactly_three_metres_goes_to_the_database() {
+    let kfs = vec![kf("s", 0, 0.0), kf("s", 1, 3.0), kf("s", 2, 2.999_999)];
+    let db = build_database(&kfs);
+    assert_eq!(db.entries, vec![0, 1]);
+    assert_eq!(db.queries, vec![2]);
+}
+
+#[test]
+fn match_at_2_99_is_correct_and_at_3_01_is_wrong() {
+    let kfs = vec![
+        kf("s", 0, 0.0),   // database
+        kf("s", 10, 6.0),  // database (6 m from the first)
+        kf("s", 20, 2.99), // query: 2.99 m from frame 0, 3.01 m from frame 10
+        kf("s", 30, 3.01), // query: 3.01 m from frame 0, 2.99 m from frame 10
+    ];
+    // Query 20 looks like frame 10 (3.01 m away: wrong), then frame 0 (2.99 m: right).
+    // Query 30 looks like frame 0 (3.01 m away: wrong), then frame 10 (2.99 m: right).
+    let d: Vec<f32> = [
+        onehot(0),
+        onehot(1),
+        vec![0.0, 1.0, 0.1, 0.0],
+        vec![1.0, 0.0, 0.1, 0.0],
+    ]
+    .concat();
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!((r.queries, r.database), (2, 2));
+    assert_eq!(r.recall, [0.0, 100.0, 100.0]);
+
+    // Swap the looks: now both queries retrieve their 2.99 m neighbour first.
+    let d: Vec<f32> = [
+        onehot(0),
+        onehot(1),
+        vec![1.0, 0.0, 0.1, 0.0],
+        vec![0.0, 1.0, 0.1, 0.0],
+    ]
+    .concat();
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!(r.recall, [100.0, 100.0, 100.0]);
+}
+
+#[test]
+fn cross_scan_near_neighbour_is_wrong() {
+    // Scan "b" has a keyframe at the very place of the query and the query's exact descriptor,
+    // but it is another scan: wrong. The right answer (scan "a", 1 m away) ranks second.
+    let kfs = vec![kf("a", 0, 0.0), kf("a", 1, 1.0), kf("b", 0, 1.0)];
+    let d: Vec<f32> = [onehot(0), onehot(1), onehot(1)].concat();
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!((r.queries, r.database), (1, 2));
+    assert_eq!(r.recall, [0.0, 100.0, 100.0]);
+}
+
+#[test]
+fn ties_break_by_database_order() {
+    // Two database entries at the same distance from the query: the earlier in database order
+    // (scan name, then frame) ranks first.
+    let d: Vec<f32> = [onehot(2), onehot(2), onehot(2)].concat();
+    // Database order: "a"/0 (wrong: other scan), then "b"/0 (right). Query "b"/5.
+    let kfs = vec![kf("b", 0, 0.0), kf("b", 5, 0.5), kf("a", 0, 0.0)];
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!(r.recall, [0.0, 100.0, 100.0]);
+    // Rename so the right scan sorts first: now it wins the tie.
+    let kfs = vec![kf("a", 0, 0.0), kf("a", 5, 0.5), kf("c", 0, 0.0)];
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!(r.recall, [100.0, 100.0, 100.0]);
+}
+
+#[test]
+fn recall_is_cumulative_over_top_three_only() {
+    // Five database entries (scans b..e and a/0); the right one is 4th nearest: a miss at all k.
+    let mut kfs = vec![kf("a", 0, 0.0), kf("a", 1, 0.1)];
+    for s in ["b", "c", "d"] {
+        kfs.push(kf(s, 0, 0.0));
+    }
+    let q = [0.0f32, 0.0, 0.0, 1.0];
+    let d: Vec<f32> = [
+        vec![0.0, 0.0, 0.0, -1.0], // a/0: far from the query
+        q.to_vec(),
+        vec![0.0, 0.0, 0.0, 0.9],
+        vec![0.0, 0.0, 0.0, 0.8],
+        vec![0.0, 0.0, 0.0, 0.7],
+    ]
+    .concat();
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!((r.queries, r.database), (1, 4));
+    assert_eq!(r.recall, [0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn mixed_queries_give_fractional_recall() {
+    // Three queries of scan "a": right at rank 1, rank 3, and never.
+    let kfs = vec![
+        kf("a", 0, 0.0),
+        kf("a", 1, 0.5),
+        kf("a", 2, 1.0),
+        kf("a", 3, 1.5),
+        kf("b", 0, 0.0),
+        kf("c", 0, 0.0),
+    ];
+    let d: Vec<f32> = [
+        onehot(0),
+        onehot(0),                // rank 1: a/0
+        vec![0.1, 0.0, 1.0, 0.9], // c (dist^2 0.82), b (1.02), a/0 (2.62): right at rank 3
+        onehot(3),                // b (0), then a/0 and c tie (2): see below
+        vec![0.0, 0.0, 0.0, 1.0], // b
+        vec![0.0, 0.0, 1.0, 0.0], // c
+    ]
+    .concat();
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!((r.queries, r.database), (3, 3));
+    // Query a/3 = onehot(3) equals b exactly; then a/0 and c tie at sqrt(2): a/0 comes first in
+    // database order, so it is right at rank 2.
+    let want = [100.0 / 3.0, 200.0 / 3.0, 100.0];
+    for (got, want) in r.recall.iter().zip(want) {
+        assert!((got - want).abs() < 1e-9, "{:?}", r.recall);
+    }
+}
+
+#[test]
+fn no_queries_and_bad_shapes() {
+    let kfs = vec![kf("a", 0, 0.0), kf("b", 0, 0.0)];
+    let r = evaluate(&kfs, &[onehot(0), onehot(1)].concat(), 4).unwrap();
+    assert_eq!((r.queries, r.database), (0, 2));
+    assert_eq!(r.recall, [0.0; 3]);
+    assert!(evaluate(&kfs, &[0.0; 7], 4).is_err());
+    assert!(evaluate(&kfs, &[], 0).is_err());
+}
+
+#[test]
+fn nan_descriptors_rank_last() {
+    let kfs = vec![kf("a", 0, 0.0), kf("a", 1, 1.0), kf("b", 0, 0.0)];
+    let d: Vec<f32> = [onehot(0), onehot(1), vec![f32::NAN; 4]].concat();
+    // b/0's descriptor is NaN: it ranks after a/0 whatever the order.
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!(r.recall, [100.0; 3]);
+    let d: Vec<f32> = [vec![f32::NAN; 4], onehot(1), onehot(1)].concat();
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!(r.recall, [0.0, 100.0, 100.0]);
+}
+
+#[test]
+fn handcrafted_descriptor_is_normalised_and_separates_colours() {
+    let pts: Vec<[f32; 3]> = (0..100)
+        .map(|i| [0.0, i as f32 * 0.02 - 1.0, 2.0])
+        .collect();
+    let red = Cloud {
+        points: pts.clone(),
+        colors: Some(vec![[0.9, 0.1, 0.1]; 100]),
+        labels: None,
+    };
+    let blue = Cloud {
+        colors: Some(vec![[0.1, 0.1, 0.9]; 100]),
+        ..red.clone()
+    };
+    let dr = handcrafted_descriptor(&red);
+    let db = handcrafted_descriptor(&blue);
+    assert_eq!(dr.len(), HANDCRAFTED_DIM);
+    let norm = dr.iter().map(|v| v * v).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-5, "norm {norm}");
+    let dist: f32 = dr.iter().zip(&db).map(|(a, b)| (a - b).powi(2)).sum();
+    assert!(dist > 0.5, "red and blue clouds too close: {dist}");
+    // Same colours, different height profile (a flat cloud): differs only in the height block.
+    let flat = Cloud {
+        points: pts.iter().map(|p| [p[1], 0.0, 2.0]).collect(),
+        ..red.clone()
+    };
+    let df = handcrafted_descriptor(&flat);
+    let dist_h: f32 = dr.iter().zip(&df).map(|(a, b)| (a - b).powi(2)).sum();
+    assert!(dist_h > 0.1, "height histogram ignored: {dist_h}");
+    assert!(handcrafted_descriptor(&Cloud::default())
+        .iter()
+        .all(|&v| v == 0.0));
+}

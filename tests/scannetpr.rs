@@ -1,0 +1,254 @@
+//! The ScanNetPR reader on the real fixture, on synthetic data, and on broken layouts.
+
+use aegis::data::scannetpr::{ScanNetPR, Split, CENTROID_CACHE};
+use aegis::data::synth::{generate, SynthConfig};
+use aegis::data::{read_ply, ReadOptions};
+use std::path::{Path, PathBuf};
+
+const FIXTURE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/tests/fixtures/redwood-scannetpr"
+);
+
+/// A fresh scratch folder for one test.
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("aegis-scannetpr-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let t = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &t);
+        } else {
+            std::fs::copy(e.path(), &t).unwrap();
+            let mut perm = std::fs::metadata(&t).unwrap().permissions();
+            #[allow(clippy::permissions_set_readonly_false)]
+            perm.set_readonly(false);
+            std::fs::set_permissions(&t, perm).unwrap();
+        }
+    }
+}
+
+/// World centroids of the fixture's frames, from numpy (pose @ mean of input_pcd).
+const CENTROIDS: [(u32, [f64; 3]); 5] = [
+    (0, [-2.14362925, 0.5758786, 2.80477598]),
+    (15, [-2.14779892, 0.58246747, 2.79582364]),
+    (30, [-2.13921342, 0.57570763, 2.7841816]),
+    (45, [-2.14157616, 0.57002068, 2.77380118]),
+    (60, [-2.1459232, 0.57222357, 2.77047422]),
+];
+
+#[test]
+fn real_fixture_frames_centroids_and_positives() {
+    let ds = ScanNetPR::open(FIXTURE).unwrap().without_cache();
+    assert_eq!(ds.scene_names(Split::Test).unwrap(), vec!["scene9000_00"]);
+    let set = ds.load_split(Split::Test).unwrap();
+    assert!(set.skipped.is_empty(), "{:?}", set.skipped);
+    assert_eq!(set.scenes.len(), 1);
+    let frames: Vec<u32> = set.frames.iter().map(|f| f.frame).collect();
+    assert_eq!(frames, vec![0, 15, 30, 45, 60]);
+    for (f, (fid, c)) in set.frames.iter().zip(CENTROIDS) {
+        assert_eq!(f.frame, fid);
+        for a in 0..3 {
+            assert!(
+                (f.centroid[a] - c[a]).abs() < 1e-5,
+                "frame {fid}: {:?} vs {c:?}",
+                f.centroid
+            );
+        }
+        assert_eq!(f.room(), "scene9000");
+        assert!(f
+            .cloud
+            .ends_with(format!("input_pcd_0mean/scene9000_00_{fid}_sub.ply")));
+        // The network's input is the zero-meaned twin, without labels.
+        let cloud = read_ply(&f.cloud, &ReadOptions::default()).unwrap();
+        assert!(cloud.labels.is_none() && cloud.colors.is_some());
+    }
+    // 1/30 s apart: everyone is everyone's positive, nobody a negative.
+    for i in 0..5 {
+        assert_eq!(set.positives(i).len(), 4);
+        assert!(set.negatives(i).is_empty());
+    }
+    assert_eq!(set.index_of("scene9000_00/45"), Some(3));
+    assert_eq!(set.index_of("scene9000_00/44"), None);
+    let kfs = set.keyframes();
+    assert_eq!(kfs[2].frame, 30);
+    assert_eq!(kfs[2].scan, "scene9000_00");
+}
+
+#[test]
+fn centroid_cache_is_written_reused_and_invalidated() {
+    let root = scratch("cache");
+    copy_dir(Path::new(FIXTURE), &root);
+    let scene = root.join("scans/scene9000_00");
+    let first = ScanNetPR::open(&root)
+        .unwrap()
+        .load_split(Split::Val)
+        .unwrap();
+    let cache = scene.join(CENTROID_CACHE);
+    assert!(cache.is_file());
+    // A doctored cache entry is believed while the files match (proves the cache is read) ...
+    let text = std::fs::read_to_string(&cache).unwrap();
+    let doctored = text.replacen("-2.14", "-9.14", 1);
+    assert_ne!(text, doctored);
+    std::fs::write(&cache, &doctored).unwrap();
+    let again = ScanNetPR::open(&root)
+        .unwrap()
+        .load_split(Split::Val)
+        .unwrap();
+    assert!((again.frames[0].centroid[0] - first.frames[0].centroid[0] + 7.0).abs() < 1e-9);
+    // ... and dropped when the frame list changes.
+    for sub in ["input_pcd", "input_pcd_0mean"] {
+        std::fs::remove_file(scene.join(sub).join("scene9000_00_60_sub.ply")).unwrap();
+    }
+    let fewer = ScanNetPR::open(&root)
+        .unwrap()
+        .load_split(Split::Val)
+        .unwrap();
+    assert_eq!(fewer.frames.len(), 4);
+    assert_eq!(fewer.frames[0].centroid, first.frames[0].centroid);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+fn err_of(root: &Path, split: Split) -> String {
+    ScanNetPR::open(root)
+        .unwrap()
+        .without_cache()
+        .load_split(split)
+        .unwrap_err()
+        .to_string()
+}
+
+#[test]
+fn missing_paths_are_errors_that_name_them() {
+    let nothing = scratch("nothing");
+    let e = ScanNetPR::open(&nothing).unwrap_err().to_string();
+    assert!(e.contains("scans"), "{e}");
+
+    let root = scratch("missing");
+    copy_dir(Path::new(FIXTURE), &root);
+    let scene = root.join("scans/scene9000_00");
+    std::fs::remove_file(root.join("views/Tasks/Benchmark/scannetv2_train.txt")).unwrap();
+    let e = err_of(&root, Split::Train);
+    assert!(e.contains("scannetv2_train.txt"), "{e}");
+
+    std::fs::remove_file(scene.join("pose/30.txt")).unwrap();
+    let e = err_of(&root, Split::Test);
+    assert!(
+        e.contains("pose/30.txt") && e.contains("missing pose"),
+        "{e}"
+    );
+    std::fs::write(scene.join("pose/30.txt"), "1 0 0 0\n0 1 0 0\n0 0 1 0\n").unwrap();
+    let e = err_of(&root, Split::Test);
+    assert!(e.contains("pose/30.txt") && e.contains("12 numbers"), "{e}");
+    std::fs::write(scene.join("pose/30.txt"), "-inf -inf -inf -inf\n".repeat(4)).unwrap();
+    let set = ScanNetPR::open(&root)
+        .unwrap()
+        .without_cache()
+        .load_split(Split::Test)
+        .unwrap();
+    assert_eq!(set.frames.len(), 4);
+    assert_eq!(
+        set.skipped,
+        vec![(
+            "scene9000_00/30".to_string(),
+            "pose is not finite".to_string()
+        )]
+    );
+
+    std::fs::remove_file(scene.join("input_pcd/scene9000_00_15_sub.ply")).unwrap();
+    let e = err_of(&root, Split::Test);
+    assert!(
+        e.contains("input_pcd/scene9000_00_15_sub.ply") && e.contains("missing cloud"),
+        "{e}"
+    );
+
+    std::fs::copy(
+        scene.join("input_pcd_0mean/scene9000_00_15_sub.ply"),
+        scene.join("input_pcd/scene9000_00_15_sub.ply"),
+    )
+    .unwrap();
+    std::fs::write(scene.join("input_pcd_0mean/frame_7.ply"), b"ply").unwrap();
+    let e = err_of(&root, Split::Test);
+    assert!(e.contains("frame_7.ply"), "{e}");
+
+    std::fs::write(
+        root.join("views/Tasks/Benchmark/scannetv2_val.txt"),
+        "scene9999_00\n",
+    )
+    .unwrap();
+    let e = err_of(&root, Split::Val);
+    assert!(
+        e.contains("scans/scene9999_00") && e.contains("missing"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+    std::fs::remove_dir_all(&nothing).unwrap();
+}
+
+#[test]
+fn scene_without_keyframes_is_reported_not_dropped() {
+    let root = scratch("empty");
+    copy_dir(Path::new(FIXTURE), &root);
+    std::fs::create_dir_all(root.join("scans/scene9001_00/input_pcd_0mean")).unwrap();
+    std::fs::write(
+        root.join("views/Tasks/Benchmark/scannetv2_test.txt"),
+        "scene9001_00\nscene9000_00\n",
+    )
+    .unwrap();
+    let set = ScanNetPR::open(&root)
+        .unwrap()
+        .without_cache()
+        .load_split(Split::Test)
+        .unwrap();
+    assert_eq!(
+        set.skipped,
+        vec![("scene9001_00".to_string(), "no usable keyframe".to_string())]
+    );
+    assert_eq!(set.scenes.len(), 1);
+    assert_eq!(set.frames.len(), 5);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn synthetic_data_reads_back_consistently() {
+    let root = scratch("synth");
+    let cfg = SynthConfig {
+        rooms: 3,
+        scans_per_room: 2,
+        keyframes_per_scan: 6,
+        seed: 5,
+    };
+    let summary = generate(&root, &cfg).unwrap();
+    let ds = ScanNetPR::open(&root).unwrap();
+    for (i, split) in Split::ALL.iter().enumerate() {
+        let set = ds.load_split(*split).unwrap();
+        assert!(set.skipped.is_empty(), "{:?}", set.skipped);
+        assert_eq!(set.frames.len(), summary.keyframes[i]);
+        let names: Vec<&String> = set.scenes.iter().map(|(s, _)| s).collect();
+        assert_eq!(names, summary.scenes[i].iter().collect::<Vec<_>>());
+        for f in &set.frames {
+            // input_pcd_0mean is input_pcd minus its mean: same points up to a shift.
+            let a = read_ply(&f.raw, &ReadOptions::default()).unwrap();
+            let b = read_ply(&f.cloud, &ReadOptions::default()).unwrap();
+            assert_eq!(a.len(), b.len());
+            assert_eq!(a.labels, b.labels);
+            let mean: [f64; 3] = [0, 1, 2]
+                .map(|k| b.points.iter().map(|p| p[k] as f64).sum::<f64>() / b.len() as f64);
+            assert!(mean.iter().all(|m| m.abs() < 1e-4), "{mean:?}");
+            // The positives never cross scans.
+            let i = set.index_of(&f.id()).unwrap();
+            assert!(set
+                .positives(i)
+                .iter()
+                .all(|&j| set.frames[j].scene == f.scene));
+        }
+    }
+    std::fs::remove_dir_all(&root).unwrap();
+}

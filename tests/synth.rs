@@ -1,0 +1,169 @@
+//! Synthetic ScanNetPR: determinism, layout, labels, positives, and that place recognition on it
+//! is neither trivial nor hopeless.
+
+use aegis::data::scannetpr::{ScanNetPR, Split};
+use aegis::data::synth::{generate, SynthConfig, LABELS};
+use aegis::data::{read_ply, ReadOptions};
+use aegis::eval::{evaluate, handcrafted_descriptor, HANDCRAFTED_DIM};
+use aegis::rng::Rng;
+use std::path::{Path, PathBuf};
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("aegis-synth-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Every file under `dir` with its bytes, sorted by path.
+fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((
+                    p.strip_prefix(dir).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_bytes() {
+    let cfg = SynthConfig {
+        rooms: 3,
+        scans_per_room: 1,
+        keyframes_per_scan: 4,
+        seed: 42,
+    };
+    let (a, b, c) = (scratch("det-a"), scratch("det-b"), scratch("det-c"));
+    generate(&a, &cfg).unwrap();
+    generate(&b, &cfg).unwrap();
+    generate(
+        &c,
+        &SynthConfig {
+            seed: 43,
+            ..cfg.clone()
+        },
+    )
+    .unwrap();
+    let (ta, tb, tc) = (tree(&a), tree(&b), tree(&c));
+    assert!(ta.len() > 10, "only {} files", ta.len());
+    assert!(ta == tb, "same seed wrote different files");
+    assert!(ta != tc, "different seeds wrote the same files");
+    for d in [a, b, c] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}
+
+#[test]
+fn bad_configs_are_refused() {
+    let d = scratch("bad");
+    for cfg in [
+        SynthConfig {
+            rooms: 0,
+            ..Default::default()
+        },
+        SynthConfig {
+            scans_per_room: 0,
+            ..Default::default()
+        },
+        SynthConfig {
+            keyframes_per_scan: 0,
+            ..Default::default()
+        },
+    ] {
+        assert!(generate(&d, &cfg).is_err());
+    }
+}
+
+#[test]
+fn layout_labels_positives_and_recall_mean_something() {
+    let root = scratch("pr");
+    let cfg = SynthConfig {
+        rooms: 10,
+        scans_per_room: 1,
+        keyframes_per_scan: 14,
+        seed: 7,
+    };
+    let summary = generate(&root, &cfg).unwrap();
+    // 60/20/20 by room, every split non-empty, each room in exactly one split.
+    assert_eq!(
+        summary.scenes.iter().map(Vec::len).collect::<Vec<_>>(),
+        vec![6, 2, 2]
+    );
+    let ds = ScanNetPR::open(&root).unwrap();
+    let mut all = Vec::new();
+    for s in Split::ALL {
+        all.extend(ds.scene_names(s).unwrap());
+    }
+    all.sort();
+    all.dedup();
+    assert_eq!(all.len(), 10);
+    let set = ds.load_scenes(&all).unwrap();
+    assert!(set.skipped.is_empty(), "{:?}", set.skipped);
+    assert!(
+        set.frames.len() >= 100,
+        "only {} keyframes",
+        set.frames.len()
+    );
+
+    let mut descriptors = Vec::new();
+    let mut sizes = Vec::new();
+    let mut seen = std::collections::BTreeSet::new();
+    for f in &set.frames {
+        let cloud = read_ply(&f.cloud, &ReadOptions::default()).unwrap();
+        let labels = cloud
+            .labels
+            .as_ref()
+            .expect("synthetic clouds carry labels");
+        assert!(
+            labels.iter().all(|l| LABELS.contains(l)),
+            "label outside the NYU40 set"
+        );
+        seen.extend(labels.iter().copied());
+        // Inside the 2 m crop (around the mean, which is the origin here).
+        assert!(cloud
+            .points
+            .iter()
+            .all(|p| p.iter().map(|v| v * v).sum::<f32>() < 4.0 * 4.0));
+        sizes.push(cloud.len());
+        descriptors.extend(handcrafted_descriptor(&cloud));
+    }
+    assert!(seen.len() >= 10, "only labels {seen:?}");
+    let mean = sizes.iter().sum::<usize>() as f64 / sizes.len() as f64;
+    assert!((1500.0..9000.0).contains(&mean), "mean cloud size {mean}");
+
+    // Most keyframes have a positive (the lazy quadruplet needs two).
+    let with_two = (0..set.frames.len())
+        .filter(|&i| set.positives(i).len() >= 2)
+        .count();
+    assert!(
+        with_two * 10 >= set.frames.len() * 6,
+        "{with_two} of {} with 2 positives",
+        set.frames.len()
+    );
+
+    let kfs = set.keyframes();
+    let hand = evaluate(&kfs, &descriptors, HANDCRAFTED_DIM).unwrap();
+    let mut rng = Rng::new(1);
+    let random: Vec<f32> = (0..descriptors.len())
+        .map(|_| rng.normal() as f32)
+        .collect();
+    let chance = evaluate(&kfs, &random, HANDCRAFTED_DIM).unwrap();
+    eprintln!("handcrafted {hand:?}\nrandom {chance:?}");
+    assert!(hand.queries >= 50 && hand.database >= 20, "{hand:?}");
+    assert!(
+        hand.recall[0] > chance.recall[0] + 15.0,
+        "handcrafted no better than chance"
+    );
+    assert!(hand.recall[0] < 90.0, "the data set is too easy: {hand:?}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
