@@ -31,7 +31,11 @@ pub struct Check {
 }
 
 impl Check {
-    fn from(name: &'static str, r: Result<std::result::Result<String, String>>, remedy: &str) -> Check {
+    fn from(
+        name: &'static str,
+        r: Result<std::result::Result<String, String>>,
+        remedy: &str,
+    ) -> Check {
         match r {
             Ok(Ok(detail)) => Check {
                 name,
@@ -73,7 +77,11 @@ struct Params {
 }
 
 fn params(n: u32, seed: u32) -> Params {
-    Params { n, seed, _pad: [0; 2] }
+    Params {
+        n,
+        seed,
+        _pad: [0; 2],
+    }
 }
 
 const KNOWN: Kernel = Kernel {
@@ -135,7 +143,9 @@ pub fn known_values(gpu: &Gpu) -> Result<std::result::Result<String, String>> {
 
 /// The LCG the loop kernel runs, replayed on the host.
 fn lcg(seed: u32, trips: u32) -> u32 {
-    (0..trips).fold(seed, |a, _| a.wrapping_mul(1664525).wrapping_add(1013904223))
+    (0..trips).fold(seed, |a, _| {
+        a.wrapping_mul(1664525).wrapping_add(1013904223)
+    })
 }
 
 /// One invocation loops `trips` times; count and checksum must be exact.
@@ -177,7 +187,13 @@ pub fn subgroups(gpu: &Gpu) -> Result<std::result::Result<String, String>> {
     let x: Vec<f32> = (0..n).map(|i| (i % 17) as f32).collect();
     let xt = gpu.upload(&x, &[n])?;
     let out = gpu.empty(&[4 * n], crate::gpu::DType::F32)?;
-    gpu.run(&SUBGROUP, &[], &params(n as u32, 0), &[xt.bind(), out.bind()], n as u32)?;
+    gpu.run(
+        &SUBGROUP,
+        &[],
+        &params(n as u32, 0),
+        &[xt.bind(), out.bind()],
+        n as u32,
+    )?;
     let got: Vec<f32> = gpu.read(&out)?;
     let size = got[3] as usize;
     if size == 0 || 64 % size != 0 {
@@ -189,7 +205,9 @@ pub fn subgroups(gpu: &Gpu) -> Result<std::result::Result<String, String>> {
         let end = (base + size).min(n);
         let sum: f32 = x[base..end].iter().sum();
         if got[4 * i] != x[base] || got[4 * i + 1] != sum {
-            return Ok(Err(format!("invocation {i}: broadcast/sum disagree with the host")));
+            return Ok(Err(format!(
+                "invocation {i}: broadcast/sum disagree with the host"
+            )));
         }
     }
     Ok(Ok(format!("broadcast and sum exact, subgroup size {size}")))
@@ -200,7 +218,13 @@ pub fn f32_atomics(gpu: &Gpu) -> Result<std::result::Result<String, String>> {
     let n = 1000usize;
     let xt = gpu.upload(&vec![0.5f32; n], &[n])?;
     let acc = gpu.zeros(&[1], crate::gpu::DType::F32)?;
-    gpu.run(&ATOMIC, &[], &params(n as u32, 0), &[xt.bind(), acc.bind()], n as u32)?;
+    gpu.run(
+        &ATOMIC,
+        &[],
+        &params(n as u32, 0),
+        &[xt.bind(), acc.bind()],
+        n as u32,
+    )?;
     let got: Vec<f32> = gpu.read(&acc)?;
     Ok(if got[0] == 500.0 {
         Ok("1000 atomic adds exact".into())
@@ -214,7 +238,13 @@ pub fn f16(gpu: &Gpu) -> Result<std::result::Result<String, String>> {
     let x: Vec<f32> = (0..100).map(|i| i as f32 * 0.5 - 20.0).collect();
     let xt = gpu.upload(&x, &[x.len()])?;
     let out = gpu.empty(&[x.len()], crate::gpu::DType::F32)?;
-    gpu.run(&HALF, &[], &params(x.len() as u32, 0), &[xt.bind(), out.bind()], x.len() as u32)?;
+    gpu.run(
+        &HALF,
+        &[],
+        &params(x.len() as u32, 0),
+        &[xt.bind(), out.bind()],
+        x.len() as u32,
+    )?;
     let got: Vec<f32> = gpu.read(&out)?;
     let bad = x.iter().zip(&got).filter(|(a, b)| 2.0 * **a != **b).count();
     Ok(if bad == 0 {
@@ -238,7 +268,10 @@ pub fn timestamps(gpu: &Gpu) -> Result<std::result::Result<String, String>> {
     r.submit()?;
     let ns = timer.read_ns(gpu)?;
     Ok(if ns[1] >= 0.0 {
-        Ok(format!("fill of 65,536 floats took {:.1} us on the device", ns[1] / 1e3))
+        Ok(format!(
+            "fill of 65,536 floats took {:.1} us on the device",
+            ns[1] / 1e3
+        ))
     } else {
         Err(format!("timestamps went backwards ({} ns)", ns[1]))
     })
@@ -260,7 +293,9 @@ pub fn run_all(gpu: &Gpu) -> Vec<Check> {
             "2-D dispatch grids are broken on this driver: update it or pick another adapter",
         ),
     ];
-    let feature = |name, present: bool, f: fn(&Gpu) -> Result<std::result::Result<String, String>>| {
+    let feature = |name,
+                   present: bool,
+                   f: fn(&Gpu) -> Result<std::result::Result<String, String>>| {
         if present {
             Check::from(
                 name,

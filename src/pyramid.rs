@@ -122,7 +122,9 @@ impl HostPyramid {
                     limit: self.limits[l],
                     mean_neighbors: c.iter().map(|&x| x as f64).sum::<f64>() / n,
                     max_neighbors: c.iter().copied().max().unwrap_or(0),
-                    truncated_fraction: c.iter().filter(|&&x| x as usize > self.limits[l]).count() as f64 / n,
+                    truncated_fraction: c.iter().filter(|&&x| x as usize > self.limits[l]).count()
+                        as f64
+                        / n,
                 }
             })
             .collect()

@@ -41,7 +41,8 @@ impl Rng {
 
     /// An independent generator derived from this one and `stream` (for per-item seeding).
     pub fn fork(&self, stream: u64) -> Rng {
-        let mut st = self.s[0] ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ self.s[3].rotate_left(17);
+        let mut st =
+            self.s[0] ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ self.s[3].rotate_left(17);
         Rng::new(splitmix64(&mut st))
     }
 

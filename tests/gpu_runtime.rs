@@ -11,11 +11,16 @@ use aegis::{Error, Gpu};
 #[test]
 fn an_adapter_is_listed_with_name_and_driver() {
     let list = list_adapters();
-    assert!(!list.is_empty(), "no Vulkan adapter: install Mesa's lavapipe");
+    assert!(
+        !list.is_empty(),
+        "no Vulkan adapter: install Mesa's lavapipe"
+    );
     for a in &list {
         assert!(!a.name.is_empty());
         assert_eq!(a.backend, "vulkan");
-        assert!(["discrete", "integrated", "virtual", "cpu", "other"].contains(&a.device_type.as_str()));
+        assert!(
+            ["discrete", "integrated", "virtual", "cpu", "other"].contains(&a.device_type.as_str())
+        );
     }
 }
 
@@ -27,7 +32,10 @@ fn unknown_adapter_name_is_an_error_listing_the_adapters() {
     })
     .unwrap_err();
     match &err {
-        Error::AdapterNotFound { requested, available } => {
+        Error::AdapterNotFound {
+            requested,
+            available,
+        } => {
             assert_eq!(requested, "no-such-adapter-xyz");
             assert!(!available.is_empty());
         }
@@ -46,7 +54,11 @@ fn adapter_is_chosen_by_case_insensitive_substring() {
         ..Default::default()
     })
     .unwrap();
-    assert!(gpu.adapter().name.to_uppercase().contains(&first.name[..first.name.len().min(5)].to_uppercase()));
+    assert!(gpu
+        .adapter()
+        .name
+        .to_uppercase()
+        .contains(&first.name[..first.name.len().min(5)].to_uppercase()));
 }
 
 #[test]
@@ -54,9 +66,18 @@ fn doctor_passes_on_the_test_adapter() {
     let gpu = common::gpu();
     let checks = doctor::run_all(&gpu);
     for c in &checks {
-        assert_ne!(c.status, Status::Fail, "{}: {} ({:?})", c.name, c.detail, c.remedy);
+        assert_ne!(
+            c.status,
+            Status::Fail,
+            "{}: {} ({:?})",
+            c.name,
+            c.detail,
+            c.remedy
+        );
     }
-    assert!(checks.iter().any(|c| c.name == "loop-200000" && c.status == Status::Pass));
+    assert!(checks
+        .iter()
+        .any(|c| c.name == "loop-200000" && c.status == Status::Pass));
 }
 
 #[test]
@@ -156,7 +177,8 @@ fn validation_errors_become_errors() {
     let gpu = common::gpu();
     let t = gpu.zeros(&[4], DType::F32).unwrap();
     let mut r = gpu.recorder("bad binding count");
-    let err = elementwise::axpy(&mut r, 1.0, &t, &gpu.zeros(&[5], DType::F32).unwrap()).unwrap_err();
+    let err =
+        elementwise::axpy(&mut r, 1.0, &t, &gpu.zeros(&[5], DType::F32).unwrap()).unwrap_err();
     assert!(err.to_string().contains("differ"), "{err}");
     // A u32 read of an f32 tensor is refused.
     assert!(gpu.read::<u32>(&t).is_err());

@@ -20,7 +20,15 @@ fn cloud(rng: &mut Rng, lengths: &[usize], extent: f32) -> Vec<[f32; 3]> {
     out
 }
 
-fn check(gpu: &Gpu, q: &[[f32; 3]], ql: &[usize], s: &[[f32; 3]], sl: &[usize], r: f32, limit: usize) {
+fn check(
+    gpu: &Gpu,
+    q: &[[f32; 3]],
+    ql: &[usize],
+    s: &[[f32; 3]],
+    sl: &[usize],
+    r: f32,
+    limit: usize,
+) {
     let qp = Points::upload(gpu, q, ql).unwrap();
     let sp = Points::upload(gpu, s, sl).unwrap();
     let mut rec = gpu.recorder("neighbors test");

@@ -31,7 +31,11 @@ fn room(rng: &mut Rng, n: usize) -> Cloud {
             0 => [u, v, 0.0],
             1 => [u, 0.0, v],
             2 => [0.0, u * 0.8, v],
-            _ => [1.0 + 0.5 * rng.f32(), 1.0 + 0.4 * rng.f32(), 0.6 * rng.f32()],
+            _ => [
+                1.0 + 0.5 * rng.f32(),
+                1.0 + 0.4 * rng.f32(),
+                0.6 * rng.f32(),
+            ],
         });
     }
     Cloud {
@@ -49,19 +53,32 @@ fn compare(gpu: &Gpu, clouds: &[Cloud], cfg: &PyramidConfig) -> HostPyramid {
     // Points level by level against the CPU subsampling of the previous GPU level.
     for l in 1..got.levels.len() {
         let prev = &got.levels[l - 1];
-        let (w, wl) = aegis::cpu::voxel::grid_subsample_batch(&prev.points, &prev.lengths, None, None, cfg.spec.dl[l]);
+        let (w, wl) = aegis::cpu::voxel::grid_subsample_batch(
+            &prev.points,
+            &prev.lengths,
+            None,
+            None,
+            cfg.spec.dl[l],
+        );
         let g = &got.levels[l];
         assert_eq!(g.lengths, wl, "level {l} lengths");
         for (i, (a, b)) in g.points.iter().zip(&w.points).enumerate() {
             for k in 0..3 {
-                assert!((a[k] - b[k]).abs() <= 1e-6 * b[k].abs().max(1.0), "level {l} point {i}");
+                assert!(
+                    (a[k] - b[k]).abs() <= 1e-6 * b[k].abs().max(1.0),
+                    "level {l} point {i}"
+                );
             }
         }
     }
     assert_eq!(got.levels[0].points, pts);
     assert_eq!(got.levels[0].lengths, lens);
     // Matrices exactly, on the device's own points.
-    let levels = got.levels.iter().map(|l| (l.points.clone(), l.lengths.clone())).collect();
+    let levels = got
+        .levels
+        .iter()
+        .map(|l| (l.points.clone(), l.lengths.clone()))
+        .collect();
     let want = cpu::with_points(levels, None, None, &cfg.spec, got.limits);
     for (l, (g, w)) in got.levels.iter().zip(&want.levels).enumerate() {
         assert_eq!(g.neighbors, w.neighbors, "level {l} neighbors");
@@ -80,7 +97,10 @@ fn real_frame_pyramid_matches_cpu() {
     };
     let p = compare(&gpu, &[real_frame()], &cfg);
     let sizes: Vec<usize> = p.levels.iter().map(|l| l.points.len()).collect();
-    assert!(sizes.windows(2).all(|w| w[0] > w[1]), "levels shrink: {sizes:?}");
+    assert!(
+        sizes.windows(2).all(|w| w[0] > w[1]),
+        "levels shrink: {sizes:?}"
+    );
     // Conv neighbourhoods contain the point itself first.
     let nb = &p.levels[0].neighbors;
     assert!((0..p.levels[0].points.len()).all(|i| nb.index[i * nb.stride] == i as u32));
@@ -90,7 +110,11 @@ fn real_frame_pyramid_matches_cpu() {
 fn batched_pyramid_matches_cpu_without_truncation() {
     let gpu = common::gpu();
     let mut rng = Rng::new(31);
-    let clouds = vec![room(&mut rng, 3000), room(&mut rng, 1), room(&mut rng, 2222)];
+    let clouds = vec![
+        room(&mut rng, 3000),
+        room(&mut rng, 1),
+        room(&mut rng, 2222),
+    ];
     let cfg = PyramidConfig {
         max_points: Some(1500),
         seed: 5,
@@ -100,7 +124,11 @@ fn batched_pyramid_matches_cpu_without_truncation() {
     assert!(p.levels[0].lengths.iter().all(|&l| l <= 1500));
     // No truncation: the limit is the largest neighbourhood.
     for lv in &p.levels {
-        assert!(lv.neighbors.count.iter().all(|&c| c as usize <= lv.neighbors.stride));
+        assert!(lv
+            .neighbors
+            .count
+            .iter()
+            .all(|&c| c as usize <= lv.neighbors.stride));
     }
 }
 
@@ -113,8 +141,14 @@ fn same_input_same_pyramid_bit_for_bit() {
         limits: Some([20, 20, 30, 30, 30]),
         ..Default::default()
     };
-    let a = build(&gpu, &level0(&gpu, &clouds, &cfg).unwrap(), &cfg).unwrap().download(&gpu).unwrap();
-    let b = build(&gpu, &level0(&gpu, &clouds, &cfg).unwrap(), &cfg).unwrap().download(&gpu).unwrap();
+    let a = build(&gpu, &level0(&gpu, &clouds, &cfg).unwrap(), &cfg)
+        .unwrap()
+        .download(&gpu)
+        .unwrap();
+    let b = build(&gpu, &level0(&gpu, &clouds, &cfg).unwrap(), &cfg)
+        .unwrap()
+        .download(&gpu)
+        .unwrap();
     assert_eq!(a, b);
 }
 

@@ -50,7 +50,12 @@ fn the_table_lists_every_file_in_shaders() {
     assert_eq!(on_disk, listed);
     for &s in Shader::ALL {
         let disk = std::fs::read_to_string(format!("{dir}/{}", s.file())).unwrap();
-        assert_eq!(disk, s.source(), "{} differs from the embedded copy", s.file());
+        assert_eq!(
+            disk,
+            s.source(),
+            "{} differs from the embedded copy",
+            s.file()
+        );
     }
 }
 
@@ -67,6 +72,10 @@ fn feature_shaders_need_their_feature() {
                 .validate(&m)
                 .is_ok()
         });
-        assert!(!ok, "{} validates without its optional feature", shader.file());
+        assert!(
+            !ok,
+            "{} validates without its optional feature",
+            shader.file()
+        );
     }
 }

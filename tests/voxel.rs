@@ -28,7 +28,9 @@ fn random_case(rng: &mut Rng, lengths: &[usize], extent: f32, label_kinds: i32) 
     }
     Case {
         colors: (0..n).map(|_| [rng.f32(), rng.f32(), rng.f32()]).collect(),
-        labels: (0..n).map(|_| rng.below(label_kinds as usize) as i32 * 3 - 1).collect(),
+        labels: (0..n)
+            .map(|_| rng.below(label_kinds as usize) as i32 * 3 - 1)
+            .collect(),
         points,
         lengths: lengths.to_vec(),
     }
@@ -37,7 +39,10 @@ fn random_case(rng: &mut Rng, lengths: &[usize], extent: f32, label_kinds: i32) 
 fn check(gpu: &Gpu, case: &Case, dl: f32) {
     let pts = Points::upload(gpu, &case.points, &case.lengths).unwrap();
     let colors = gpu
-        .upload(bytemuck::cast_slice::<[f32; 3], f32>(&case.colors), &[3 * case.points.len()])
+        .upload(
+            bytemuck::cast_slice::<[f32; 3], f32>(&case.colors),
+            &[3 * case.points.len()],
+        )
         .unwrap();
     let labels = gpu.upload(&case.labels, &[case.points.len()]).unwrap();
     let mut r = gpu.recorder("subsample test");
@@ -58,7 +63,11 @@ fn check(gpu: &Gpu, case: &Case, dl: f32) {
     assert_eq!(got_len, want_len, "points per cloud");
     assert_eq!(got_pts.len(), want.points.len());
     let m = got_pts.len();
-    assert_eq!(&got_lab[..m], want.labels.as_ref().unwrap().as_slice(), "labels");
+    assert_eq!(
+        &got_lab[..m],
+        want.labels.as_ref().unwrap().as_slice(),
+        "labels"
+    );
     for i in 0..m {
         for a in 0..3 {
             let (g, w) = (got_pts[i][a], want.points[i][a]);

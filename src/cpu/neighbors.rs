@@ -35,7 +35,11 @@ pub fn radius_neighbors(
     radius: f32,
     limit: usize,
 ) -> NeighborMatrix {
-    assert_eq!(q_lengths.len(), s_lengths.len(), "same clouds on both sides");
+    assert_eq!(
+        q_lengths.len(),
+        s_lengths.len(),
+        "same clouds on both sides"
+    );
     let shadow = supports.len() as u32;
     let r2 = radius * radius;
     let inv = 1.0 / radius;
@@ -46,8 +50,8 @@ pub fn radius_neighbors(
     let cell = |p: [f32; 3]| p.map(|v| (v * inv).floor() as i64);
     for c in 0..q_lengths.len() {
         let mut grid: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
-        for s in so[c]..so[c + 1] {
-            grid.entry(cell(supports[s])).or_default().push(s as u32);
+        for (s, &sp) in supports.iter().enumerate().take(so[c + 1]).skip(so[c]) {
+            grid.entry(cell(sp)).or_default().push(s as u32);
         }
         let mut found: Vec<(f32, u32)> = Vec::new();
         for q in qo[c]..qo[c + 1] {

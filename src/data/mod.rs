@@ -7,7 +7,7 @@ pub mod scannetpr;
 pub mod synth;
 
 pub use cloud::Cloud;
-pub use scannetpr::{Frame, ScanNetPR, SceneSet, Split};
 pub use ply::{
     parse_ply, read_ply, read_ply_full, write_ply, PlyCloud, PlyField, PlyFormat, ReadOptions,
 };
+pub use scannetpr::{Frame, ScanNetPR, SceneSet, Split};

@@ -169,18 +169,19 @@ fn wanted_features(adapter: &wgpu::Adapter) -> wgpu::Features {
 /// the adapter allows.
 fn wanted_limits(adapter: &wgpu::Adapter) -> wgpu::Limits {
     let have = adapter.limits();
-    let mut l = wgpu::Limits::default();
-    l.max_storage_buffer_binding_size = have.max_storage_buffer_binding_size;
-    l.max_buffer_size = have.max_buffer_size;
-    l.max_storage_buffers_per_shader_stage = have.max_storage_buffers_per_shader_stage.min(16);
-    l.max_compute_workgroup_storage_size = have.max_compute_workgroup_storage_size;
-    l.max_compute_invocations_per_workgroup = have.max_compute_invocations_per_workgroup;
-    l.max_compute_workgroup_size_x = have.max_compute_workgroup_size_x;
-    l.max_compute_workgroup_size_y = have.max_compute_workgroup_size_y;
-    l.max_compute_workgroups_per_dimension = have.max_compute_workgroups_per_dimension;
-    l.min_storage_buffer_offset_alignment = have.min_storage_buffer_offset_alignment;
-    l.min_uniform_buffer_offset_alignment = have.min_uniform_buffer_offset_alignment;
-    l
+    wgpu::Limits {
+        max_storage_buffer_binding_size: have.max_storage_buffer_binding_size,
+        max_buffer_size: have.max_buffer_size,
+        max_storage_buffers_per_shader_stage: have.max_storage_buffers_per_shader_stage.min(16),
+        max_compute_workgroup_storage_size: have.max_compute_workgroup_storage_size,
+        max_compute_invocations_per_workgroup: have.max_compute_invocations_per_workgroup,
+        max_compute_workgroup_size_x: have.max_compute_workgroup_size_x,
+        max_compute_workgroup_size_y: have.max_compute_workgroup_size_y,
+        max_compute_workgroups_per_dimension: have.max_compute_workgroups_per_dimension,
+        min_storage_buffer_offset_alignment: have.min_storage_buffer_offset_alignment,
+        min_uniform_buffer_offset_alignment: have.min_uniform_buffer_offset_alignment,
+        ..Default::default()
+    }
 }
 
 /// Options for opening a [`Gpu`].
@@ -206,7 +207,9 @@ pub struct Gpu {
 
 impl std::fmt::Debug for Gpu {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Gpu").field("adapter", &self.desc.name).finish()
+        f.debug_struct("Gpu")
+            .field("adapter", &self.desc.name)
+            .finish()
     }
 }
 

@@ -9,7 +9,9 @@ mod shaders;
 mod tensor;
 mod timing;
 
-pub use context::{list_adapters, AdapterDesc, Caps, Gpu, GpuOptions, ADAPTER_ENV, NO_OPTIONAL_ENV};
+pub use context::{
+    list_adapters, AdapterDesc, Caps, Gpu, GpuOptions, ADAPTER_ENV, NO_OPTIONAL_ENV,
+};
 pub use pipeline::{Access, Constants, Kernel};
 pub use record::{split_grid, Chunk, Recorder};
 pub use shaders::{Needs, Shader};

@@ -117,12 +117,22 @@ impl Gpu {
     }
 
     /// The pipeline for `kernel` with `constants`, built on first use.
-    pub fn pipeline(&self, kernel: &Kernel, constants: &[(&'static str, u32)]) -> Result<Arc<Pipeline>> {
+    pub fn pipeline(
+        &self,
+        kernel: &Kernel,
+        constants: &[(&'static str, u32)],
+    ) -> Result<Arc<Pipeline>> {
         let key = Key {
             kernel: *kernel,
             constants: constants.to_vec(),
         };
-        if let Some(p) = self.pipelines.pipelines.lock().expect("pipeline cache").get(&key) {
+        if let Some(p) = self
+            .pipelines
+            .pipelines
+            .lock()
+            .expect("pipeline cache")
+            .get(&key)
+        {
             return Ok(p.clone());
         }
         let module = self.module(kernel.shader)?;
@@ -150,10 +160,7 @@ impl Gpu {
                     cache: None,
                 })
         })?;
-        let p = Arc::new(Pipeline {
-            pipeline,
-            layout,
-        });
+        let p = Arc::new(Pipeline { pipeline, layout });
         self.pipelines
             .pipelines
             .lock()

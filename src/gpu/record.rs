@@ -220,7 +220,14 @@ impl<'g> Recorder<'g> {
     }
 
     /// Record a copy of `len` elements from `src[src_start..]` to `dst[dst_start..]`.
-    pub fn copy(&mut self, src: &Tensor, src_start: usize, dst: &Tensor, dst_start: usize, len: usize) -> Result<()> {
+    pub fn copy(
+        &mut self,
+        src: &Tensor,
+        src_start: usize,
+        dst: &Tensor,
+        dst_start: usize,
+        len: usize,
+    ) -> Result<()> {
         if src_start + len > src.len() || dst_start + len > dst.len() {
             return Err(Error::Invalid(format!(
                 "copy of {len} elements out of range ({:?} -> {:?})",
@@ -257,7 +264,13 @@ mod tests {
 
     #[test]
     fn grid_split_covers_and_respects_limit() {
-        for &(g, max) in &[(1u32, 65535u32), (65535, 65535), (65536, 65535), (200_000, 65535), (7, 3)] {
+        for &(g, max) in &[
+            (1u32, 65535u32),
+            (65535, 65535),
+            (65536, 65535),
+            (200_000, 65535),
+            (7, 3),
+        ] {
             let (x, y) = split_grid(g, max);
             assert!(x <= max && y <= max, "{g}: {x}x{y}");
             assert!(x as u64 * y as u64 >= g as u64, "{g}: {x}x{y}");

@@ -212,7 +212,8 @@ impl Gpu {
             )));
         }
         if !data.is_empty() {
-            self.queue.write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
+            self.queue
+                .write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
         }
         Ok(())
     }
@@ -240,7 +241,9 @@ impl Gpu {
         })?;
         let mut enc = self
             .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("readback"),
+            });
         enc.copy_buffer_to_buffer(&t.buffer, 0, &staging, 0, bytes);
         self.scoped("submitting a readback", || {
             self.queue.submit([enc.finish()]);

@@ -44,19 +44,22 @@ impl Timer {
     pub fn mark(&self, r: &mut Recorder<'_>, slot: u32) {
         // An empty pass that writes its start time: works without the
         // inside-encoder timestamp feature.
-        let _pass = r.encoder().begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some("timestamp"),
-            timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
-                query_set: &self.set,
-                beginning_of_pass_write_index: Some(slot),
-                end_of_pass_write_index: None,
-            }),
-        });
+        let _pass = r
+            .encoder()
+            .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("timestamp"),
+                timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                    query_set: &self.set,
+                    beginning_of_pass_write_index: Some(slot),
+                    end_of_pass_write_index: None,
+                }),
+            });
     }
 
     /// Resolve every slot after the recording `r` has marked them; call before `r.submit()`.
     pub fn resolve(&self, r: &mut Recorder<'_>) {
-        r.encoder().resolve_query_set(&self.set, 0..self.slots, &self.resolve, 0);
+        r.encoder()
+            .resolve_query_set(&self.set, 0..self.slots, &self.resolve, 0);
     }
 
     /// Nanoseconds from slot 0 to each slot (after the recording was submitted).
@@ -67,7 +70,9 @@ impl Timer {
             .chunks(2)
             .map(|w| w[0] as u64 | ((w[1] as u64) << 32))
             .collect();
-        let t0 = *ticks.first().ok_or_else(|| Error::Invalid("timer has no slots".into()))?;
+        let t0 = *ticks
+            .first()
+            .ok_or_else(|| Error::Invalid("timer has no slots".into()))?;
         Ok(ticks
             .iter()
             .map(|&t| t.wrapping_sub(t0) as i64 as f64 * self.period_ns as f64)

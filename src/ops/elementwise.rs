@@ -40,7 +40,13 @@ fn unary(r: &mut Recorder<'_>, kernel: &Kernel, y: &Tensor, a: f32, b: f32) -> R
             a,
             b,
         };
-        r.dispatch(kernel, &[], &p, &[y.bind_range(c.start, c.len)], c.len as u32)?;
+        r.dispatch(
+            kernel,
+            &[],
+            &p,
+            &[y.bind_range(c.start, c.len)],
+            c.len as u32,
+        )?;
     }
     Ok(())
 }

@@ -10,8 +10,8 @@ use crate::pyramid::{widths, HostLevel, HostNeighbors, HostPyramid, Limits, Pyra
 use crate::rng::Rng;
 use crate::{Error, Result};
 
-/// How to build a pyramid.
-#[derive(Clone, Debug)]
+/// How to build a pyramid. The default: the paper's grids, no truncation, no cap, seed 0.
+#[derive(Clone, Debug, Default)]
 pub struct PyramidConfig {
     /// Grids and radii.
     pub spec: PyramidSpec,
@@ -21,17 +21,6 @@ pub struct PyramidConfig {
     pub max_points: Option<usize>,
     /// Seed of the cap's subsampling.
     pub seed: u64,
-}
-
-impl Default for PyramidConfig {
-    fn default() -> Self {
-        PyramidConfig {
-            spec: PyramidSpec::default(),
-            limits: None,
-            max_points: None,
-            seed: 0,
-        }
-    }
 }
 
 /// One level on the device.
@@ -58,8 +47,16 @@ pub struct DevicePyramid {
     pub limits: [usize; LEVELS],
 }
 
-/// Stack clouds for upload; all must agree on having colours and labels.
-fn stack(clouds: &[Cloud]) -> Result<(Vec<[f32; 3]>, Vec<usize>, Option<Vec<[f32; 3]>>, Option<Vec<i32>>)> {
+/// Stacked points, lengths, colours and labels.
+type Stacked = (
+    Vec<[f32; 3]>,
+    Vec<usize>,
+    Option<Vec<[f32; 3]>>,
+    Option<Vec<i32>>,
+);
+
+/// Stack clouds for upload; colours and labels are kept only when every cloud has them.
+fn stack(clouds: &[Cloud]) -> Result<Stacked> {
     let has_c = clouds.iter().all(|c| c.colors.is_some());
     let has_l = clouds.iter().all(|c| c.labels.is_some());
     let mut pts = Vec::new();
@@ -87,7 +84,10 @@ pub fn subsample_clouds(gpu: &Gpu, clouds: &[Cloud], dl: f32) -> Result<Vec<Clou
         .as_ref()
         .map(|c| gpu.upload(bytemuck::cast_slice::<[f32; 3], f32>(c), &[3 * c.len()]))
         .transpose()?;
-    let lt = lab.as_ref().map(|l| gpu.upload(l, &[l.len()])).transpose()?;
+    let lt = lab
+        .as_ref()
+        .map(|l| gpu.upload(l, &[l.len()]))
+        .transpose()?;
     let mut r = gpu.recorder("subsample");
     let s = grid_subsample(&mut r, &p, ct.as_ref(), lt.as_ref(), dl)?;
     r.submit()?;
@@ -101,9 +101,9 @@ pub fn subsample_clouds(gpu: &Gpu, clouds: &[Cloud], dl: f32) -> Result<Vec<Clou
         let r = start..start + l;
         out.push(Cloud {
             points: points[r.clone()].to_vec(),
-            colors: colors
-                .as_ref()
-                .map(|c| bytemuck::cast_slice::<f32, [f32; 3]>(&c[3 * r.start..3 * r.end]).to_vec()),
+            colors: colors.as_ref().map(|c| {
+                bytemuck::cast_slice::<f32, [f32; 3]>(&c[3 * r.start..3 * r.end]).to_vec()
+            }),
             labels: labels.as_ref().map(|v| v[r.clone()].to_vec()),
         });
         start += l;
@@ -123,25 +123,39 @@ pub fn cap_points(cloud: &Cloud, cap: usize, rng: &mut Rng) -> Cloud {
 pub fn level0(gpu: &Gpu, clouds: &[Cloud], cfg: &PyramidConfig) -> Result<Vec<Cloud>> {
     for (i, c) in clouds.iter().enumerate() {
         if c.is_empty() {
-            return Err(Error::Invalid(format!("cloud {i} of the batch has no points")));
+            return Err(Error::Invalid(format!(
+                "cloud {i} of the batch has no points"
+            )));
         }
     }
     let sub = subsample_clouds(gpu, clouds, cfg.spec.dl[0])?;
     let rng = Rng::new(cfg.seed);
     Ok(match cfg.max_points {
-        Some(cap) => sub.iter().enumerate().map(|(i, c)| cap_points(c, cap, &mut rng.fork(i as u64))).collect(),
+        Some(cap) => sub
+            .iter()
+            .enumerate()
+            .map(|(i, c)| cap_points(c, cap, &mut rng.fork(i as u64)))
+            .collect(),
         None => sub,
     })
 }
 
-fn record(gpu: &Gpu, l0: &[Cloud], spec: &PyramidSpec, limits: [usize; LEVELS]) -> Result<DevicePyramid> {
+fn record(
+    gpu: &Gpu,
+    l0: &[Cloud],
+    spec: &PyramidSpec,
+    limits: [usize; LEVELS],
+) -> Result<DevicePyramid> {
     let (pts, lengths, col, lab) = stack(l0)?;
     let p0 = Points::upload(gpu, &pts, &lengths)?;
     let colors = col
         .as_ref()
         .map(|c| gpu.upload(bytemuck::cast_slice::<[f32; 3], f32>(c), &[3 * c.len()]))
         .transpose()?;
-    let labels = lab.as_ref().map(|l| gpu.upload(l, &[l.len()])).transpose()?;
+    let labels = lab
+        .as_ref()
+        .map(|l| gpu.upload(l, &[l.len()]))
+        .transpose()?;
     let mut r = gpu.recorder("pyramid");
     let mut points = vec![p0];
     let mut grids = Vec::new();
@@ -154,7 +168,13 @@ fn record(gpu: &Gpu, l0: &[Cloud], spec: &PyramidSpec, limits: [usize; LEVELS]) 
     for l in 0..LEVELS {
         let neighbors = radius_search(&mut r, &points[l], &points[l], spec.radius[l], limits[l])?;
         let (pools, upsamples) = if l + 1 < LEVELS {
-            let pool = radius_search(&mut r, &points[l + 1], &points[l], spec.radius[l], limits[l])?;
+            let pool = radius_search(
+                &mut r,
+                &points[l + 1],
+                &points[l],
+                spec.radius[l],
+                limits[l],
+            )?;
             let up = radius_search(&mut r, &points[l], &points[l + 1], 2.0 * spec.radius[l], 1)?;
             (Some(pool), Some(up))
         } else {
@@ -199,7 +219,12 @@ pub fn build(gpu: &Gpu, l0: &[Cloud], cfg: &PyramidConfig) -> Result<DevicePyram
     record(gpu, l0, &cfg.spec, limits)
 }
 
-fn host_neighbors(gpu: &Gpu, nb: &Neighbors, queries: usize, lengths: &[usize]) -> Result<HostNeighbors> {
+fn host_neighbors(
+    gpu: &Gpu,
+    nb: &Neighbors,
+    queries: usize,
+    lengths: &[usize],
+) -> Result<HostNeighbors> {
     let index: Vec<u32> = gpu.read(&nb.index)?;
     let count: Vec<u32> = gpu.read(&nb.count)?;
     let count = count[..queries].to_vec();
@@ -223,7 +248,9 @@ impl DevicePyramid {
             let (points, lengths) = &host_pts[l];
             let neighbors = host_neighbors(gpu, &lv.neighbors, points.len(), lengths)?;
             let pools = match (&lv.pools, host_pts.get(l + 1)) {
-                (Some(p), Some((next, next_len))) => Some(host_neighbors(gpu, p, next.len(), next_len)?),
+                (Some(p), Some((next, next_len))) => {
+                    Some(host_neighbors(gpu, p, next.len(), next_len)?)
+                }
                 _ => None,
             };
             let upsamples = lv
@@ -243,7 +270,10 @@ impl DevicePyramid {
         let colors = self
             .colors
             .as_ref()
-            .map(|t| gpu.read::<f32>(t).map(|v| bytemuck::cast_slice::<f32, [f32; 3]>(&v[..3 * n0]).to_vec()))
+            .map(|t| {
+                gpu.read::<f32>(t)
+                    .map(|v| bytemuck::cast_slice::<f32, [f32; 3]>(&v[..3 * n0]).to_vec())
+            })
             .transpose()?;
         let labels = self
             .labels

@@ -119,7 +119,9 @@ pub fn radix_sort(
         val: gpu.zeros(&[cap.max(1)], DType::U32)?,
     };
     let hi_passes = hi_bits.div_ceil(8);
-    let shifts = (0..4).map(|k| 8 * k).chain((0..hi_passes).map(|k| 32 + 8 * k));
+    let shifts = (0..4)
+        .map(|k| 8 * k)
+        .chain((0..hi_passes).map(|k| 32 + 8 * k));
     for shift in shifts {
         let p = SortParams {
             cap: cap as u32,

@@ -153,7 +153,9 @@ fn hi_bits(clouds: usize) -> u32 {
 /// Record the binning of `pts` into cells of side `dl` (one grid per cloud).
 pub fn bin(r: &mut Recorder<'_>, pts: &Points, dl: f32) -> Result<Cells> {
     if !(dl > 0.0 && dl.is_finite()) {
-        return Err(Error::Invalid(format!("grid size must be positive, got {dl}")));
+        return Err(Error::Invalid(format!(
+            "grid size must be positive, got {dl}"
+        )));
     }
     let gpu = r.gpu();
     let cap = pts.cap.max(1);
@@ -166,11 +168,22 @@ pub fn bin(r: &mut Recorder<'_>, pts: &Points, dl: f32) -> Result<Cells> {
         &BOUNDS,
         &[],
         &p,
-        &[pts.count.bind(), pts.xyz.bind(), pts.cloud.bind(), bounds.bind()],
+        &[
+            pts.count.bind(),
+            pts.xyz.bind(),
+            pts.cloud.bind(),
+            bounds.bind(),
+        ],
         pts.cap.div_ceil(64) as u32,
     )?;
     let grid = gpu.zeros(&[8 * pts.clouds.max(1)], DType::U32)?;
-    r.dispatch(&GRID, &[], &p, &[bounds.bind(), grid.bind()], pts.clouds as u32)?;
+    r.dispatch(
+        &GRID,
+        &[],
+        &p,
+        &[bounds.bind(), grid.bind()],
+        pts.clouds as u32,
+    )?;
     let pairs = SortPairs {
         lo: gpu.zeros(&[cap], DType::U32)?,
         hi: gpu.zeros(&[cap], DType::U32)?,
@@ -197,7 +210,12 @@ pub fn bin(r: &mut Recorder<'_>, pts: &Points, dl: f32) -> Result<Cells> {
         &HEADS,
         &[],
         &p,
-        &[pts.count.bind(), sorted.lo.bind(), sorted.hi.bind(), flags.bind()],
+        &[
+            pts.count.bind(),
+            sorted.lo.bind(),
+            sorted.hi.bind(),
+            flags.bind(),
+        ],
         cap as u32,
     )?;
     let runs = gpu.zeros(&[1], DType::U32)?;
@@ -267,7 +285,9 @@ pub fn grid_subsample(
     let dummy_i = gpu.zeros(&[4], DType::I32)?;
     let sink_f = gpu.zeros(&[4], DType::F32)?;
     let sink_i = gpu.zeros(&[4], DType::I32)?;
-    let out_colors = colors.map(|_| gpu.zeros(&[3 * cap], DType::F32)).transpose()?;
+    let out_colors = colors
+        .map(|_| gpu.zeros(&[3 * cap], DType::F32))
+        .transpose()?;
     let out_labels = labels.map(|_| gpu.zeros(&[cap], DType::I32)).transpose()?;
     let p = params(pts, dl, colors.is_some(), labels.is_some());
     r.dispatch(

@@ -30,7 +30,10 @@ pub fn assert_close(got: &[f32], want: &[f32], rel: f32, abs: f32, what: &str) {
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         assert!(!g.is_nan(), "{what}[{i}] is NaN (unwritten?)");
         let tol = (rel * (g + w).abs()).max(abs);
-        assert!((g - w).abs() <= tol, "{what}[{i}]: got {g}, want {w} (tol {tol})");
+        assert!(
+            (g - w).abs() <= tol,
+            "{what}[{i}]: got {g}, want {w} (tol {tol})"
+        );
     }
 }
 

@@ -98,7 +98,10 @@ pub fn doctor(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         let a = gpu.adapter();
-        println!("adapter: {} ({}, driver {} {})", a.name, a.device_type, a.driver, a.driver_info);
+        println!(
+            "adapter: {} ({}, driver {} {})",
+            a.name, a.device_type, a.driver, a.driver_info
+        );
         for c in &checks {
             let tag = match c.status {
                 Status::Pass => "PASS  ",
@@ -110,7 +113,18 @@ pub fn doctor(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
                 println!("       remedy: {r}");
             }
         }
-        println!("{}", if failed { "doctor: FAILED" } else { "doctor: all checks passed" });
+        println!(
+            "{}",
+            if failed {
+                "doctor: FAILED"
+            } else {
+                "doctor: all checks passed"
+            }
+        );
     }
-    Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+    Ok(if failed {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
 }

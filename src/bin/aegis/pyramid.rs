@@ -49,9 +49,14 @@ pub struct PyramidArgs {
 }
 
 pub fn subsample(args: &SubsampleArgs) -> anyhow::Result<()> {
-    let cloud = read_ply(&args.input, &ReadOptions { drop_invalid: args.drop_invalid })?;
+    let cloud = read_ply(
+        &args.input,
+        &ReadOptions {
+            drop_invalid: args.drop_invalid,
+        },
+    )?;
     let gpu = args.adapter.open()?;
-    let out = subsample_clouds(&gpu, &[cloud.clone()], args.voxel)?.remove(0);
+    let out = subsample_clouds(&gpu, std::slice::from_ref(&cloud), args.voxel)?.remove(0);
     write_ply(&args.output, &out)?;
     eprintln!(
         "{} points -> {} voxels of {} m: {}",
@@ -73,7 +78,12 @@ pub fn preset_cap(preset: &str) -> usize {
 }
 
 pub fn pyramid(args: &PyramidArgs) -> anyhow::Result<()> {
-    let cloud = read_ply(&args.input, &ReadOptions { drop_invalid: args.drop_invalid })?;
+    let cloud = read_ply(
+        &args.input,
+        &ReadOptions {
+            drop_invalid: args.drop_invalid,
+        },
+    )?;
     let gpu = args.adapter.open()?;
     let limits = args
         .limits
@@ -102,7 +112,10 @@ pub fn pyramid(args: &PyramidArgs) -> anyhow::Result<()> {
     let host = p.download(&gpu)?;
     let stats = host.stats(&cfg.spec);
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "levels": stats, "time_ms": ms }))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({ "levels": stats, "time_ms": ms }))?
+        );
         return Ok(());
     }
     println!(
