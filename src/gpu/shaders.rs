@@ -65,7 +65,6 @@ shader_table! {
     Neighbors => "neighbors.wgsl", PLAIN;
 }
 
-
 /// Optional features a shader file needs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Needs {
