@@ -1,0 +1,131 @@
+//! The `aegis` binary as a user runs it: JSON shapes, exit codes, and errors that name the file.
+
+use std::process::Command;
+
+fn aegis(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_aegis"))
+        .args(args)
+        .output()
+        .expect("run aegis")
+}
+
+fn fixture(name: &str) -> String {
+    format!("{}/tests/fixtures/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn devices_json_lists_adapters() {
+    let out = aegis(&["devices", "--json"]);
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let list = v.as_array().unwrap();
+    assert!(!list.is_empty());
+    for key in ["name", "backend", "device_type", "driver"] {
+        assert!(list[0][key].is_string(), "{key} missing");
+    }
+}
+
+#[test]
+fn doctor_passes_and_unknown_adapter_fails() {
+    let out = aegis(&["doctor"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("loop-200000"));
+    let out = aegis(&["doctor", "--adapter", "no-such-adapter-xyz"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("available adapters"));
+}
+
+#[test]
+fn info_json_on_a_real_open3d_file() {
+    let out = aegis(&[
+        "info",
+        &fixture("redwood_frame0_raw_open3d_ascii.ply"),
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["points"], 20163);
+    assert_eq!(v["has_color"], true);
+    assert_eq!(v["has_label"], false);
+    assert_eq!(v["bbox_min"].as_array().unwrap().len(), 3);
+    assert!(v["fields"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|f| f == "x:double" || f == "x:float"));
+}
+
+#[test]
+fn broken_files_are_named_in_the_error() {
+    for f in [
+        "broken_truncated_binary.ply",
+        "broken_not_ply.ply",
+        "broken_nan.ply",
+    ] {
+        let path = fixture(f);
+        let out = aegis(&["info", &path]);
+        assert!(!out.status.success(), "{f} accepted");
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains(f),
+            "{f}: error does not name the file"
+        );
+    }
+}
+
+#[test]
+fn subsample_then_pyramid_json() {
+    let dir = std::env::temp_dir().join(format!("aegis-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out_ply = dir.join("sub.ply");
+    let out = aegis(&[
+        "subsample",
+        &fixture("redwood_frame0_raw_open3d_ascii.ply"),
+        out_ply.to_str().unwrap(),
+        "--voxel",
+        "0.08",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = aegis(&[
+        "pyramid",
+        out_ply.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--limits",
+        "30,30,40,40,40",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let levels = v["levels"].as_array().unwrap();
+    assert_eq!(levels.len(), 5);
+    for key in [
+        "points",
+        "dl",
+        "radius",
+        "limit",
+        "mean_neighbors",
+        "max_neighbors",
+        "truncated_fraction",
+    ] {
+        assert!(levels[0][key].is_number(), "{key}");
+    }
+    assert!(v["time_ms"].as_f64().unwrap() > 0.0);
+    assert!(levels[0]["points"].as_u64().unwrap() <= 2000);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
