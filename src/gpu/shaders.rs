@@ -20,6 +20,10 @@ pub enum Shader {
     Voxel,
     /// Radius neighbour search.
     Neighbors,
+    /// Portable matrix products (workgroup-tiled, register-tiled) and column sums.
+    Matmul,
+    /// Matrix product for CPU adapters: 32x4 tiles shared by subgroup broadcast.
+    MatmulSubgroup,
 }
 
 /// One row of the shader table: the variant, its file, its source and what it needs.
@@ -60,6 +64,8 @@ shader_table! {
     DoctorAtomic => "doctor_atomic.wgsl", Needs { f32_atomics: true, ..PLAIN };
     DoctorF16 => "doctor_f16.wgsl", Needs { f16: true, ..PLAIN };
     Elementwise => "elementwise.wgsl", PLAIN;
+    Matmul => "matmul.wgsl", PLAIN;
+    MatmulSubgroup => "matmul_subgroup.wgsl", Needs { subgroups: true, ..PLAIN };
     Scan => "scan.wgsl", PLAIN;
     Voxel => "voxel.wgsl", PLAIN;
     Neighbors => "neighbors.wgsl", PLAIN;

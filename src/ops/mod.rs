@@ -3,6 +3,7 @@
 //! submission.
 
 pub mod elementwise;
+pub mod matmul;
 pub mod neighbors;
 pub mod pyramid;
 pub mod scan;

@@ -1,0 +1,218 @@
+// Matrix product for CPU adapters with subgroups (lavapipe): C[m, n] = op(A) op(B) (+ bias[n])
+// (+ beta * C). One invocation computes 32 rows x 4 columns of C; the 8 lanes of a subgroup share
+// the same 32 rows and cover 32 adjacent columns. Per step of 4 along k every lane loads a
+// DIFFERENT 4 rows of A (vec4 along k each) and one 4x4 block of B, then the rows of A travel
+// to the other lanes by subgroupBroadcast: on llvmpipe each storage load costs one lane and one
+// component at a time, so loading distinct data and broadcasting it is what makes this fast
+// (SPEC.md section 9). No workgroup memory, no barriers.
+//
+// The host picks this kernel only when the subgroup size is exactly 8 (llvmpipe at 256 bits)
+// and subgroups are consecutive runs of 8 invocations, so that one tile is one subgroup.
+// TA = 1 means A is stored [k, m]; TB = 1 means B is stored [n, k]. Grids past 65,535
+// workgroups arrive as 2-D and are linearised.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    // bit 0: add bias[n]
+    flags: u32,
+    // C = product + beta * C when beta != 0 (C is not read otherwise, so poison never leaks)
+    beta: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+const WG: u32 = 64u;
+// Lanes per subgroup the tiling assumes; each lane loads 4 of the 32 rows.
+const LANES: u32 = 8u;
+const ROWS: u32 = 32u;
+// Columns of one subgroup tile (4 per lane).
+const TILE_COLS: u32 = 32u;
+
+override TA: u32 = 0u;
+override TB: u32 = 0u;
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> a: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+
+// Rows r[0..4] of op(A) at the four k indices kq: column i of the result is row r[i].
+fn fetch_a(r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
+    if TA == 0u {
+        let s = r * params.k;
+        return mat4x4<f32>(
+            vec4<f32>(a[s.x + kq.x], a[s.x + kq.y], a[s.x + kq.z], a[s.x + kq.w]),
+            vec4<f32>(a[s.y + kq.x], a[s.y + kq.y], a[s.y + kq.z], a[s.y + kq.w]),
+            vec4<f32>(a[s.z + kq.x], a[s.z + kq.y], a[s.z + kq.z], a[s.z + kq.w]),
+            vec4<f32>(a[s.w + kq.x], a[s.w + kq.y], a[s.w + kq.z], a[s.w + kq.w]),
+        );
+    }
+    // Stored [k, m]: each load runs along m, then the 4x4 block is transposed in registers.
+    let s = kq * params.m;
+    return transpose(mat4x4<f32>(
+        vec4<f32>(a[s.x + r.x], a[s.x + r.y], a[s.x + r.z], a[s.x + r.w]),
+        vec4<f32>(a[s.y + r.x], a[s.y + r.y], a[s.y + r.z], a[s.y + r.w]),
+        vec4<f32>(a[s.z + r.x], a[s.z + r.y], a[s.z + r.z], a[s.z + r.w]),
+        vec4<f32>(a[s.w + r.x], a[s.w + r.y], a[s.w + r.z], a[s.w + r.w]),
+    ));
+}
+
+// Columns cols[0..4] of op(B) at the four k indices kq: column q of the result is row kq[q].
+fn fetch_b(cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
+    if TB == 0u {
+        let s = kq * params.n;
+        return mat4x4<f32>(
+            vec4<f32>(b[s.x + cols.x], b[s.x + cols.y], b[s.x + cols.z], b[s.x + cols.w]),
+            vec4<f32>(b[s.y + cols.x], b[s.y + cols.y], b[s.y + cols.z], b[s.y + cols.w]),
+            vec4<f32>(b[s.z + cols.x], b[s.z + cols.y], b[s.z + cols.z], b[s.z + cols.w]),
+            vec4<f32>(b[s.w + cols.x], b[s.w + cols.y], b[s.w + cols.z], b[s.w + cols.w]),
+        );
+    }
+    // Stored [n, k]: each load runs along k, then the block is transposed in registers.
+    let s = cols * params.k;
+    return transpose(mat4x4<f32>(
+        vec4<f32>(b[s.x + kq.x], b[s.x + kq.y], b[s.x + kq.z], b[s.x + kq.w]),
+        vec4<f32>(b[s.y + kq.x], b[s.y + kq.y], b[s.y + kq.z], b[s.y + kq.w]),
+        vec4<f32>(b[s.z + kq.x], b[s.z + kq.y], b[s.z + kq.z], b[s.z + kq.w]),
+        vec4<f32>(b[s.w + kq.x], b[s.w + kq.y], b[s.w + kq.z], b[s.w + kq.w]),
+    ));
+}
+
+// C[row, cols] = v (+ bias) (+ beta * C), for the in-range elements only.
+fn put(row: u32, cols: vec4<u32>, v: vec4<f32>) {
+    if row >= params.m {
+        return;
+    }
+    for (var j = 0u; j < 4u; j++) {
+        let col = cols[j];
+        if col < params.n {
+            let i = row * params.n + col;
+            var y = v[j];
+            if (params.flags & 1u) != 0u {
+                y += bias[col];
+            }
+            if params.beta != 0.0 {
+                y += params.beta * c[i];
+            }
+            c[i] = y;
+        }
+    }
+}
+
+// acc[4 s + i] += (row i of lane s) x B-block, for all 8 lanes s. The lane index of a broadcast
+// must be a constant, hence the unrolled list. `b * v` sums the four rows of the B-block
+// weighted by the four k values of one row of A.
+fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x4<f32>) {
+    (*acc)[0] += b * subgroupBroadcast(a[0], 0u);
+    (*acc)[1] += b * subgroupBroadcast(a[1], 0u);
+    (*acc)[2] += b * subgroupBroadcast(a[2], 0u);
+    (*acc)[3] += b * subgroupBroadcast(a[3], 0u);
+    (*acc)[4] += b * subgroupBroadcast(a[0], 1u);
+    (*acc)[5] += b * subgroupBroadcast(a[1], 1u);
+    (*acc)[6] += b * subgroupBroadcast(a[2], 1u);
+    (*acc)[7] += b * subgroupBroadcast(a[3], 1u);
+    (*acc)[8] += b * subgroupBroadcast(a[0], 2u);
+    (*acc)[9] += b * subgroupBroadcast(a[1], 2u);
+    (*acc)[10] += b * subgroupBroadcast(a[2], 2u);
+    (*acc)[11] += b * subgroupBroadcast(a[3], 2u);
+    (*acc)[12] += b * subgroupBroadcast(a[0], 3u);
+    (*acc)[13] += b * subgroupBroadcast(a[1], 3u);
+    (*acc)[14] += b * subgroupBroadcast(a[2], 3u);
+    (*acc)[15] += b * subgroupBroadcast(a[3], 3u);
+    (*acc)[16] += b * subgroupBroadcast(a[0], 4u);
+    (*acc)[17] += b * subgroupBroadcast(a[1], 4u);
+    (*acc)[18] += b * subgroupBroadcast(a[2], 4u);
+    (*acc)[19] += b * subgroupBroadcast(a[3], 4u);
+    (*acc)[20] += b * subgroupBroadcast(a[0], 5u);
+    (*acc)[21] += b * subgroupBroadcast(a[1], 5u);
+    (*acc)[22] += b * subgroupBroadcast(a[2], 5u);
+    (*acc)[23] += b * subgroupBroadcast(a[3], 5u);
+    (*acc)[24] += b * subgroupBroadcast(a[0], 6u);
+    (*acc)[25] += b * subgroupBroadcast(a[1], 6u);
+    (*acc)[26] += b * subgroupBroadcast(a[2], 6u);
+    (*acc)[27] += b * subgroupBroadcast(a[3], 6u);
+    (*acc)[28] += b * subgroupBroadcast(a[0], 7u);
+    (*acc)[29] += b * subgroupBroadcast(a[1], 7u);
+    (*acc)[30] += b * subgroupBroadcast(a[2], 7u);
+    (*acc)[31] += b * subgroupBroadcast(a[3], 7u);
+}
+
+@compute @workgroup_size(WG)
+fn matmul_subgroup(
+    @builtin(global_invocation_id) gid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let g = gid.x + gid.y * nwg.x * WG;
+    let col_tiles = (params.n + TILE_COLS - 1u) / TILE_COLS;
+    let tiles = col_tiles * ((params.m + ROWS - 1u) / ROWS);
+    // Spare subgroups of the last workgroup redo the last tile and write nothing: no early
+    // return, so control flow stays uniform for the broadcasts.
+    let live_tile = g / LANES < tiles;
+    let tile = min(g / LANES, tiles - 1u);
+    let row0 = (tile / col_tiles) * ROWS;
+    let cols = vec4<u32>((tile % col_tiles) * TILE_COLS + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    // Out-of-range rows and columns load the last valid one; put() drops their results.
+    let mine = min(vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(params.m - 1u));
+    let cl = min(cols, vec4<u32>(params.n - 1u));
+    let q = vec4<u32>(0u, 1u, 2u, 3u);
+
+    var acc: array<vec4<f32>, 32>;
+    let steps = params.k / 4u;
+    for (var s = 0u; s < steps; s++) {
+        let kq = vec4<u32>(s * 4u) + q;
+        accumulate(&acc, fetch_a(mine, kq), fetch_b(cl, kq));
+    }
+    if params.k % 4u != 0u {
+        // Last partial step: clamp the k indices and zero the rows of A past k.
+        let kq = vec4<u32>(steps * 4u) + q;
+        let live = vec4<f32>(kq < vec4<u32>(params.k));
+        let kc = min(kq, vec4<u32>(params.k - 1u));
+        var fa = fetch_a(mine, kc);
+        fa[0] *= live;
+        fa[1] *= live;
+        fa[2] *= live;
+        fa[3] *= live;
+        accumulate(&acc, fa, fetch_b(cl, kc));
+    }
+
+    if !live_tile {
+        return;
+    }
+    put(row0 + 0u, cols, acc[0]);
+    put(row0 + 1u, cols, acc[1]);
+    put(row0 + 2u, cols, acc[2]);
+    put(row0 + 3u, cols, acc[3]);
+    put(row0 + 4u, cols, acc[4]);
+    put(row0 + 5u, cols, acc[5]);
+    put(row0 + 6u, cols, acc[6]);
+    put(row0 + 7u, cols, acc[7]);
+    put(row0 + 8u, cols, acc[8]);
+    put(row0 + 9u, cols, acc[9]);
+    put(row0 + 10u, cols, acc[10]);
+    put(row0 + 11u, cols, acc[11]);
+    put(row0 + 12u, cols, acc[12]);
+    put(row0 + 13u, cols, acc[13]);
+    put(row0 + 14u, cols, acc[14]);
+    put(row0 + 15u, cols, acc[15]);
+    put(row0 + 16u, cols, acc[16]);
+    put(row0 + 17u, cols, acc[17]);
+    put(row0 + 18u, cols, acc[18]);
+    put(row0 + 19u, cols, acc[19]);
+    put(row0 + 20u, cols, acc[20]);
+    put(row0 + 21u, cols, acc[21]);
+    put(row0 + 22u, cols, acc[22]);
+    put(row0 + 23u, cols, acc[23]);
+    put(row0 + 24u, cols, acc[24]);
+    put(row0 + 25u, cols, acc[25]);
+    put(row0 + 26u, cols, acc[26]);
+    put(row0 + 27u, cols, acc[27]);
+    put(row0 + 28u, cols, acc[28]);
+    put(row0 + 29u, cols, acc[29]);
+    put(row0 + 30u, cols, acc[30]);
+    put(row0 + 31u, cols, acc[31]);
+}
