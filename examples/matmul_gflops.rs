@@ -14,8 +14,10 @@ use aegis::rng::Rng;
 use aegis::{Gpu, Tensor};
 
 /// (m, k, n, A transposed, B transposed).
-const SHAPES: [(usize, usize, usize, Trans, Trans); 5] = [
+const SHAPES: [(usize, usize, usize, Trans, Trans); 7] = [
     (1024, 1024, 1024, Trans::No, Trans::No),
+    (1024, 1024, 1024, Trans::No, Trans::Yes),
+    (1024, 1024, 1024, Trans::Yes, Trans::No),
     (3300, 1024, 1024, Trans::No, Trans::No),
     (3000, 128, 128, Trans::No, Trans::No),
     // nn.Linear forward (x W^T) and its weight gradient (dy^T x) at the paper's width.
