@@ -131,3 +131,58 @@ fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     }
     out_count[i] = found;
 }
+
+// Inverted neighbour lists, for deterministic scatter-style backward passes: the flat positions
+// q * stride + j of a neighbour matrix, grouped by the support they name.
+
+struct InvertParams {
+    // Entries in the matrix (rows * stride) and the number of supports (the shadow index).
+    n: u32,
+    supports: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> ip: InvertParams;
+@group(0) @binding(1) var<storage, read> inv_index: array<u32>;
+@group(0) @binding(2) var<storage, read_write> inv_lo: array<u32>;
+@group(0) @binding(3) var<storage, read_write> inv_hi: array<u32>;
+@group(0) @binding(4) var<storage, read_write> inv_val: array<u32>;
+
+// One invocation per matrix entry: sort key = its support (shadows clamp to `supports`, so they
+// sort last), value = its flat position.
+@compute @workgroup_size(WG)
+fn invert_keys(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * WG;
+    if i >= ip.n {
+        return;
+    }
+    inv_lo[i] = min(inv_index[i], ip.supports);
+    inv_hi[i] = 0u;
+    inv_val[i] = i;
+}
+
+@group(0) @binding(0) var<uniform> sp2: InvertParams;
+@group(0) @binding(1) var<storage, read> st_keys: array<u32>;
+@group(0) @binding(2) var<storage, read_write> st_start: array<u32>;
+
+// One invocation per boundary i in [0, n]: every support s with key[i-1] < s <= key[i] starts
+// at i (key[-1] = -1, key[n] = supports), so each of start[0..=supports] is written once.
+@compute @workgroup_size(WG)
+fn invert_starts(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * WG;
+    if i > sp2.n {
+        return;
+    }
+    var first = 0u;
+    if i > 0u {
+        first = st_keys[i - 1u] + 1u;
+    }
+    var last = sp2.supports;
+    if i < sp2.n {
+        last = st_keys[i];
+    }
+    for (var s = first; s <= last && s <= sp2.supports; s++) {
+        st_start[s] = i;
+    }
+}

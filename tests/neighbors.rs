@@ -92,3 +92,43 @@ fn duplicates_tie_by_index() {
     p.extend((0..50).map(|i| [0.5 + 0.001 * i as f32, 0.5, 0.5]));
     check(&gpu, &p, &[100], &p, &[100], 0.03, 60);
 }
+
+#[test]
+fn inverted_lists_group_positions_by_support() {
+    use aegis::ops::neighbors::invert;
+    let gpu = common::gpu();
+    let mut rng = Rng::new(25);
+    for &(rows, stride, ns) in &[
+        (1usize, 1usize, 1usize),
+        (7, 3, 5),
+        (300, 17, 120),
+        (1000, 40, 3000),
+    ] {
+        // Random entries with plenty of shadows (== ns) and supports nobody names.
+        let index: Vec<u32> = (0..rows * stride)
+            .map(|_| {
+                if rng.below(4) == 0 {
+                    ns as u32
+                } else {
+                    rng.below(ns) as u32
+                }
+            })
+            .collect();
+        let t = gpu.upload(&index, &[index.len()]).unwrap();
+        let mut r = gpu.recorder("invert");
+        let inv = invert(&mut r, &t, rows, stride, ns).unwrap();
+        r.submit().unwrap();
+        let entries: Vec<u32> = gpu.read(&inv.entries).unwrap();
+        let start: Vec<u32> = gpu.read(&inv.start).unwrap();
+        assert_eq!(start.len(), ns + 1);
+        for s in 0..ns {
+            let want: Vec<u32> = (0..index.len() as u32)
+                .filter(|&p| index[p as usize] == s as u32)
+                .collect();
+            let got = &entries[start[s] as usize..start[s + 1] as usize];
+            assert_eq!(got, want.as_slice(), "support {s} of {rows}x{stride}");
+        }
+        let shadows = index.iter().filter(|&&i| i as usize >= ns).count();
+        assert_eq!(start[ns] as usize, index.len() - shadows);
+    }
+}

@@ -95,3 +95,90 @@ pub fn radius_search(
         grid: cells.grid,
     })
 }
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct InvertParams {
+    n: u32,
+    supports: u32,
+    _pad: [u32; 2],
+}
+
+const INVERT_KEYS: Kernel = Kernel {
+    shader: Shader::Neighbors,
+    entry: "invert_keys",
+    bindings: &[U, R, W, W, W],
+    workgroup: 64,
+};
+const INVERT_STARTS: Kernel = Kernel {
+    shader: Shader::Neighbors,
+    entry: "invert_starts",
+    bindings: &[U, R, W],
+    workgroup: 64,
+};
+
+/// A neighbour matrix turned inside out: for each support, the flat positions `q * stride + j`
+/// that name it, so scatter-style backward passes become deterministic gathers.
+#[derive(Clone, Debug)]
+pub struct Inverted {
+    /// `[rows * stride]` u32 flat positions grouped by support (ascending), ascending within a
+    /// support; shadow entries come last and are outside every support's range.
+    pub entries: Tensor,
+    /// `[n_supports + 1]` u32: support s owns `entries[start[s]..start[s + 1]]`.
+    pub start: Tensor,
+}
+
+/// Record the inversion of a `[rows * stride]` neighbour matrix whose entries index
+/// `n_supports` supports (entries >= `n_supports` are shadows and are left out).
+pub fn invert(
+    r: &mut Recorder<'_>,
+    index: &Tensor,
+    rows: usize,
+    stride: usize,
+    n_supports: usize,
+) -> Result<Inverted> {
+    let n = rows * stride;
+    if index.len() < n {
+        return Err(Error::Invalid(format!(
+            "invert: a {rows} x {stride} matrix needs {n} entries, the tensor has {}",
+            index.len()
+        )));
+    }
+    let gpu = r.gpu();
+    let p = InvertParams {
+        n: n as u32,
+        supports: n_supports as u32,
+        _pad: [0; 2],
+    };
+    let pairs = crate::ops::scan::SortPairs {
+        lo: gpu.zeros(&[n.max(1)], DType::U32)?,
+        hi: gpu.zeros(&[n.max(1)], DType::U32)?,
+        val: gpu.zeros(&[n.max(1)], DType::U32)?,
+    };
+    r.dispatch(
+        &INVERT_KEYS,
+        &[],
+        &p,
+        &[
+            index.bind(),
+            pairs.lo.bind(),
+            pairs.hi.bind(),
+            pairs.val.bind(),
+        ],
+        n as u32,
+    )?;
+    let count = gpu.upload(&[n as u32], &[1])?;
+    let sorted = crate::ops::scan::radix_sort(r, &count, n, pairs, 0)?;
+    let start = gpu.zeros(&[n_supports + 1], DType::U32)?;
+    r.dispatch(
+        &INVERT_STARTS,
+        &[],
+        &p,
+        &[sorted.lo.bind(), start.bind()],
+        n as u32 + 1,
+    )?;
+    Ok(Inverted {
+        entries: sorted.val,
+        start,
+    })
+}
