@@ -15,6 +15,12 @@ struct Params {
     limit: u32,
     radius2: f32,
     inv_r: f32,
+    // This dispatch handles queries [q_base, q_base + q_len); out_index and out_dist are bound
+    // from row q_base on, so matrices larger than one binding are written in chunks.
+    q_base: u32,
+    q_len: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -55,12 +61,13 @@ fn lower_bound(hi: u32, lo: u32) -> u32 {
 // One invocation per query point.
 @compute @workgroup_size(WG)
 fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * nwg.x * WG;
-    if i >= min(q_count[0], p.q_cap) {
+    let local = gid.x + gid.y * nwg.x * WG;
+    let i = p.q_base + local;
+    if local >= p.q_len || i >= min(q_count[0], p.q_cap) {
         return;
     }
     let shadow = s_count[0];
-    let base = i * p.limit;
+    let base = local * p.limit;
     for (var j = 0u; j < p.limit; j++) {
         out_index[base + j] = shadow;
         out_dist[base + j] = SHADOW_DIST;

@@ -166,3 +166,42 @@ fn empty_cloud_is_an_error() {
     let err = level0(&gpu, &[Cloud::default()], &PyramidConfig::default()).unwrap_err();
     assert!(err.to_string().contains("no points"), "{err}");
 }
+
+#[test]
+fn a_million_raw_points_and_a_matrix_past_one_binding() {
+    use aegis::cpu::neighbors::radius_neighbors;
+    use aegis::ops::neighbors::radius_search;
+    use aegis::ops::voxel::Points;
+    let gpu = common::gpu();
+    let mut rng = Rng::new(33);
+    let raw = room(&mut rng, 1_000_000);
+    // Level 0 of a million raw points, against the CPU subsampling.
+    let cfg = PyramidConfig {
+        limits: Some([20, 20, 30, 30, 30]),
+        ..Default::default()
+    };
+    let l0 = level0(&gpu, std::slice::from_ref(&raw), &cfg).unwrap();
+    let want = aegis::cpu::voxel::grid_subsample(&raw.points, None, None, 0.04);
+    assert_eq!(l0[0].len(), want.len());
+    build(&gpu, &l0, &cfg).unwrap().download(&gpu).unwrap();
+    // A neighbour matrix of the raw points: 1e6 x 40 u32 = 160 MB, over lavapipe's 128 MiB
+    // binding, so the search writes it in chunks.
+    let limit = 40;
+    let pts = Points::upload(&gpu, &raw.points, &[raw.len()]).unwrap();
+    assert!((raw.len() * limit * 4) as u64 > gpu.caps().max_storage_binding);
+    let mut r = gpu.recorder("big matrix");
+    let nb = radius_search(&mut r, &pts, &pts, 0.02, limit).unwrap();
+    r.submit().unwrap();
+    let got: Vec<u32> = gpu.read(&nb.index).unwrap();
+    let want = radius_neighbors(
+        &raw.points,
+        &[raw.len()],
+        &raw.points,
+        &[raw.len()],
+        0.02,
+        limit,
+    );
+    assert_eq!(gpu.read::<u32>(&nb.count).unwrap(), want.count);
+    let bad = got.iter().zip(&want.index).filter(|(a, b)| a != b).count();
+    assert_eq!(bad, 0, "{bad} of {} entries differ", got.len());
+}

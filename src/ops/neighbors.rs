@@ -2,7 +2,7 @@
 //! its cloud with `d < r`, nearest first (ties by index), truncated to a limit and padded with
 //! the shadow index. The CPU reference is [`crate::cpu::neighbors`].
 
-use crate::gpu::{Access, DType, Kernel, Recorder, Shader, Tensor};
+use crate::gpu::{Access, Bind, Chunk, DType, Kernel, Recorder, Shader, Tensor};
 use crate::ops::voxel::{bin, Points};
 use crate::{Error, Result};
 
@@ -13,6 +13,9 @@ struct Params {
     limit: u32,
     radius2: f32,
     inv_r: f32,
+    q_base: u32,
+    q_len: u32,
+    _pad: [u32; 2],
 }
 
 const U: Access = Access::Uniform;
@@ -39,6 +42,15 @@ pub struct Neighbors {
     pub grid: Tensor,
 }
 
+/// The binding of rows `c` of a `[rows * limit]` matrix (the whole tensor when counting only).
+fn rows(t: &Tensor, c: Chunk, limit: usize) -> Bind<'_> {
+    if limit == 0 {
+        t.bind()
+    } else {
+        t.bind_range(c.start * limit, c.len * limit)
+    }
+}
+
 /// Record a radius search of `queries` among `supports` (same clouds, same order).
 /// `limit` = 0 only counts.
 pub fn radius_search(
@@ -60,34 +72,54 @@ pub fn radius_search(
     let index = gpu.zeros(&[(q_cap * limit).max(1)], DType::U32)?;
     let dist = gpu.zeros(&[(q_cap * limit).max(1)], DType::F32)?;
     let count = gpu.zeros(&[q_cap], DType::U32)?;
-    let p = Params {
-        q_cap: queries.cap as u32,
-        limit: limit as u32,
-        radius2: radius * radius,
-        inv_r: 1.0 / radius,
+    // Rows per dispatch: the whole matrix, or as many rows as one storage binding holds.
+    let chunks = if limit == 0 {
+        vec![Chunk {
+            start: 0,
+            len: queries.cap,
+        }]
+    } else {
+        gpu.chunks(queries.cap * limit, limit, 4)?
+            .into_iter()
+            .map(|c| Chunk {
+                start: c.start / limit,
+                len: c.len / limit,
+            })
+            .collect()
     };
-    r.dispatch(
-        &QUERY,
-        &[],
-        &p,
-        &[
-            queries.count.bind(),
-            queries.xyz.bind(),
-            queries.cloud.bind(),
-            supports.count.bind(),
-            supports.xyz.bind(),
-            cells.grid.bind(),
-            cells.order.bind(),
-            cells.start.bind(),
-            cells.key.bind(),
-            cells.run_cloud.bind(),
-            cells.runs.bind(),
-            index.bind(),
-            dist.bind(),
-            count.bind(),
-        ],
-        queries.cap as u32,
-    )?;
+    for c in chunks {
+        let p = Params {
+            q_cap: queries.cap as u32,
+            limit: limit as u32,
+            radius2: radius * radius,
+            inv_r: 1.0 / radius,
+            q_base: c.start as u32,
+            q_len: c.len as u32,
+            _pad: [0; 2],
+        };
+        r.dispatch(
+            &QUERY,
+            &[],
+            &p,
+            &[
+                queries.count.bind(),
+                queries.xyz.bind(),
+                queries.cloud.bind(),
+                supports.count.bind(),
+                supports.xyz.bind(),
+                cells.grid.bind(),
+                cells.order.bind(),
+                cells.start.bind(),
+                cells.key.bind(),
+                cells.run_cloud.bind(),
+                cells.runs.bind(),
+                rows(&index, c, limit),
+                rows(&dist, c, limit),
+                count.bind(),
+            ],
+            c.len as u32,
+        )?;
+    }
     Ok(Neighbors {
         width: limit,
         index,
