@@ -142,3 +142,58 @@ pub fn calibrate_limit(counts: &[u32], ratio: f64) -> usize {
     let k = ((ratio * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
     (sorted[k - 1] as usize).max(1)
 }
+
+/// File name of the neighbour-limit calibration, written beside a data set.
+pub const CALIBRATION_FILE: &str = "aegis_neighbor_limits.json";
+
+/// Neighbour limits calibrated on a sample of a data set (`aegis calibrate`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    /// Limit per level.
+    pub limits: [usize; LEVELS],
+    /// Share of neighbourhoods left untouched by each limit.
+    pub ratio: f64,
+    /// Clouds measured.
+    pub clouds: usize,
+    /// Point cap applied to each cloud before the pyramid.
+    pub max_points: Option<usize>,
+}
+
+impl Calibration {
+    /// Limits from per-level neighbour counts.
+    pub fn from_counts(
+        counts: &[Vec<u32>; LEVELS],
+        ratio: f64,
+        clouds: usize,
+        max_points: Option<usize>,
+    ) -> Self {
+        Calibration {
+            limits: std::array::from_fn(|l| calibrate_limit(&counts[l], ratio)),
+            ratio,
+            clouds,
+            max_points,
+        }
+    }
+
+    /// Write `dir/aegis_neighbor_limits.json` atomically.
+    pub fn save(&self, dir: &std::path::Path) -> crate::Result<std::path::PathBuf> {
+        let path = dir.join(CALIBRATION_FILE);
+        let json =
+            serde_json::to_vec_pretty(self).map_err(|e| crate::Error::Invalid(e.to_string()))?;
+        crate::data::npy::write_atomic(&path, &json)?;
+        Ok(path)
+    }
+
+    /// Read `dir/aegis_neighbor_limits.json`; `Ok(None)` when there is none.
+    pub fn load(dir: &std::path::Path) -> crate::Result<Option<Calibration>> {
+        let path = dir.join(CALIBRATION_FILE);
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(crate::Error::io(path, e)),
+        };
+        serde_json::from_slice(&bytes).map(Some).map_err(|e| {
+            crate::Error::dataset(path, format!("not a neighbour-limit calibration: {e}"))
+        })
+    }
+}

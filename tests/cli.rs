@@ -129,3 +129,51 @@ fn subsample_then_pyramid_json() {
     assert!(levels[0]["points"].as_u64().unwrap() <= 2000);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn synth_then_calibrate_writes_limits_beside_the_data() {
+    let dir = std::env::temp_dir().join(format!("aegis-cal-{}", std::process::id()));
+    let d = dir.to_str().unwrap();
+    let out = aegis(&[
+        "synth",
+        "--out",
+        d,
+        "--rooms",
+        "3",
+        "--scans-per-room",
+        "1",
+        "--keyframes-per-scan",
+        "4",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = aegis(&[
+        "calibrate",
+        "--data",
+        d,
+        "--clouds",
+        "8",
+        "--preset",
+        "tiny",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let cal = aegis::pyramid::Calibration::load(&dir)
+        .unwrap()
+        .expect("calibration file");
+    assert!(cal.limits.iter().all(|&l| l >= 1));
+    assert_eq!(cal.max_points, Some(2000));
+    // Deformable levels search 6 dl, rigid ones 2.5 dl: their neighbourhoods are larger.
+    assert!(cal.limits[2] > cal.limits[0], "{:?}", cal.limits);
+    // A data set without a train split is an error naming the file.
+    let out = aegis(&["calibrate", "--data", "/nonexistent-aegis-data"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nonexistent-aegis-data"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

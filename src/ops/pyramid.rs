@@ -206,17 +206,23 @@ pub fn build(gpu: &Gpu, l0: &[Cloud], cfg: &PyramidConfig) -> Result<DevicePyram
     let limits = match cfg.limits {
         Some(l) => l,
         None => {
-            let counting = record(gpu, l0, &cfg.spec, [0; LEVELS])?;
-            let mut l = [1; LEVELS];
-            for (i, lv) in counting.levels.iter().enumerate() {
-                let n = gpu.read::<u32>(&lv.points.count)?[0] as usize;
-                let c: Vec<u32> = gpu.read(&lv.neighbors.count)?;
-                l[i] = c[..n].iter().copied().max().unwrap_or(1).max(1) as usize;
-            }
-            l
+            let counts = neighbor_counts(gpu, l0, &cfg.spec)?;
+            std::array::from_fn(|l| counts[l].iter().copied().max().unwrap_or(1).max(1) as usize)
         }
     };
     record(gpu, l0, &cfg.spec, limits)
+}
+
+/// Conv-neighbour counts of every point of every level, before truncation (for calibration and
+/// for "no limit"): one counting pass, no matrices.
+pub fn neighbor_counts(gpu: &Gpu, l0: &[Cloud], spec: &PyramidSpec) -> Result<[Vec<u32>; LEVELS]> {
+    let counting = record(gpu, l0, spec, [0; LEVELS])?;
+    let mut out: [Vec<u32>; LEVELS] = Default::default();
+    for (l, lv) in counting.levels.iter().enumerate() {
+        let n = gpu.read::<u32>(&lv.points.count)?[0] as usize;
+        out[l] = gpu.read::<u32>(&lv.neighbors.count)?[..n].to_vec();
+    }
+    Ok(out)
 }
 
 fn host_neighbors(

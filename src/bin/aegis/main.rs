@@ -27,6 +27,8 @@ enum Command {
     Subsample(pyramid::SubsampleArgs),
     /// Build the 5-level KPConv input pyramid of a cloud on the device and report it.
     Pyramid(pyramid::PyramidArgs),
+    /// Calibrate the neighbour limits on a sample of a data set (written beside the data).
+    Calibrate(pyramid::CalibrateArgs),
     /// Generate synthetic indoor rooms in the ScanNetPR layout.
     Synth(synth::Args),
 }
@@ -39,6 +41,7 @@ fn main() -> std::process::ExitCode {
         Command::Info(a) => info::run(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Subsample(a) => pyramid::subsample(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Pyramid(a) => pyramid::pyramid(a).map(|_| std::process::ExitCode::SUCCESS),
+        Command::Calibrate(a) => pyramid::calibrate(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Synth(a) => synth::run(a).map(|_| std::process::ExitCode::SUCCESS),
     };
     match result {

@@ -142,3 +142,86 @@ pub fn pyramid(args: &PyramidArgs) -> anyhow::Result<()> {
     println!("pyramid on the device: {ms:.1} ms (after warm-up)");
     Ok(())
 }
+
+/// `aegis calibrate`
+#[derive(clap::Args)]
+pub struct CalibrateArgs {
+    /// ScanNetPR root (or synthetic data from `aegis synth`).
+    #[arg(long)]
+    data: PathBuf,
+    /// Split whose clouds are sampled.
+    #[arg(long, default_value = "train")]
+    split: aegis::data::scannetpr::Split,
+    /// Clouds to sample.
+    #[arg(long, default_value_t = 200)]
+    clouds: usize,
+    /// Share of neighbourhoods each limit must leave untouched.
+    #[arg(long, default_value_t = 0.9)]
+    ratio: f64,
+    /// Model preset (sets the point cap).
+    #[arg(long, default_value = "paper", value_parser = ["paper", "tiny"])]
+    preset: String,
+    /// Seed of the sample and of the point cap.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[command(flatten)]
+    adapter: AdapterArgs,
+}
+
+/// Clouds per counting pass.
+const CALIBRATION_BATCH: usize = 16;
+
+pub fn calibrate(args: &CalibrateArgs) -> anyhow::Result<()> {
+    if !(args.ratio > 0.0 && args.ratio <= 1.0) {
+        anyhow::bail!("--ratio must be in (0, 1], got {}", args.ratio);
+    }
+    let data = aegis::data::scannetpr::ScanNetPR::open(&args.data)?;
+    let set = data.load_split(args.split)?;
+    for (scene, why) in &set.skipped {
+        eprintln!("skipped {scene}: {why}");
+    }
+    if set.frames.is_empty() {
+        anyhow::bail!(
+            "{}: the {:?} split has no usable cloud",
+            args.data.display(),
+            args.split
+        );
+    }
+    let mut rng = aegis::rng::Rng::new(args.seed);
+    let picked = rng.sample_indices(set.frames.len(), args.clouds.min(set.frames.len()));
+    let gpu = args.adapter.open()?;
+    let cfg = PyramidConfig {
+        spec: PyramidSpec::default(),
+        limits: None,
+        max_points: Some(preset_cap(&args.preset)),
+        seed: args.seed,
+    };
+    let bar = indicatif::ProgressBar::new(picked.len() as u64);
+    let mut counts: [Vec<u32>; LEVELS] = Default::default();
+    for batch in picked.chunks(CALIBRATION_BATCH) {
+        let clouds = batch
+            .iter()
+            .map(|&i| read_ply(&set.frames[i].cloud, &ReadOptions::default()))
+            .collect::<aegis::Result<Vec<_>>>()?;
+        let l0 = level0(&gpu, &clouds, &cfg)?;
+        let c = aegis::ops::pyramid::neighbor_counts(&gpu, &l0, &cfg.spec)?;
+        for l in 0..LEVELS {
+            counts[l].extend_from_slice(&c[l]);
+        }
+        bar.inc(batch.len() as u64);
+    }
+    bar.finish_and_clear();
+    let cal =
+        aegis::pyramid::Calibration::from_counts(&counts, args.ratio, picked.len(), cfg.max_points);
+    let path = cal.save(&args.data)?;
+    println!(
+        "level  limit  (ratio {:.2} of neighbourhoods untouched, {} clouds)",
+        args.ratio,
+        picked.len()
+    );
+    for (l, lim) in cal.limits.iter().enumerate() {
+        println!("{l:>5}  {lim:>5}");
+    }
+    println!("written to {}", path.display());
+    Ok(())
+}
