@@ -186,3 +186,56 @@ pub fn handcrafted_descriptor(cloud: &Cloud) -> Vec<f32> {
     }
     out
 }
+
+/// Descriptors given as rows with ids (`sceneXXXX_YY/<fid>`, e.g. from `aegis extract` or any
+/// other method), reordered to the frame order of `set`. Every frame of the set needs exactly
+/// one row; an id that is not a frame of the set is an error (it would be silently unevaluated).
+pub fn align_descriptors(
+    set: &crate::data::scannetpr::SceneSet,
+    ids: &[String],
+    descriptors: &[f32],
+    dim: usize,
+) -> Result<Vec<f32>> {
+    if dim == 0 || descriptors.len() != ids.len() * dim {
+        return Err(Error::Invalid(format!(
+            "{} ids but {} descriptor values of dimension {dim}",
+            ids.len(),
+            descriptors.len()
+        )));
+    }
+    let mut out = vec![f32::NAN; set.frames.len() * dim];
+    let mut seen = vec![false; set.frames.len()];
+    let mut unknown = Vec::new();
+    for (row, id) in ids.iter().enumerate() {
+        match set.index_of(id) {
+            Some(i) if seen[i] => return Err(Error::Invalid(format!("id {id} appears twice"))),
+            Some(i) => {
+                seen[i] = true;
+                out[i * dim..(i + 1) * dim]
+                    .copy_from_slice(&descriptors[row * dim..(row + 1) * dim]);
+            }
+            None => unknown.push(id.as_str()),
+        }
+    }
+    if !unknown.is_empty() {
+        return Err(Error::Invalid(format!(
+            "{} ids are not clouds of this split (first: {})",
+            unknown.len(),
+            unknown[0]
+        )));
+    }
+    let missing: Vec<String> = seen
+        .iter()
+        .enumerate()
+        .filter(|(_, &s)| !s)
+        .map(|(i, _)| set.frames[i].id())
+        .collect();
+    if !missing.is_empty() {
+        return Err(Error::Invalid(format!(
+            "no descriptor for {} clouds of this split (first: {})",
+            missing.len(),
+            missing[0]
+        )));
+    }
+    Ok(out)
+}

@@ -12,6 +12,7 @@ pub mod doctor;
 pub mod error;
 pub mod eval;
 pub mod gpu;
+pub mod model;
 pub mod ops;
 pub mod pyramid;
 pub mod rng;

@@ -177,3 +177,90 @@ fn synth_then_calibrate_writes_limits_beside_the_data() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("nonexistent-aegis-data"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn eval_of_descriptor_files_matches_the_builtin_method() {
+    use aegis::data::scannetpr::{ScanNetPR, Split};
+    let dir = std::env::temp_dir().join(format!("aegis-eval-{}", std::process::id()));
+    let d = dir.to_str().unwrap();
+    let out = aegis(&[
+        "synth",
+        "--out",
+        d,
+        "--rooms",
+        "5",
+        "--scans-per-room",
+        "1",
+        "--keyframes-per-scan",
+        "8",
+    ]);
+    assert!(out.status.success());
+    let builtin = aegis(&["eval", "--data", d, "--method", "handcrafted", "--json"]);
+    assert!(
+        builtin.status.success(),
+        "{}",
+        String::from_utf8_lossy(&builtin.stderr)
+    );
+    let builtin: serde_json::Value = serde_json::from_slice(&builtin.stdout).unwrap();
+
+    // The same descriptors written by "another method", rows in reverse order.
+    let set = ScanNetPR::open(&dir)
+        .unwrap()
+        .load_split(Split::Test)
+        .unwrap();
+    let mut ids = Vec::new();
+    let mut rows = Vec::new();
+    for f in set.frames.iter().rev() {
+        let cloud = aegis::data::ply::read_ply(&f.cloud, &Default::default()).unwrap();
+        rows.extend(aegis::eval::handcrafted_descriptor(&cloud));
+        ids.push(f.id());
+    }
+    let npy = dir.join("d.npy");
+    let idf = dir.join("ids.txt");
+    aegis::data::npy::write_npy_f32(&npy, ids.len(), aegis::eval::HANDCRAFTED_DIM, &rows).unwrap();
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    let out = aegis(&[
+        "eval",
+        "--data",
+        d,
+        "--descriptors",
+        npy.to_str().unwrap(),
+        "--ids",
+        idf.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let from_file: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(builtin, from_file);
+    assert!(from_file["queries"].as_u64().unwrap() > 0);
+
+    // One id short: an error that says which cloud has no descriptor.
+    aegis::data::npy::write_npy_f32(
+        &npy,
+        ids.len() - 1,
+        aegis::eval::HANDCRAFTED_DIM,
+        &rows[aegis::eval::HANDCRAFTED_DIM..],
+    )
+    .unwrap();
+    aegis::data::npy::write_ids(&idf, &ids[1..]).unwrap();
+    let out = aegis(&[
+        "eval",
+        "--data",
+        d,
+        "--descriptors",
+        npy.to_str().unwrap(),
+        "--ids",
+        idf.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains(&ids[0]),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

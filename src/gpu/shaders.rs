@@ -24,6 +24,16 @@ pub enum Shader {
     Matmul,
     /// Matrix product for CPU adapters: 32x4 tiles shared by subgroup broadcast.
     MatmulSubgroup,
+    /// Batch norm and layer norm, forward and backward.
+    Norm,
+    /// Activations, dropout, residual adds and row-wise L2 normalisation.
+    Activation,
+    /// Max-pooling over pool neighbours, nearest upsampling and concatenation copies.
+    Pool,
+    /// Softmax cross-entropy with ignored labels and per-row predictions.
+    Loss,
+    /// Optimiser steps (SGD with momentum, Adam) on flat parameter buffers.
+    Optim,
 }
 
 /// One row of the shader table: the variant, its file, its source and what it needs.
@@ -66,6 +76,11 @@ shader_table! {
     Elementwise => "elementwise.wgsl", PLAIN;
     Matmul => "matmul.wgsl", PLAIN;
     MatmulSubgroup => "matmul_subgroup.wgsl", Needs { subgroups: true, ..PLAIN };
+    Norm => "norm.wgsl", PLAIN;
+    Activation => "activation.wgsl", PLAIN;
+    Pool => "pool.wgsl", PLAIN;
+    Loss => "loss.wgsl", PLAIN;
+    Optim => "optim.wgsl", PLAIN;
     Scan => "scan.wgsl", PLAIN;
     Voxel => "voxel.wgsl", PLAIN;
     Neighbors => "neighbors.wgsl", PLAIN;

@@ -2,9 +2,14 @@
 //! Each launcher records into a [`Recorder`](crate::gpu::Recorder) so a whole pass is one
 //! submission.
 
+pub mod activation;
 pub mod elementwise;
+pub mod loss;
 pub mod matmul;
 pub mod neighbors;
+pub mod norm;
+pub mod optim;
+pub mod pool;
 pub mod pyramid;
 pub mod scan;
 pub mod voxel;

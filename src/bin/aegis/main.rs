@@ -1,7 +1,9 @@
 //! The `aegis` command line: one module per subcommand.
 
 mod device;
+mod eval;
 mod info;
+mod init;
 mod pyramid;
 mod synth;
 
@@ -21,6 +23,10 @@ enum Command {
     Devices(device::DevicesArgs),
     /// Self-test the chosen adapter; exits non-zero on any failure.
     Doctor(device::DoctorArgs),
+    /// Recall@1/2/3 under the ScanNetPR protocol, of descriptors from a file or a built-in method.
+    Eval(eval::Args),
+    /// Write freshly initialised weights of the whole model (encoder, decoder, head).
+    Init(init::Args),
     /// Describe a PLY file: points, fields, colour and labels, bounding box.
     Info(info::Args),
     /// Grid-subsample a cloud on the device and write it in the ScanNetPR PLY layout.
@@ -38,6 +44,8 @@ fn main() -> std::process::ExitCode {
     let result = match &cli.command {
         Command::Devices(a) => device::devices(a),
         Command::Doctor(a) => device::doctor(a),
+        Command::Eval(a) => eval::run(a).map(|_| std::process::ExitCode::SUCCESS),
+        Command::Init(a) => init::run(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Info(a) => info::run(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Subsample(a) => pyramid::subsample(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Pyramid(a) => pyramid::pyramid(a).map(|_| std::process::ExitCode::SUCCESS),

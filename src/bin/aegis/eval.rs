@@ -1,0 +1,108 @@
+//! `aegis eval`: the ScanNetPR recall protocol (SPEC.md section 6) on descriptors from a file
+//! (any method) or from the hand-crafted baseline.
+
+use std::path::PathBuf;
+
+use aegis::data::npy::{read_ids, read_npy_f32};
+use aegis::data::ply::{read_ply, ReadOptions};
+use aegis::data::scannetpr::{ScanNetPR, Split};
+use aegis::eval::{align_descriptors, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
+
+/// `aegis eval`
+#[derive(clap::Args)]
+pub struct Args {
+    /// ScanNetPR root (or synthetic data from `aegis synth`).
+    #[arg(long)]
+    data: PathBuf,
+    /// Split to evaluate.
+    #[arg(long, default_value = "test")]
+    split: Split,
+    /// Descriptors as float32 [N, D] .npy (with --ids).
+    #[arg(long, requires = "ids", conflicts_with = "method")]
+    descriptors: Option<PathBuf>,
+    /// One cloud id per line (`sceneXXXX_YY/<fid>`), row i naming descriptor row i.
+    #[arg(long, requires = "descriptors")]
+    ids: Option<PathBuf>,
+    /// Compute the descriptors with a built-in method instead of reading them.
+    #[arg(long, value_parser = ["handcrafted"])]
+    method: Option<String>,
+    /// Print JSON: {"queries", "database", "recall": {"1", "2", "3"}} (percentages).
+    #[arg(long)]
+    json: bool,
+}
+
+/// JSON form of a result, as the README and `aegis demo` print it.
+pub fn recall_json(r: &Recall) -> serde_json::Value {
+    serde_json::json!({
+        "queries": r.queries,
+        "database": r.database,
+        "recall": { "1": r.recall[0], "2": r.recall[1], "3": r.recall[2] },
+    })
+}
+
+/// The paper-style table rows.
+pub fn print_table(rows: &[(&str, Recall)]) {
+    println!("{:<24} {:>7} {:>7} {:>7}", "method", "R@1", "R@2", "R@3");
+    for (name, r) in rows {
+        println!(
+            "{:<24} {:>7.2} {:>7.2} {:>7.2}",
+            name, r.recall[0], r.recall[1], r.recall[2]
+        );
+    }
+}
+
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    let data = ScanNetPR::open(&args.data)?;
+    let set = data.load_split(args.split)?;
+    for (scene, why) in &set.skipped {
+        eprintln!("skipped {scene}: {why}");
+    }
+    let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
+        (Some(d), Some(i), None) => {
+            let ([rows, dim], values) = read_npy_f32(d)?;
+            let ids = read_ids(i)?;
+            if ids.len() != rows {
+                anyhow::bail!(
+                    "{}: {} ids for {} descriptor rows in {}",
+                    i.display(),
+                    ids.len(),
+                    rows,
+                    d.display()
+                );
+            }
+            (
+                "descriptors",
+                dim,
+                align_descriptors(&set, &ids, &values, dim)?,
+            )
+        }
+        (None, None, Some(_)) => {
+            let bar = indicatif::ProgressBar::new(set.frames.len() as u64);
+            let mut out = Vec::with_capacity(set.frames.len() * HANDCRAFTED_DIM);
+            for f in &set.frames {
+                out.extend(handcrafted_descriptor(&read_ply(
+                    &f.cloud,
+                    &ReadOptions::default(),
+                )?));
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+            ("handcrafted", HANDCRAFTED_DIM, out)
+        }
+        _ => anyhow::bail!("give --descriptors D.npy --ids IDS.txt, or --method handcrafted"),
+    };
+    let r = evaluate(&set.keyframes(), &desc, dim)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&recall_json(&r))?);
+    } else {
+        println!(
+            "{} split of {}: {} queries, {} database entries",
+            args.split.name(),
+            args.data.display(),
+            r.queries,
+            r.database
+        );
+        print_table(&[(name, r)]);
+    }
+    Ok(())
+}

@@ -1,0 +1,133 @@
+//! Softmax cross-entropy with ignored labels and per-row predictions on the GPU against the f64
+//! reference of `cpu::loss::cross_entropy`: awkward sizes (1, 7, 65, 1000 rows; 1, 3, 20, 33
+//! classes), ignored labels, all labels ignored (loss 0, zero gradient), large logits (the
+//! max-shift), ties in the prediction. Gradients are poisoned with NaN first.
+
+mod common;
+
+use aegis::cpu::loss as reference;
+use aegis::gpu::DType;
+use aegis::ops::elementwise;
+use aegis::ops::loss;
+use aegis::rng::Rng;
+use aegis::{Gpu, Tensor};
+
+const REL: f32 = 1e-4;
+const ABS: f32 = 1e-6;
+
+fn f64s(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&a| a as f64).collect()
+}
+
+fn poisoned(gpu: &Gpu, shape: &[usize]) -> Tensor {
+    let t = gpu.empty(shape, DType::F32).unwrap();
+    let mut r = gpu.recorder("poison");
+    elementwise::fill(&mut r, &t, f32::NAN).unwrap();
+    r.submit().unwrap();
+    t
+}
+
+/// Labels in `0..c`, a fraction `ignored` of them -1.
+fn labels(rng: &mut Rng, n: usize, c: usize, ignored: f64) -> Vec<i32> {
+    (0..n)
+        .map(|_| {
+            if rng.f64() < ignored {
+                -1
+            } else {
+                rng.below(c) as i32
+            }
+        })
+        .collect()
+}
+
+/// Runs the device loss and compares loss, count and gradient with the reference.
+fn check(gpu: &Gpu, logits: &[f32], lab: &[i32], c: usize, what: &str) {
+    let n = lab.len();
+    let x = gpu.upload(logits, &[n, c]).unwrap();
+    let l = gpu.upload(lab, &[n]).unwrap();
+    let grad = poisoned(gpu, &[n, c]);
+    let mut r = gpu.recorder("cross entropy");
+    let out = loss::cross_entropy(&mut r, &x, &l, &grad).unwrap();
+    r.submit().unwrap();
+    let (want, want_grad) = reference::cross_entropy(&f64s(logits), lab, c);
+    let got: Vec<f32> = gpu.read(&out).unwrap();
+    common::assert_close(
+        &got[..1],
+        &[want as f32],
+        REL,
+        ABS,
+        &format!("{what}: loss"),
+    );
+    let valid = lab.iter().filter(|&&v| v >= 0).count();
+    assert_eq!(got[1], valid as f32, "{what}: labelled points");
+    let want_grad: Vec<f32> = want_grad.iter().map(|&v| v as f32).collect();
+    let got_grad: Vec<f32> = gpu.read(&grad).unwrap();
+    common::assert_close(&got_grad, &want_grad, REL, ABS, &format!("{what}: grad"));
+}
+
+#[test]
+fn cross_entropy_matches_cpu() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(71);
+    for &n in &[1usize, 7, 65, 1000] {
+        for &c in &[1usize, 3, 20, 33] {
+            let logits = common::uniform(&mut rng, n * c, -4.0, 4.0);
+            let lab = labels(&mut rng, n, c, 0.3);
+            check(&gpu, &logits, &lab, c, &format!("{n} x {c}"));
+        }
+    }
+}
+
+#[test]
+fn all_ignored_gives_zero_loss_and_gradient() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(72);
+    for &n in &[1usize, 300] {
+        let logits = common::uniform(&mut rng, n * 20, -4.0, 4.0);
+        check(&gpu, &logits, &vec![-1; n], 20, &format!("{n} ignored"));
+    }
+}
+
+#[test]
+fn large_logits_do_not_overflow() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(73);
+    let (n, c) = (65, 20);
+    // exp(300) overflows f32; the max-shift keeps every term finite.
+    let logits: Vec<f32> = common::uniform(&mut rng, n * c, 280.0, 300.0);
+    let lab = labels(&mut rng, n, c, 0.1);
+    check(&gpu, &logits, &lab, c, "large logits");
+}
+
+#[test]
+fn predictions_take_the_first_maximum() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(74);
+    for &(n, c) in &[(1usize, 1usize), (7, 3), (1000, 20)] {
+        // A coarse grid of values makes ties common.
+        let logits: Vec<f32> = (0..n * c).map(|_| rng.below(4) as f32).collect();
+        let x = gpu.upload(&logits, &[n, c]).unwrap();
+        let mut r = gpu.recorder("predictions");
+        let pred = loss::predictions(&mut r, &x).unwrap();
+        r.submit().unwrap();
+        let want: Vec<u32> = logits
+            .chunks(c)
+            .map(|row| {
+                let m = row.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+                row.iter().position(|&v| v == m).unwrap() as u32
+            })
+            .collect();
+        assert_eq!(gpu.read::<u32>(&pred).unwrap(), want, "{n} x {c}");
+    }
+}
+
+#[test]
+fn mismatched_labels_are_an_error() {
+    let gpu = common::gpu();
+    let x = gpu.zeros(&[4, 3], DType::F32).unwrap();
+    let l = gpu.zeros(&[5], DType::I32).unwrap();
+    let g = gpu.zeros(&[4, 3], DType::F32).unwrap();
+    let mut r = gpu.recorder("bad labels");
+    let err = loss::cross_entropy(&mut r, &x, &l, &g).unwrap_err();
+    assert!(err.to_string().contains("labels"), "{err}");
+}
