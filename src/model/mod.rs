@@ -13,6 +13,7 @@
 pub mod init;
 pub mod kernel_points;
 pub mod keys;
+pub mod params;
 pub mod preset;
 pub mod weights;
 
@@ -22,4 +23,5 @@ pub use preset::{
     nyu40_to_class, BlockKind, DecoderUnary, EncoderBlock, ModelConfig, Preset, NYU40_CLASSES,
     TAP_BLOCKS,
 };
+pub use params::{DeviceParam, DeviceParams};
 pub use weights::{Meta, Param, Weights};
