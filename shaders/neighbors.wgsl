@@ -4,7 +4,7 @@
 //
 // The supports are first binned into cells of side r with voxel.wgsl's kernels and sorted by
 // (cloud, cell key); `cells_*` are the resulting runs. One invocation per query visits the 27
-// cells around it, finding each by binary search, so the work is O(neighbours), not O(N).
+// cells around it, finding each row of three by one binary search, so the work is O(neighbours), not O(N).
 
 const WG: u32 = 64u;
 const SHADOW_DIST: f32 = 3.0e38;
@@ -86,18 +86,30 @@ fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     if nx > 0 {
         for (var dz = -1; dz <= 1; dz++) {
             for (var dy = -1; dy <= 1; dy++) {
-                for (var dx = -1; dx <= 1; dx++) {
-                    let v = cell + vec3<i32>(dx, dy, dz);
-                    if v.x < 0 || v.y < 0 || v.z < 0 || v.x >= nx || v.y >= ny || v.z >= nz {
-                        continue;
-                    }
-                    let key = u32(v.x) + u32(nx) * (u32(v.y) + u32(ny) * u32(v.z));
-                    let run = lower_bound(c, key);
-                    if run >= cells_count[0] || cells_hi[run] != c || cells_lo[run] != key {
-                        continue;
+                let vy = cell.y + dy;
+                let vz = cell.z + dz;
+                if vy < 0 || vz < 0 || vy >= ny || vz >= nz {
+                    continue;
+                }
+                // The three cells x-1..x+1 of this row have consecutive keys: one binary search
+                // finds the first, the runs that follow are the others.
+                let x0 = max(cell.x - 1, 0);
+                let x1 = min(cell.x + 1, nx - 1);
+                if x0 > x1 {
+                    continue;
+                }
+                let row = u32(nx) * (u32(vy) + u32(ny) * u32(vz));
+                let first = row + u32(x0);
+                let last = row + u32(x1);
+                let runs = cells_count[0];
+                var run = lower_bound(c, first);
+                for (var step = 0u; step < 3u && run < runs; step++) {
+                    if cells_hi[run] != c || cells_lo[run] > last {
+                        break;
                     }
                     let start = cells_start[run];
-                    let end = select(s_count[0], cells_start[run + 1u], run + 1u < cells_count[0]);
+                    let end = select(s_count[0], cells_start[run + 1u], run + 1u < runs);
+                    run += 1u;
                     for (var t = start; t < end; t++) {
                         let s = s_order[t];
                         let d = vec3<f32>(s_points[3u * s], s_points[3u * s + 1u], s_points[3u * s + 2u]) - q;
@@ -118,7 +130,7 @@ fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
                             }
                         }
                         var pos = min(kept, p.limit - 1u);
-                        for (var step = 0u; step < p.limit && pos > 0u; step++) {
+                        for (var k = 0u; k < p.limit && pos > 0u; k++) {
                             let pd = out_dist[base + pos - 1u];
                             let pi = out_index[base + pos - 1u];
                             if pd < d2 || (pd == d2 && pi < s) {

@@ -34,6 +34,8 @@ pub enum Shader {
     Loss,
     /// Optimiser steps (SGD with momentum, Adam) on flat parameter buffers.
     Optim,
+    /// KPConv gathers (weighted features, backward rows, dx gather), deformation and regularisers.
+    Kpconv,
 }
 
 /// One row of the shader table: the variant, its file, its source and what it needs.
@@ -84,6 +86,7 @@ shader_table! {
     Scan => "scan.wgsl", PLAIN;
     Voxel => "voxel.wgsl", PLAIN;
     Neighbors => "neighbors.wgsl", PLAIN;
+    Kpconv => "kpconv.wgsl", PLAIN;
 }
 
 /// Optional features a shader file needs.

@@ -4,6 +4,7 @@
 
 pub mod activation;
 pub mod elementwise;
+pub mod kpconv;
 pub mod loss;
 pub mod matmul;
 pub mod neighbors;
