@@ -8,6 +8,8 @@
 
 const WG: u32 = 64u;
 const SHADOW_DIST: f32 = 3.0e38;
+// Rows up to this width are kept in private memory while searching, written out once.
+const PRIVATE_ROW: u32 = 64u;
 
 struct Params {
     q_cap: u32,
@@ -35,21 +37,23 @@ struct Params {
 @group(0) @binding(7) var<storage, read> s_order: array<u32>;
 @group(0) @binding(8) var<storage, read> cells_start: array<u32>;
 @group(0) @binding(9) var<storage, read> cells_lo: array<u32>;
-@group(0) @binding(10) var<storage, read> cells_hi: array<u32>;
-@group(0) @binding(11) var<storage, read> cells_count: array<u32>;
+// Support coordinates in sorted (cell) order, so candidates need no index load.
+@group(0) @binding(10) var<storage, read> s_sorted: array<f32>;
+// Per cloud: its first run, one past its last, and one past its last sorted point (runs are
+// grouped by cloud).
+@group(0) @binding(11) var<storage, read> cloud_runs: array<u32>;
 @group(0) @binding(12) var<storage, read_write> out_index: array<u32>;
 @group(0) @binding(13) var<storage, read_write> out_dist: array<f32>;
 // Per query: neighbours within r before truncation.
 @group(0) @binding(14) var<storage, read_write> out_count: array<u32>;
 
-// First run whose key is >= (hi, lo); runs are sorted by (hi, lo).
-fn lower_bound(hi: u32, lo: u32) -> u32 {
-    var a = 0u;
-    var b = cells_count[0];
+// First run in [a, b) whose cell key is >= key (the runs of one cloud, sorted by key).
+fn lower_bound(a0: u32, b0: u32, key: u32) -> u32 {
+    var a = a0;
+    var b = b0;
     for (var step = 0u; step < 33u && a < b; step++) {
         let m = (a + b) / 2u;
-        let mh = cells_hi[m];
-        if mh < hi || (mh == hi && cells_lo[m] < lo) {
+        if cells_lo[m] < key {
             a = m + 1u;
         } else {
             b = m;
@@ -68,9 +72,14 @@ fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     }
     let shadow = s_count[0];
     let base = local * p.limit;
-    for (var j = 0u; j < p.limit; j++) {
-        out_index[base + j] = shadow;
-        out_dist[base + j] = SHADOW_DIST;
+    let private_row = p.limit <= PRIVATE_ROW;
+    var row_d: array<f32, PRIVATE_ROW>;
+    var row_i: array<u32, PRIVATE_ROW>;
+    if !private_row {
+        for (var j = 0u; j < p.limit; j++) {
+            out_index[base + j] = shadow;
+            out_dist[base + j] = SHADOW_DIST;
+        }
     }
     let c = q_cloud[i];
     let g = 8u * c;
@@ -82,6 +91,9 @@ fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     let cell = vec3<i32>(floor((q - origin) * p.inv_r));
     var found = 0u;
     var kept = 0u;
+    let run_a = cloud_runs[3u * c];
+    let run_b = cloud_runs[3u * c + 1u];
+    let points_end = cloud_runs[3u * c + 2u];
     // An empty support cloud has a zero grid: nothing to visit.
     if nx > 0 {
         for (var dz = -1; dz <= 1; dz++) {
@@ -101,27 +113,49 @@ fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
                 let row = u32(nx) * (u32(vy) + u32(ny) * u32(vz));
                 let first = row + u32(x0);
                 let last = row + u32(x1);
-                let runs = cells_count[0];
-                var run = lower_bound(c, first);
-                for (var step = 0u; step < 3u && run < runs; step++) {
-                    if cells_hi[run] != c || cells_lo[run] > last {
+                var run = lower_bound(run_a, run_b, first);
+                for (var step = 0u; step < 3u && run < run_b; step++) {
+                    if cells_lo[run] > last {
                         break;
                     }
                     let start = cells_start[run];
-                    let end = select(s_count[0], cells_start[run + 1u], run + 1u < runs);
+                    let end = select(points_end, cells_start[run + 1u], run + 1u < run_b);
                     run += 1u;
                     for (var t = start; t < end; t++) {
-                        let s = s_order[t];
-                        let d = vec3<f32>(s_points[3u * s], s_points[3u * s + 1u], s_points[3u * s + 2u]) - q;
+                        let d = vec3<f32>(s_sorted[3u * t], s_sorted[3u * t + 1u], s_sorted[3u * t + 2u]) - q;
                         let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
                         if d2 >= p.radius2 {
                             continue;
                         }
+                        let s = s_order[t];
                         found += 1u;
                         if p.limit == 0u {
                             continue;
                         }
                         // Insert (d2, s) into the row kept sorted by (distance, index).
+                        if private_row {
+                            if kept == p.limit {
+                                let wd = row_d[kept - 1u];
+                                if d2 > wd || (d2 == wd && s > row_i[kept - 1u]) {
+                                    continue;
+                                }
+                            }
+                            var pos = min(kept, p.limit - 1u);
+                            for (var k = 0u; k < PRIVATE_ROW && pos > 0u; k++) {
+                                let pd = row_d[pos - 1u];
+                                let pi = row_i[pos - 1u];
+                                if pd < d2 || (pd == d2 && pi < s) {
+                                    break;
+                                }
+                                row_d[pos] = pd;
+                                row_i[pos] = pi;
+                                pos -= 1u;
+                            }
+                            row_d[pos] = d2;
+                            row_i[pos] = s;
+                            kept = min(kept + 1u, p.limit);
+                            continue;
+                        }
                         if kept == p.limit {
                             let wd = out_dist[base + kept - 1u];
                             let wi = out_index[base + kept - 1u];
@@ -146,6 +180,11 @@ fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
                     }
                 }
             }
+        }
+    }
+    if private_row {
+        for (var j = 0u; j < p.limit; j++) {
+            out_index[base + j] = select(shadow, row_i[min(j, PRIVATE_ROW - 1u)], j < kept);
         }
     }
     out_count[i] = found;
@@ -203,5 +242,57 @@ fn invert_starts(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     }
     for (var s = first; s <= last && s <= sp2.supports; s++) {
         st_start[s] = i;
+    }
+}
+
+struct PrepParams {
+    n: u32,
+    clouds: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> pp: PrepParams;
+@group(0) @binding(1) var<storage, read> pr_count: array<u32>;
+@group(0) @binding(2) var<storage, read> pr_order: array<u32>;
+@group(0) @binding(3) var<storage, read> pr_points: array<f32>;
+@group(0) @binding(4) var<storage, read_write> pr_sorted: array<f32>;
+
+// One invocation per sorted support: its coordinates copied into cell order.
+@compute @workgroup_size(WG)
+fn sort_points(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * WG;
+    if t >= min(pr_count[0], pp.n) {
+        return;
+    }
+    let s = pr_order[t];
+    pr_sorted[3u * t] = pr_points[3u * s];
+    pr_sorted[3u * t + 1u] = pr_points[3u * s + 1u];
+    pr_sorted[3u * t + 2u] = pr_points[3u * s + 2u];
+}
+
+@group(0) @binding(0) var<uniform> cp: PrepParams;
+@group(0) @binding(1) var<storage, read> cr_runs: array<u32>;
+@group(0) @binding(2) var<storage, read> cr_cloud: array<u32>;
+@group(0) @binding(3) var<storage, read> cr_start: array<u32>;
+@group(0) @binding(4) var<storage, read> cr_count: array<u32>;
+// Must start zeroed: a cloud with no run keeps the empty range [0, 0).
+@group(0) @binding(5) var<storage, read_write> cr_out: array<u32>;
+
+// One invocation per run: the first and last run of each cloud record its ranges.
+@compute @workgroup_size(WG)
+fn cloud_run_ranges(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let v = gid.x + gid.y * nwg.x * WG;
+    let runs = cr_runs[0];
+    if v >= runs || v >= cp.n {
+        return;
+    }
+    let c = cr_cloud[v];
+    if v == 0u || cr_cloud[v - 1u] != c {
+        cr_out[3u * c] = v;
+    }
+    if v + 1u == runs || cr_cloud[v + 1u] != c {
+        cr_out[3u * c + 1u] = v + 1u;
+        cr_out[3u * c + 2u] = select(cr_count[0], cr_start[v + 1u], v + 1u < runs);
     }
 }

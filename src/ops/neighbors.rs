@@ -29,6 +29,27 @@ const QUERY: Kernel = Kernel {
     workgroup: 64,
 };
 
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PrepParams {
+    n: u32,
+    clouds: u32,
+    _pad: [u32; 2],
+}
+
+const SORT_POINTS: Kernel = Kernel {
+    shader: Shader::Neighbors,
+    entry: "sort_points",
+    bindings: &[U, R, R, R, W],
+    workgroup: 64,
+};
+const CLOUD_RUNS: Kernel = Kernel {
+    shader: Shader::Neighbors,
+    entry: "cloud_run_ranges",
+    bindings: &[U, R, R, R, R, W],
+    workgroup: 64,
+};
+
 /// A neighbour matrix on the device.
 #[derive(Clone, Debug)]
 pub struct Neighbors {
@@ -68,6 +89,33 @@ pub fn radius_search(
     }
     let cells = bin(r, supports, radius)?;
     let gpu = r.gpu();
+    let prep = PrepParams {
+        n: supports.cap as u32,
+        clouds: supports.clouds as u32,
+        _pad: [0; 2],
+    };
+    let sorted = gpu.zeros(&[3 * supports.cap.max(1)], DType::F32)?;
+    r.dispatch(
+        &SORT_POINTS,
+        &[],
+        &prep,
+        &[supports.count.bind(), cells.order.bind(), supports.xyz.bind(), sorted.bind()],
+        supports.cap as u32,
+    )?;
+    let cloud_runs = gpu.zeros(&[3 * supports.clouds.max(1)], DType::U32)?;
+    r.dispatch(
+        &CLOUD_RUNS,
+        &[],
+        &prep,
+        &[
+            cells.runs.bind(),
+            cells.run_cloud.bind(),
+            cells.start.bind(),
+            supports.count.bind(),
+            cloud_runs.bind(),
+        ],
+        supports.cap as u32,
+    )?;
     let q_cap = queries.cap.max(1);
     let index = gpu.zeros(&[(q_cap * limit).max(1)], DType::U32)?;
     let dist = gpu.zeros(&[(q_cap * limit).max(1)], DType::F32)?;
@@ -111,8 +159,8 @@ pub fn radius_search(
                 cells.order.bind(),
                 cells.start.bind(),
                 cells.key.bind(),
-                cells.run_cloud.bind(),
-                cells.runs.bind(),
+                sorted.bind(),
+                cloud_runs.bind(),
                 rows(&index, c, limit),
                 rows(&dist, c, limit),
                 count.bind(),
