@@ -101,9 +101,14 @@ fn bench(c: &mut Criterion) {
         let pts = Points::upload(&gpu, &cloud, &[n]).unwrap();
         gpu_neighbors(&gpu, &pts, 0.1, 40);
         g.throughput(Throughput::Elements(n as u64));
-        g.bench_with_input(BenchmarkId::new("gpu", n), &n, |b, _| b.iter(|| gpu_neighbors(&gpu, &pts, 0.1, 40)));
+        g.bench_with_input(BenchmarkId::new("gpu", n), &n, |b, _| {
+            b.iter(|| gpu_neighbors(&gpu, &pts, 0.1, 40))
+        });
         g.bench_with_input(BenchmarkId::new("cpu", n), &n, |b, _| {
-            b.iter(|| aegis::cpu::neighbors::radius_neighbors(&cloud, &[n], &cloud, &[n], 0.1, 40).count[0])
+            b.iter(|| {
+                aegis::cpu::neighbors::radius_neighbors(&cloud, &[n], &cloud, &[n], 0.1, 40).count
+                    [0]
+            })
         });
     }
     g.finish();

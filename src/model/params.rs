@@ -91,7 +91,12 @@ impl DeviceParams {
 
     /// Record one SGD step on every trainable parameter; `lr_of(name)` gives its learning rate
     /// (stage 1 runs offset parameters at a tenth of the rate).
-    pub fn sgd(&mut self, r: &mut Recorder<'_>, cfg: &SgdConfig, lr_of: impl Fn(&str) -> f64) -> Result<()> {
+    pub fn sgd(
+        &mut self,
+        r: &mut Recorder<'_>,
+        cfg: &SgdConfig,
+        lr_of: impl Fn(&str) -> f64,
+    ) -> Result<()> {
         let gpu = r.gpu();
         for (name, p) in self.params.iter_mut() {
             let Some(g) = &p.grad else { continue };
@@ -145,9 +150,13 @@ impl DeviceParams {
         for (name, p) in self.params.iter_mut() {
             p.state.clear();
             for i in 0.. {
-                let Some(s) = from.get(&format!("{name}.state{i}")) else { break };
+                let Some(s) = from.get(&format!("{name}.state{i}")) else {
+                    break;
+                };
                 if s.data.len() != p.value.len() {
-                    return Err(Error::Invalid(format!("optimiser state of {name} has the wrong size")));
+                    return Err(Error::Invalid(format!(
+                        "optimiser state of {name} has the wrong size"
+                    )));
                 }
                 p.state.push(gpu.upload(&s.data, &[s.data.len()])?);
             }
