@@ -36,6 +36,12 @@ pub enum Shader {
     Optim,
     /// KPConv gathers (weighted features, backward rows, dx gather), deformation and regularisers.
     Kpconv,
+    /// Multi-head attention: head slices, block row softmax, the backward's element-wise step.
+    Attention,
+    /// NetVLAD: assignment softmax, residual and L2 normalisations, the split-k FC2 product.
+    NetVlad,
+    /// Lazy quadruplet loss of one tuple and its gradient.
+    Quadruplet,
 }
 
 /// One row of the shader table: the variant, its file, its source and what it needs.
@@ -87,6 +93,9 @@ shader_table! {
     Voxel => "voxel.wgsl", PLAIN;
     Neighbors => "neighbors.wgsl", PLAIN;
     Kpconv => "kpconv.wgsl", PLAIN;
+    Attention => "attention.wgsl", PLAIN;
+    NetVlad => "netvlad.wgsl", PLAIN;
+    Quadruplet => "quadruplet.wgsl", PLAIN;
 }
 
 /// Optional features a shader file needs.

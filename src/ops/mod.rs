@@ -3,14 +3,17 @@
 //! submission.
 
 pub mod activation;
+pub mod attention;
 pub mod elementwise;
 pub mod kpconv;
 pub mod loss;
 pub mod matmul;
 pub mod neighbors;
+pub mod netvlad;
 pub mod norm;
 pub mod optim;
 pub mod pool;
 pub mod pyramid;
+pub mod quadruplet;
 pub mod scan;
 pub mod voxel;

@@ -1,0 +1,137 @@
+//! Throughput (GFLOP/s) of the head's multi-head self-attention (4 heads, projections
+//! included), forward and backward, on the adapter in use, at 3,300 tokens x 1024 (the paper's
+//! transformer layer) and 3,000 x 128 (the F2 tap), beside the f64 CPU reference of
+//! `cpu::attention` at 3,000 x 128.
+//!
+//! Run: `cargo bench --bench head` (needs `[[bench]] name = "head" harness = false` in
+//! Cargo.toml; pick the adapter with `AEGIS_ADAPTER`). One shared device; every iteration is one
+//! submission followed by a wait, so the time is the device's. FLOPs are counted as executed
+//! (`ops::attention::forward_flops` / `backward_flops`: the backward recomputes the scores).
+
+use criterion::{
+    criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput,
+};
+
+use aegis::cpu::attention::{self as reference, HEADS};
+use aegis::gpu::DType;
+use aegis::ops::attention::{self as mha, MhaCache, MhaGradients, MhaOptions, MhaWeights};
+use aegis::rng::Rng;
+use aegis::{Gpu, Tensor};
+
+const GPU_SHAPES: [(usize, usize); 2] = [(3300, 1024), (3000, 128)];
+const CPU_SHAPE: (usize, usize) = (3000, 128);
+
+fn random_weights(rng: &mut Rng, d: usize) -> reference::MhaWeights {
+    let mut w = reference::MhaWeights::zeros(d, HEADS);
+    let s = (3.0 / d as f64).sqrt();
+    for (_, t) in w.tensors_mut() {
+        t.iter_mut().for_each(|v| *v = s * (2.0 * rng.f64() - 1.0));
+    }
+    w
+}
+
+fn random(rng: &mut Rng, len: usize) -> Vec<f64> {
+    (0..len).map(|_| 2.0 * rng.f64() - 1.0).collect()
+}
+
+fn upload(gpu: &Gpu, v: &[f64], shape: &[usize]) -> Tensor {
+    let f: Vec<f32> = v.iter().map(|&x| x as f32).collect();
+    gpu.upload(&f, shape).expect("upload")
+}
+
+/// Device state of one shape: weights, input, output, upstream gradient, gradients.
+struct Setup {
+    w: MhaWeights,
+    g: MhaWeights,
+    x: Tensor,
+    y: Tensor,
+    dy: Tensor,
+    dx: Tensor,
+}
+
+fn forward(gpu: &Gpu, s: &Setup) -> MhaCache {
+    let mut r = gpu.recorder("bench mha forward");
+    let cache = mha::mha_forward(&mut r, &s.w, &s.x, &s.y, &MhaOptions::default()).expect("fwd");
+    r.submit().expect("submit");
+    gpu.wait().expect("wait");
+    cache
+}
+
+fn backward(gpu: &Gpu, s: &Setup, cache: &MhaCache) {
+    let mut r = gpu.recorder("bench mha backward");
+    let grads = MhaGradients {
+        dx: Some(&s.dx),
+        weights: &s.g,
+        accumulate: false,
+    };
+    let opts = MhaOptions::default();
+    mha::mha_backward(&mut r, &s.w, &s.x, cache, &s.dy, &grads, &opts).expect("bwd");
+    r.submit().expect("submit");
+    gpu.wait().expect("wait");
+}
+
+fn gpu_benches(c: &mut Criterion, gpu: &Gpu, rng: &mut Rng) {
+    let mut group = c.benchmark_group("attention");
+    group.sample_size(10);
+    for (n, d) in GPU_SHAPES {
+        let s = Setup {
+            w: MhaWeights::upload(gpu, &random_weights(rng, d)).expect("weights"),
+            g: MhaWeights::zeros(gpu, d, HEADS).expect("grads"),
+            x: upload(gpu, &random(rng, n * d), &[n, d]),
+            y: gpu.empty(&[n, d], DType::F32).expect("y"),
+            dy: upload(gpu, &random(rng, n * d), &[n, d]),
+            dx: gpu.empty(&[n, d], DType::F32).expect("dx"),
+        };
+        // The first runs compile the shaders; keep them out of the samples.
+        let cache = forward(gpu, &s);
+        backward(gpu, &s, &cache);
+        let shape = format!("{n}x{d}");
+        group.throughput(Throughput::Elements(mha::forward_flops(n, d) as u64));
+        group.bench_function(BenchmarkId::new("gpu forward", &shape), |b| {
+            b.iter(|| forward(gpu, &s))
+        });
+        group.throughput(Throughput::Elements(mha::backward_flops(n, d) as u64));
+        group.bench_function(BenchmarkId::new("gpu backward", &shape), |b| {
+            b.iter(|| backward(gpu, &s, &cache))
+        });
+    }
+    group.finish();
+}
+
+fn cpu_benches(c: &mut Criterion, rng: &mut Rng) {
+    let (n, d) = CPU_SHAPE;
+    let w = random_weights(rng, d);
+    let x = random(rng, n * d);
+    let dy = random(rng, n * d);
+    let mut group = c.benchmark_group("attention");
+    // Seconds per iteration: the fewest samples criterion allows, one iteration each.
+    group.sample_size(10);
+    group.sampling_mode(SamplingMode::Flat);
+    let shape = format!("{n}x{d}");
+    group.throughput(Throughput::Elements(mha::forward_flops(n, d) as u64));
+    group.bench_function(BenchmarkId::new("cpu reference forward", &shape), |b| {
+        b.iter(|| reference::mha_fwd(&w, &x, n, None))
+    });
+    let (_, cache) = reference::mha_fwd(&w, &x, n, None);
+    // The reference backward recomputes each score row too, so the count is the GPU's.
+    group.throughput(Throughput::Elements(mha::backward_flops(n, d) as u64));
+    group.bench_function(BenchmarkId::new("cpu reference backward", &shape), |b| {
+        b.iter(|| reference::mha_bwd(&w, &x, n, None, &cache, &dy))
+    });
+    group.finish();
+}
+
+fn bench(c: &mut Criterion) {
+    let gpu = Gpu::new().expect("the benchmark needs a Vulkan adapter, e.g. Mesa's lavapipe");
+    println!(
+        "adapter: {} ({})",
+        gpu.adapter().name,
+        gpu.adapter().driver_info
+    );
+    let mut rng = Rng::new(1);
+    gpu_benches(c, &gpu, &mut rng);
+    cpu_benches(c, &mut rng);
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

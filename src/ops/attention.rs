@@ -1,0 +1,712 @@
+//! Multi-head self-attention on the GPU, forward and backward, in PyTorch's convention
+//! (unbatched `X` `[N, d]`; `in_proj` rows Q, K, V; head `h` of `H` uses the channels
+//! `[h d/H, (h+1) d/H)`; scores scaled by `1/sqrt(d/H)`); the reference is
+//! [`crate::cpu::attention`].
+//!
+//! Memory: the forward walks over blocks of queries. For one block and one head it forms the raw
+//! scores `Q_blk K_h^T` (`[rows, N]`), turns them into weights in place (row softmax, dropout
+//! mask, per-row logsumexp kept for the backward) and multiplies by `V_h`; so at most one
+//! `rows x N` block exists, never `N x N x heads`, and the block height is chosen from a scratch
+//! budget (or forced with [`MhaOptions::block_rows`]). The backward recomputes each block's
+//! weights from the stored logsumexp, FlashAttention-style: `dA' = dO V^T`,
+//! `dS = scale P (m dA' - D)` with `D_i = rowsum(dO_i O_i)`, `dQ_blk = dS K`, and `dK += dS^T Q`,
+//! `dV += (P m)^T dO` summed over the blocks in a fixed order (deterministic, no atomics).
+//!
+//! Every matrix product, the projections and the per-block score and value products alike, goes
+//! through [`crate::ops::matmul`], which brings its adapter-specific kernels (the subgroup
+//! broadcast tile on lavapipe, portable register and workgroup tiles elsewhere). The kernels of
+//! `shaders/attention.wgsl` only slice heads, take row softmaxes and do the element-wise
+//! backward step.
+//!
+//! Dropout on the attention weights is a counter-based hash of `(seed, head, i, j)`
+//! ([`AttnDropout`]), so the backward regenerates the mask and [`AttnDropout::mask`] gives the CPU
+//! reference the identical mask.
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::cpu::attention as reference;
+use crate::gpu::{Access, DType, Gpu, Kernel, Recorder, Shader, Tensor};
+use crate::ops::matmul::{self, MatmulSpec, Trans, Variant};
+use crate::{Error, Result};
+
+pub use crate::cpu::attention::HEADS;
+
+/// Scratch bytes of one score block on CPU adapters and on GPUs (capped by the binding limit).
+const CPU_SCRATCH: usize = 32 << 20;
+const GPU_SCRATCH: usize = 128 << 20;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default)]
+struct Params {
+    u: [u32; 6],
+    threshold: u32,
+    seed: u32,
+    scale: f32,
+    keep_scale: f32,
+    _pad: [u32; 2],
+}
+
+const COPY: Kernel = Kernel {
+    shader: Shader::Attention,
+    entry: "copy_columns",
+    bindings: &[
+        Access::Uniform,
+        Access::ReadWrite,
+        Access::ReadWrite,
+        Access::Read,
+    ],
+    workgroup: 64,
+};
+const SOFTMAX: Kernel = Kernel {
+    shader: Shader::Attention,
+    entry: "softmax_rows",
+    bindings: &[Access::Uniform, Access::ReadWrite, Access::ReadWrite],
+    workgroup: 64,
+};
+const FOUR: &[Access] = &[
+    Access::Uniform,
+    Access::ReadWrite,
+    Access::ReadWrite,
+    Access::Read,
+    Access::Read,
+];
+const DELTA: Kernel = Kernel {
+    shader: Shader::Attention,
+    entry: "delta_rows",
+    bindings: FOUR,
+    workgroup: 64,
+};
+const SOFTMAX_BWD: Kernel = Kernel {
+    shader: Shader::Attention,
+    entry: "softmax_bwd",
+    bindings: FOUR,
+    workgroup: 64,
+};
+
+/// Dropout on the attention weights: weight `(h, i, j)` is kept when
+/// `lowbias32(j ^ lowbias32(i ^ lowbias32(h ^ lowbias32(seed)))) >> 8 >= round(p 2^24)` and
+/// then scaled by `1 / (1 - p)`. The GPU evaluates the same integer hash.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AttnDropout {
+    /// Drop probability, in `[0, 1)`.
+    pub p: f32,
+    /// Seed; draw a fresh one per step (the backward must reuse the forward's).
+    pub seed: u32,
+}
+
+/// Wellons' "lowbias32" mixer, as in `shaders/attention.wgsl`.
+fn mix32(v: u32) -> u32 {
+    let mut x = v;
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb_352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846c_a68b);
+    x ^ (x >> 16)
+}
+
+impl AttnDropout {
+    fn check(&self) -> Result<()> {
+        if !(0.0..1.0).contains(&self.p) {
+            return Err(Error::Invalid(format!(
+                "attention dropout p = {} is outside [0, 1)",
+                self.p
+            )));
+        }
+        Ok(())
+    }
+
+    /// The integer keep threshold on 24-bit hash values (0: nothing is dropped).
+    fn threshold(&self) -> u32 {
+        (f64::from(self.p) * f64::from(1u32 << 24)).round() as u32
+    }
+
+    /// Scale of a kept weight.
+    pub fn keep_scale(&self) -> f32 {
+        if self.threshold() == 0 {
+            1.0
+        } else {
+            1.0 / (1.0 - self.p)
+        }
+    }
+
+    /// The mask value of weight `(head, i, j)`: 0 or [`AttnDropout::keep_scale`].
+    pub fn scale(&self, head: u32, i: u32, j: u32) -> f32 {
+        let t = self.threshold();
+        if t == 0 {
+            return 1.0;
+        }
+        let u = mix32(j ^ mix32(i ^ mix32(head ^ mix32(self.seed)))) >> 8;
+        if u >= t {
+            self.keep_scale()
+        } else {
+            0.0
+        }
+    }
+
+    /// The whole `[heads, n, n]` scale mask, as [`crate::cpu::attention::mha_fwd`] takes it.
+    pub fn mask(&self, heads: usize, n: usize) -> Vec<f64> {
+        let mut m = Vec::with_capacity(heads * n * n);
+        for h in 0..heads as u32 {
+            for i in 0..n as u32 {
+                m.extend((0..n as u32).map(|j| f64::from(self.scale(h, i, j))));
+            }
+        }
+        m
+    }
+}
+
+/// Weights of one `nn.MultiheadAttention` on the device (PyTorch layouts, f32).
+#[derive(Clone, Debug)]
+pub struct MhaWeights {
+    /// Model width `d`.
+    pub d: usize,
+    /// Number of heads (divides `d`).
+    pub heads: usize,
+    /// `[3d, d]`, rows Q, K, V.
+    pub in_proj_weight: Tensor,
+    /// `[3d]`.
+    pub in_proj_bias: Tensor,
+    /// `[d, d]`.
+    pub out_proj_weight: Tensor,
+    /// `[d]`.
+    pub out_proj_bias: Tensor,
+}
+
+fn to_f32(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
+}
+
+fn to_f64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| f64::from(x)).collect()
+}
+
+impl MhaWeights {
+    /// Upload reference weights (rounded to f32).
+    pub fn upload(gpu: &Gpu, w: &reference::MhaWeights) -> Result<Self> {
+        let d = w.d;
+        Ok(MhaWeights {
+            d,
+            heads: w.heads,
+            in_proj_weight: gpu.upload(&to_f32(&w.in_proj_weight), &[3 * d, d])?,
+            in_proj_bias: gpu.upload(&to_f32(&w.in_proj_bias), &[3 * d])?,
+            out_proj_weight: gpu.upload(&to_f32(&w.out_proj_weight), &[d, d])?,
+            out_proj_bias: gpu.upload(&to_f32(&w.out_proj_bias), &[d])?,
+        })
+    }
+
+    /// Zero-filled weights of width `d` (also the shape of the gradients).
+    pub fn zeros(gpu: &Gpu, d: usize, heads: usize) -> Result<Self> {
+        check_heads(d, heads)?;
+        Ok(MhaWeights {
+            d,
+            heads,
+            in_proj_weight: gpu.zeros(&[3 * d, d], DType::F32)?,
+            in_proj_bias: gpu.zeros(&[3 * d], DType::F32)?,
+            out_proj_weight: gpu.zeros(&[d, d], DType::F32)?,
+            out_proj_bias: gpu.zeros(&[d], DType::F32)?,
+        })
+    }
+
+    /// Read back into the reference layout (f64).
+    pub fn download(&self, gpu: &Gpu) -> Result<reference::MhaWeights> {
+        Ok(reference::MhaWeights {
+            d: self.d,
+            heads: self.heads,
+            in_proj_weight: to_f64(&gpu.read::<f32>(&self.in_proj_weight)?),
+            in_proj_bias: to_f64(&gpu.read::<f32>(&self.in_proj_bias)?),
+            out_proj_weight: to_f64(&gpu.read::<f32>(&self.out_proj_weight)?),
+            out_proj_bias: to_f64(&gpu.read::<f32>(&self.out_proj_bias)?),
+        })
+    }
+
+    fn check(&self) -> Result<()> {
+        check_heads(self.d, self.heads)?;
+        let d = self.d;
+        let want: [(&Tensor, &[usize], &str); 4] = [
+            (&self.in_proj_weight, &[3 * d, d], "in_proj_weight"),
+            (&self.in_proj_bias, &[3 * d], "in_proj_bias"),
+            (&self.out_proj_weight, &[d, d], "out_proj.weight"),
+            (&self.out_proj_bias, &[d], "out_proj.bias"),
+        ];
+        for (t, shape, name) in want {
+            if t.shape() != shape || t.dtype() != DType::F32 {
+                return Err(Error::Invalid(format!(
+                    "mha: {name} is {:?} {:?}, expected {shape:?} f32",
+                    t.shape(),
+                    t.dtype()
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn check_heads(d: usize, heads: usize) -> Result<()> {
+    if heads == 0 || !d.is_multiple_of(heads) {
+        return Err(Error::Invalid(format!(
+            "mha: {heads} heads do not divide width {d}"
+        )));
+    }
+    Ok(())
+}
+
+/// Training and kernel options of one attention call.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct MhaOptions {
+    /// Dropout on the attention weights (training only); the backward needs the same value.
+    pub dropout: Option<AttnDropout>,
+    /// Queries per block; `None` picks the largest block within the scratch budget.
+    pub block_rows: Option<usize>,
+    /// Force a matrix-product kernel (tests, benchmarks); `None` picks the adapter's best.
+    pub variant: Option<Variant>,
+}
+
+/// What [`mha_backward`] needs from [`mha_forward`].
+#[derive(Clone, Debug)]
+pub struct MhaCache {
+    /// The packed projection `P = [Q | K | V]`, `[N, 3d]`.
+    pub qkv: Tensor,
+    /// The concatenated head outputs `O`, `[N, d]`.
+    pub heads_out: Tensor,
+    /// Logsumexp of each scaled score row, `[heads, N]`.
+    pub lse: Tensor,
+}
+
+/// Where [`mha_backward`] writes.
+#[derive(Clone, Copy, Debug)]
+pub struct MhaGradients<'a> {
+    /// `dL/dX`, `[N, d]`; `None` when the input needs no gradient.
+    pub dx: Option<&'a Tensor>,
+    /// Weight gradients, same shapes as the weights.
+    pub weights: &'a MhaWeights,
+    /// Add to the existing values (of `dx` too) instead of overwriting them.
+    pub accumulate: bool,
+}
+
+/// Floating-point operations of one forward: projections `8 N d^2`, scores and values `4 N^2 d`.
+pub fn forward_flops(n: usize, d: usize) -> f64 {
+    let (n, d) = (n as f64, d as f64);
+    8.0 * n * d * d + 4.0 * n * n * d
+}
+
+/// Floating-point operations of one backward as executed: projections `16 N d^2`, and five
+/// `N^2 d` products per head block (recomputed scores, `dA'`, `dQ`, `dK`, `dV`), `10 N^2 d`.
+pub fn backward_flops(n: usize, d: usize) -> f64 {
+    let (n, d) = (n as f64, d as f64);
+    16.0 * n * d * d + 10.0 * n * n * d
+}
+
+/// Shapes and per-call constants shared by the forward and the backward.
+struct Plan {
+    n: usize,
+    d: usize,
+    heads: usize,
+    hd: usize,
+    block: usize,
+    variant: Option<Variant>,
+    dropout: Option<AttnDropout>,
+}
+
+impl Plan {
+    fn new(gpu: &Gpu, w: &MhaWeights, x: &Tensor, opts: &MhaOptions) -> Result<Plan> {
+        w.check()?;
+        let d = w.d;
+        let n = match x.shape() {
+            &[n, c] if c == d && x.dtype() == DType::F32 => n,
+            s => {
+                return Err(Error::Invalid(format!(
+                    "mha: x is {s:?} {:?}, expected [N, {d}] f32",
+                    x.dtype()
+                )))
+            }
+        };
+        if let Some(drop) = &opts.dropout {
+            drop.check()?;
+        }
+        let budget = if gpu.is_cpu() {
+            CPU_SCRATCH
+        } else {
+            GPU_SCRATCH
+        }
+        .min(gpu.caps().max_storage_binding as usize);
+        let block = opts
+            .block_rows
+            .unwrap_or(budget / (4 * n.max(1)))
+            .clamp(1, n.max(1));
+        Ok(Plan {
+            n,
+            d,
+            heads: w.heads,
+            hd: d / w.heads,
+            block,
+            variant: opts.variant,
+            dropout: opts.dropout,
+        })
+    }
+
+    /// `(first row, rows)` of every query block.
+    fn blocks(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        (0..self.n)
+            .step_by(self.block)
+            .map(|s| (s, self.block.min(self.n - s)))
+    }
+
+    fn params(&self, u: [u32; 6]) -> Params {
+        let drop = self.dropout.unwrap_or(AttnDropout { p: 0.0, seed: 0 });
+        Params {
+            u,
+            threshold: drop.threshold(),
+            seed: drop.seed,
+            scale: 1.0 / (self.hd as f32).sqrt(),
+            keep_scale: drop.keep_scale(),
+            _pad: [0; 2],
+        }
+    }
+
+    fn spec<'a>(
+        &self,
+        ta: Trans,
+        tb: Trans,
+        bias: Option<&'a Tensor>,
+        beta: f32,
+    ) -> MatmulSpec<'a> {
+        MatmulSpec {
+            ta,
+            tb,
+            bias,
+            beta,
+            variant: self.variant,
+        }
+    }
+
+    /// K_h and V_h of every head as contiguous `[N, hd]` tensors.
+    fn split_kv(&self, r: &mut Recorder<'_>, qkv: &Tensor) -> Result<Vec<(Tensor, Tensor)>> {
+        let gpu = r.gpu();
+        let mut kv = Vec::with_capacity(self.heads);
+        for h in 0..self.heads {
+            let k = gpu.empty(&[self.n, self.hd], DType::F32)?;
+            let v = gpu.empty(&[self.n, self.hd], DType::F32)?;
+            for (part, t) in [(1, &k), (2, &v)] {
+                let slice = Slice {
+                    rows: self.n,
+                    width: self.hd,
+                    src_stride: 3 * self.d,
+                    src_offset: part * self.d + h * self.hd,
+                    dst_stride: self.hd,
+                    dst_offset: 0,
+                };
+                copy_columns(r, qkv, t, slice)?;
+            }
+            kv.push((k, v));
+        }
+        Ok(kv)
+    }
+
+    /// The slice of `rows` rows from `row0` of head `h`'s columns in a `[N, width]` matrix.
+    fn head_rows(&self, width: usize, part: usize, h: usize, row0: usize, rows: usize) -> Slice {
+        Slice {
+            rows,
+            width: self.hd,
+            src_stride: width,
+            src_offset: row0 * width + part * self.d + h * self.hd,
+            dst_stride: self.hd,
+            dst_offset: 0,
+        }
+    }
+}
+
+/// A strided 2-D copy (`copy_columns` in the shader).
+#[derive(Clone, Copy, Debug)]
+struct Slice {
+    rows: usize,
+    width: usize,
+    src_stride: usize,
+    src_offset: usize,
+    dst_stride: usize,
+    dst_offset: usize,
+}
+
+impl Slice {
+    /// The same slice with source and destination swapped (to put a block back).
+    fn reversed(self) -> Slice {
+        Slice {
+            src_stride: self.dst_stride,
+            src_offset: self.dst_offset,
+            dst_stride: self.src_stride,
+            dst_offset: self.src_offset,
+            ..self
+        }
+    }
+}
+
+fn u32_of(x: usize, what: &str) -> Result<u32> {
+    u32::try_from(x).map_err(|_| Error::Invalid(format!("mha: {what} = {x} exceeds 32 bits")))
+}
+
+fn copy_columns(r: &mut Recorder<'_>, src: &Tensor, dst: &Tensor, s: Slice) -> Result<()> {
+    let count = u32_of(s.rows * s.width, "slice size")?;
+    let u = [
+        s.rows,
+        s.width,
+        s.src_stride,
+        s.src_offset,
+        s.dst_stride,
+        s.dst_offset,
+    ];
+    let mut p = [0u32; 6];
+    for (a, b) in p.iter_mut().zip(u) {
+        *a = u32_of(b, "slice offset")?;
+    }
+    let params = Params {
+        u: p,
+        ..Params::default()
+    };
+    r.dispatch(
+        &COPY,
+        &[],
+        &params,
+        &[dst.bind(), dst.bind(), src.bind()],
+        count,
+    )
+}
+
+/// Per-block device scratch for one block height.
+struct Scratch {
+    rows: usize,
+    /// Scores, then weights: `[rows, N]`.
+    scores: Tensor,
+    /// `dA'`, then `dS` (backward only): `[rows, N]`.
+    dscores: Option<Tensor>,
+    /// Q block, `[rows, hd]`.
+    q: Tensor,
+    /// O block (forward) or dO block (backward), `[rows, hd]`.
+    o: Tensor,
+    /// dQ block (backward only), `[rows, hd]`.
+    dq: Option<Tensor>,
+}
+
+impl Scratch {
+    fn new(gpu: &Gpu, plan: &Plan, rows: usize, backward: bool) -> Result<Scratch> {
+        let block = |w| gpu.empty(&[rows, w], DType::F32);
+        Ok(Scratch {
+            rows,
+            scores: block(plan.n)?,
+            dscores: backward.then(|| block(plan.n)).transpose()?,
+            q: block(plan.hd)?,
+            o: block(plan.hd)?,
+            dq: backward.then(|| block(plan.hd)).transpose()?,
+        })
+    }
+
+    /// `self` if it has `rows` rows, else a fresh one (only the last block differs).
+    fn fit(self, gpu: &Gpu, plan: &Plan, rows: usize) -> Result<Scratch> {
+        if self.rows == rows {
+            Ok(self)
+        } else {
+            Scratch::new(gpu, plan, rows, self.dq.is_some())
+        }
+    }
+}
+
+/// Record the self-attention forward `y = MHA(x)` (`x`, `y` `[N, d]`) and return what the
+/// backward needs. With `opts.dropout` the attention weights are dropped as [`AttnDropout`] says.
+pub fn mha_forward(
+    r: &mut Recorder<'_>,
+    w: &MhaWeights,
+    x: &Tensor,
+    y: &Tensor,
+    opts: &MhaOptions,
+) -> Result<MhaCache> {
+    let gpu = r.gpu();
+    let plan = Plan::new(gpu, w, x, opts)?;
+    let (n, d) = (plan.n, plan.d);
+    let qkv = gpu.empty(&[n, 3 * d], DType::F32)?;
+    let spec = plan.spec(Trans::No, Trans::Yes, Some(&w.in_proj_bias), 0.0);
+    matmul::matmul(r, x, &w.in_proj_weight, &qkv, spec)?;
+    let cache = MhaCache {
+        qkv,
+        heads_out: gpu.empty(&[n, d], DType::F32)?,
+        lse: gpu.empty(&[plan.heads, n], DType::F32)?,
+    };
+    attend(r, &plan, &cache)?;
+    let spec = plan.spec(Trans::No, Trans::Yes, Some(&w.out_proj_bias), 0.0);
+    matmul::matmul(r, &cache.heads_out, &w.out_proj_weight, y, spec)?;
+    Ok(cache)
+}
+
+/// `O = [softmax(Q_h K_h^T scale) m V_h]_h` block by block, with the logsumexp of every row.
+fn attend(r: &mut Recorder<'_>, plan: &Plan, cache: &MhaCache) -> Result<()> {
+    let gpu = r.gpu();
+    let kv = plan.split_kv(r, &cache.qkv)?;
+    let mut s = Scratch::new(gpu, plan, plan.block, false)?;
+    for (row0, rows) in plan.blocks() {
+        s = s.fit(gpu, plan, rows)?;
+        for (h, (k, v)) in kv.iter().enumerate() {
+            copy_columns(
+                r,
+                &cache.qkv,
+                &s.q,
+                plan.head_rows(3 * plan.d, 0, h, row0, rows),
+            )?;
+            let nt = plan.spec(Trans::No, Trans::Yes, None, 0.0);
+            matmul::matmul(r, &s.q, k, &s.scores, nt)?;
+            let params = plan.params([rows as u32, plan.n as u32, row0 as u32, h as u32, 0, 0]);
+            r.dispatch(
+                &SOFTMAX,
+                &[],
+                &params,
+                &[s.scores.bind(), cache.lse.bind()],
+                rows as u32,
+            )?;
+            let nn = plan.spec(Trans::No, Trans::No, None, 0.0);
+            matmul::matmul(r, &s.scores, v, &s.o, nn)?;
+            let back = plan.head_rows(plan.d, 0, h, row0, rows).reversed();
+            copy_columns(r, &s.o, &cache.heads_out, back)?;
+        }
+    }
+    Ok(())
+}
+
+/// Record the self-attention backward from `dy` (`[N, d]`): `dL/dX` and every weight gradient.
+/// `x`, `opts` (its dropout seed above all) and `cache` must be the forward's.
+pub fn mha_backward(
+    r: &mut Recorder<'_>,
+    w: &MhaWeights,
+    x: &Tensor,
+    cache: &MhaCache,
+    dy: &Tensor,
+    grads: &MhaGradients<'_>,
+    opts: &MhaOptions,
+) -> Result<()> {
+    let gpu = r.gpu();
+    let plan = Plan::new(gpu, w, x, opts)?;
+    grads.weights.check()?;
+    if grads.weights.d != plan.d {
+        return Err(Error::Invalid(format!(
+            "mha: gradients of width {} for weights of width {}",
+            grads.weights.d, plan.d
+        )));
+    }
+    let (n, d) = (plan.n, plan.d);
+    let g = grads.weights;
+    let beta = if grads.accumulate { 1.0 } else { 0.0 };
+    // Out projection: dO = dy W_o, dW_o (+)= dy^T O, db_o (+)= column sums of dy.
+    let d_heads = gpu.empty(&[n, d], DType::F32)?;
+    let nn = plan.spec(Trans::No, Trans::No, None, 0.0);
+    matmul::matmul(r, dy, &w.out_proj_weight, &d_heads, nn)?;
+    let tn = plan.spec(Trans::Yes, Trans::No, None, beta);
+    matmul::matmul(r, dy, &cache.heads_out, &g.out_proj_weight, tn)?;
+    matmul::column_sums(r, dy, &g.out_proj_bias, beta)?;
+
+    let dqkv = gpu.empty(&[n, 3 * d], DType::F32)?;
+    attend_backward(r, &plan, cache, &d_heads, &dqkv)?;
+
+    // In projection: dX (+)= dP W_in, dW_in (+)= dP^T X, db_in (+)= column sums of dP.
+    if let Some(dx) = grads.dx {
+        let spec = plan.spec(Trans::No, Trans::No, None, beta);
+        matmul::matmul(r, &dqkv, &w.in_proj_weight, dx, spec)?;
+    }
+    let tn = plan.spec(Trans::Yes, Trans::No, None, beta);
+    matmul::matmul(r, &dqkv, x, &g.in_proj_weight, tn)?;
+    matmul::column_sums(r, &dqkv, &g.in_proj_bias, beta)
+}
+
+/// `dP = [dQ | dK | dV]` (`[N, 3d]`) from `dO` (`[N, d]`), recomputing every block's weights.
+fn attend_backward(
+    r: &mut Recorder<'_>,
+    plan: &Plan,
+    cache: &MhaCache,
+    d_heads: &Tensor,
+    dqkv: &Tensor,
+) -> Result<()> {
+    let gpu = r.gpu();
+    let (n, d, hd) = (plan.n, plan.d, plan.hd);
+    // D_i = rowsum(dO_i * O_i) per head.
+    let delta = gpu.empty(&[plan.heads, n], DType::F32)?;
+    let params = plan.params([n as u32, d as u32, hd as u32, plan.heads as u32, 0, 0]);
+    r.dispatch(
+        &DELTA,
+        &[],
+        &params,
+        &[
+            delta.bind(),
+            delta.bind(),
+            d_heads.bind(),
+            cache.heads_out.bind(),
+        ],
+        u32_of(n * plan.heads, "tokens x heads")?,
+    )?;
+    let kv = plan.split_kv(r, &cache.qkv)?;
+    let dkv: Vec<(Tensor, Tensor)> = (0..plan.heads)
+        .map(|_| {
+            Ok((
+                gpu.empty(&[n, hd], DType::F32)?,
+                gpu.empty(&[n, hd], DType::F32)?,
+            ))
+        })
+        .collect::<Result<_>>()?;
+    let mut s = Scratch::new(gpu, plan, plan.block, true)?;
+    for (row0, rows) in plan.blocks() {
+        s = s.fit(gpu, plan, rows)?;
+        for (h, ((k, v), (dk, dv))) in kv.iter().zip(&dkv).enumerate() {
+            let block = Block {
+                row0,
+                rows,
+                head: h,
+                inputs: [&cache.qkv, d_heads, &cache.lse, &delta],
+                head_tensors: [k, v, dk, dv],
+            };
+            block_backward(r, plan, &s, &block)?;
+            let back = plan.head_rows(3 * d, 0, h, row0, rows).reversed();
+            copy_columns(r, s.dq.as_ref().expect("backward scratch"), dqkv, back)?;
+        }
+    }
+    for (h, (dk, dv)) in dkv.iter().enumerate() {
+        for (part, t) in [(1, dk), (2, dv)] {
+            let back = plan.head_rows(3 * d, part, h, 0, n).reversed();
+            copy_columns(r, t, dqkv, back)?;
+        }
+    }
+    Ok(())
+}
+
+/// One (query block, head) of the backward.
+struct Block<'a> {
+    row0: usize,
+    rows: usize,
+    head: usize,
+    /// The packed projection, dO, the logsumexp and D.
+    inputs: [&'a Tensor; 4],
+    /// K_h, V_h, and the dK_h, dV_h accumulators.
+    head_tensors: [&'a Tensor; 4],
+}
+
+/// Recompute the block's scores, `dA' = dO V^T`, the element-wise step to `dS` and the weights,
+/// then `dQ_blk = dS K`, `dK (+)= dS^T Q`, `dV (+)= (P m)^T dO`. The first block overwrites
+/// dK and dV, later ones add to them in block order, so the sums are deterministic.
+fn block_backward(r: &mut Recorder<'_>, plan: &Plan, s: &Scratch, b: &Block<'_>) -> Result<()> {
+    let d = plan.d;
+    let [qkv, d_heads, lse, delta] = b.inputs;
+    let [k, v, dk, dv] = b.head_tensors;
+    let ds = s.dscores.as_ref().expect("backward scratch");
+    let dq = s.dq.as_ref().expect("backward scratch");
+    let (row0, rows, h) = (b.row0, b.rows, b.head);
+    copy_columns(r, qkv, &s.q, plan.head_rows(3 * d, 0, h, row0, rows))?;
+    copy_columns(r, d_heads, &s.o, plan.head_rows(d, 0, h, row0, rows))?;
+    let nt = plan.spec(Trans::No, Trans::Yes, None, 0.0);
+    matmul::matmul(r, &s.q, k, &s.scores, nt)?;
+    matmul::matmul(r, &s.o, v, ds, nt)?;
+    let params = plan.params([rows as u32, plan.n as u32, row0 as u32, h as u32, 0, 0]);
+    r.dispatch(
+        &SOFTMAX_BWD,
+        &[],
+        &params,
+        &[s.scores.bind(), ds.bind(), lse.bind(), delta.bind()],
+        rows as u32,
+    )?;
+    matmul::matmul(r, ds, k, dq, plan.spec(Trans::No, Trans::No, None, 0.0))?;
+    let beta = if row0 == 0 { 0.0 } else { 1.0 };
+    let tn = plan.spec(Trans::Yes, Trans::No, None, beta);
+    matmul::matmul(r, ds, &s.q, dk, tn)?;
+    matmul::matmul(r, &s.scores, &s.o, dv, tn)
+}

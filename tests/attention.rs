@@ -1,0 +1,278 @@
+//! Multi-head self-attention on the GPU against the f64 reference of `cpu::attention`: forward
+//! output and every gradient (dX, in_proj weight and bias, out_proj weight and bias) at awkward
+//! token counts and widths, several query blocks with a ragged last one, the streaming path at
+//! 2,000 tokens, the attention-weight dropout mask shared with the host, every matrix-product
+//! kernel, accumulation and bit-exact reproducibility. Outputs are poisoned with NaN first.
+
+mod common;
+
+use aegis::cpu::attention::{self as reference, HEADS};
+use aegis::gpu::DType;
+use aegis::ops::attention::{self as mha, AttnDropout, MhaGradients, MhaOptions, MhaWeights};
+use aegis::ops::elementwise;
+use aegis::ops::matmul::Variant;
+use aegis::rng::Rng;
+use aegis::{Gpu, Tensor};
+
+const REL: f32 = 1e-3;
+const ABS: f32 = 1e-4;
+
+/// One attention problem on the host: inputs, upstream gradient and the reference results.
+struct Case {
+    n: usize,
+    d: usize,
+    x: Vec<f64>,
+    dy: Vec<f64>,
+    w: reference::MhaWeights,
+    mask: Option<Vec<f64>>,
+    dropout: Option<AttnDropout>,
+}
+
+fn uniform64(rng: &mut Rng, len: usize, scale: f64) -> Vec<f64> {
+    (0..len).map(|_| scale * (2.0 * rng.f64() - 1.0)).collect()
+}
+
+impl Case {
+    fn new(seed: u64, n: usize, d: usize, dropout: Option<AttnDropout>) -> Case {
+        let mut rng = Rng::new(seed);
+        let mut w = reference::MhaWeights::zeros(d, HEADS);
+        // Weights of PyTorch's init scale keep the scores O(1), so softmax rows are not one-hot.
+        let s = (3.0 / d as f64).sqrt();
+        w.in_proj_weight = uniform64(&mut rng, 3 * d * d, s);
+        w.in_proj_bias = uniform64(&mut rng, 3 * d, 0.5);
+        w.out_proj_weight = uniform64(&mut rng, d * d, s);
+        w.out_proj_bias = uniform64(&mut rng, d, 0.5);
+        // Round everything to f32 once so both sides see the same inputs.
+        let round = |v: Vec<f64>| v.iter().map(|&x| f64::from(x as f32)).collect::<Vec<_>>();
+        for (_, t) in w.tensors_mut() {
+            *t = round(std::mem::take(t));
+        }
+        Case {
+            n,
+            d,
+            x: round(uniform64(&mut rng, n * d, 1.0)),
+            dy: round(uniform64(&mut rng, n * d, 1.0)),
+            mask: dropout.map(|p| p.mask(HEADS, n)),
+            w,
+            dropout,
+        }
+    }
+
+    fn label(&self, what: &str, opts: &MhaOptions) -> String {
+        format!(
+            "mha n={} d={} block={:?} variant={:?} dropout={:?}: {what}",
+            self.n, self.d, opts.block_rows, opts.variant, self.dropout
+        )
+    }
+}
+
+fn f32s(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
+}
+
+fn poisoned(gpu: &Gpu, r: &mut aegis::gpu::Recorder<'_>, shape: &[usize]) -> Tensor {
+    let t = gpu.empty(shape, DType::F32).unwrap();
+    elementwise::fill(r, &t, f32::NAN).unwrap();
+    t
+}
+
+/// GPU results of one forward and backward.
+struct Got {
+    y: Vec<f32>,
+    dx: Vec<f32>,
+    grads: reference::MhaWeights,
+}
+
+fn run_gpu(gpu: &Gpu, case: &Case, opts: &MhaOptions) -> Got {
+    let (n, d) = (case.n, case.d);
+    let w = MhaWeights::upload(gpu, &case.w).unwrap();
+    let x = gpu.upload(&f32s(&case.x), &[n, d]).unwrap();
+    let dy = gpu.upload(&f32s(&case.dy), &[n, d]).unwrap();
+    let g = MhaWeights::zeros(gpu, d, HEADS).unwrap();
+    let mut r = gpu.recorder("mha test");
+    let y = poisoned(gpu, &mut r, &[n, d]);
+    let dx = poisoned(gpu, &mut r, &[n, d]);
+    for t in [
+        &g.in_proj_weight,
+        &g.in_proj_bias,
+        &g.out_proj_weight,
+        &g.out_proj_bias,
+    ] {
+        elementwise::fill(&mut r, t, f32::NAN).unwrap();
+    }
+    let cache = mha::mha_forward(&mut r, &w, &x, &y, opts).unwrap();
+    let grads = MhaGradients {
+        dx: Some(&dx),
+        weights: &g,
+        accumulate: false,
+    };
+    mha::mha_backward(&mut r, &w, &x, &cache, &dy, &grads, opts).unwrap();
+    r.submit().unwrap();
+    Got {
+        y: gpu.read::<f32>(&y).unwrap(),
+        dx: gpu.read::<f32>(&dx).unwrap(),
+        grads: g.download(gpu).unwrap(),
+    }
+}
+
+/// Compare the GPU forward and backward of `case` under `opts` with the reference.
+fn check(gpu: &Gpu, case: &Case, opts: &MhaOptions) {
+    let got = run_gpu(gpu, case, opts);
+    let mask = case.mask.as_deref();
+    let (y, cache) = reference::mha_fwd(&case.w, &case.x, case.n, mask);
+    let (dx, mut grads) = reference::mha_bwd(&case.w, &case.x, case.n, mask, &cache, &case.dy);
+    common::assert_close(&got.y, &f32s(&y), REL, ABS, &case.label("y", opts));
+    common::assert_close(&got.dx, &f32s(&dx), REL, ABS, &case.label("dx", opts));
+    let mut got_grads = got.grads;
+    for ((name, want), (_, g)) in grads.tensors_mut().into_iter().zip(got_grads.tensors_mut()) {
+        common::assert_close(&f32s(g), &f32s(want), REL, ABS, &case.label(name, opts));
+    }
+}
+
+#[test]
+fn awkward_sizes_match_the_reference_in_one_and_many_blocks() {
+    let gpu = common::gpu();
+    for (i, &(n, d)) in [(1usize, 8usize), (7, 12), (65, 64), (300, 8), (300, 12)]
+        .iter()
+        .enumerate()
+    {
+        let case = Case::new(100 + i as u64, n, d, None);
+        check(&gpu, &case, &MhaOptions::default());
+        // Blocks of 16 queries: several blocks and a ragged last one (except at n = 1).
+        let opts = MhaOptions {
+            block_rows: Some(16),
+            ..MhaOptions::default()
+        };
+        check(&gpu, &case, &opts);
+    }
+}
+
+#[test]
+fn every_matrix_kernel_gives_the_same_attention() {
+    let gpu = common::gpu();
+    let case = Case::new(200, 65, 64, None);
+    for variant in Variant::ALL.into_iter().filter(|v| v.available(&gpu)) {
+        let opts = MhaOptions {
+            block_rows: Some(24),
+            variant: Some(variant),
+            ..MhaOptions::default()
+        };
+        check(&gpu, &case, &opts);
+    }
+    // The portable kernels on a device without optional features (no subgroups at all).
+    let plain = common::gpu_plain();
+    check(&plain, &case, &MhaOptions::default());
+}
+
+#[test]
+fn attention_weight_dropout_matches_the_reference_with_the_host_mask() {
+    let gpu = common::gpu();
+    let dropout = AttnDropout { p: 0.1, seed: 7 };
+    for &(n, d, block) in &[(65usize, 12usize, Some(20usize)), (7, 8, None)] {
+        let case = Case::new(300 + n as u64, n, d, Some(dropout));
+        let opts = MhaOptions {
+            dropout: Some(dropout),
+            block_rows: block,
+            ..MhaOptions::default()
+        };
+        check(&gpu, &case, &opts);
+    }
+}
+
+#[test]
+fn the_dropout_mask_drops_about_p_and_depends_on_every_coordinate() {
+    let drop = AttnDropout { p: 0.1, seed: 3 };
+    let n = 200;
+    let mask = drop.mask(HEADS, n);
+    let dropped = mask.iter().filter(|&&m| m == 0.0).count() as f64 / mask.len() as f64;
+    assert!((dropped - 0.1).abs() < 0.005, "dropped fraction {dropped}");
+    let keep = f64::from(1.0f32 / 0.9);
+    assert!(mask.iter().all(|&m| m == 0.0 || m == keep));
+    // Another seed, head, or swapped (i, j) gives a different pattern.
+    let other = AttnDropout { p: 0.1, seed: 4 }.mask(HEADS, n);
+    assert_ne!(mask, other);
+    let (h0, h1) = (&mask[..n * n], &mask[n * n..2 * n * n]);
+    assert_ne!(h0, h1);
+    let transposed: Vec<f64> = (0..n * n).map(|t| h0[(t % n) * n + t / n]).collect();
+    assert_ne!(h0, &transposed[..]);
+    // p = 0 keeps everything with scale 1.
+    let none = AttnDropout { p: 0.0, seed: 3 }.mask(1, 5);
+    assert!(none.iter().all(|&m| m == 1.0));
+}
+
+#[test]
+fn two_thousand_tokens_stream_through_query_blocks() {
+    let gpu = common::gpu();
+    let case = Case::new(400, 2000, 64, None);
+    // 6 blocks of 384 queries (the last has 80): only a 384 x 2000 score block ever exists.
+    let opts = MhaOptions {
+        block_rows: Some(384),
+        ..MhaOptions::default()
+    };
+    check(&gpu, &case, &opts);
+}
+
+#[test]
+fn accumulation_adds_and_repeated_runs_are_bit_identical() {
+    let gpu = common::gpu();
+    let case = Case::new(500, 65, 12, None);
+    let (n, d) = (case.n, case.d);
+    let opts = MhaOptions {
+        block_rows: Some(16),
+        ..MhaOptions::default()
+    };
+    let w = MhaWeights::upload(&gpu, &case.w).unwrap();
+    let x = gpu.upload(&f32s(&case.x), &[n, d]).unwrap();
+    let dy = gpu.upload(&f32s(&case.dy), &[n, d]).unwrap();
+    let once = run_gpu(&gpu, &case, &opts);
+    let again = run_gpu(&gpu, &case, &opts);
+    assert_eq!(once.dx, again.dx, "dx differs between identical runs");
+    assert_eq!(
+        once.grads, again.grads,
+        "weight gradients differ between runs"
+    );
+
+    // dx starts at 1 and every gradient is added twice.
+    let g = MhaWeights::zeros(&gpu, d, HEADS).unwrap();
+    let dx = gpu.upload(&vec![1.0f32; n * d], &[n, d]).unwrap();
+    let mut r = gpu.recorder("accumulate");
+    let y = gpu.empty(&[n, d], DType::F32).unwrap();
+    let cache = mha::mha_forward(&mut r, &w, &x, &y, &opts).unwrap();
+    let grads = MhaGradients {
+        dx: Some(&dx),
+        weights: &g,
+        accumulate: true,
+    };
+    for _ in 0..2 {
+        mha::mha_backward(&mut r, &w, &x, &cache, &dy, &grads, &opts).unwrap();
+    }
+    r.submit().unwrap();
+    let want_dx: Vec<f32> = once.dx.iter().map(|v| 1.0 + 2.0 * v).collect();
+    common::assert_close(&gpu.read(&dx).unwrap(), &want_dx, 1e-5, 1e-5, "dx");
+    let mut twice = g.download(&gpu).unwrap();
+    let mut base = once.grads;
+    for ((name, t), (_, b)) in twice.tensors_mut().into_iter().zip(base.tensors_mut()) {
+        let want: Vec<f32> = b.iter().map(|v| 2.0 * *v as f32).collect();
+        common::assert_close(&f32s(t), &want, 1e-5, 1e-5, name);
+    }
+}
+
+#[test]
+fn bad_shapes_and_dropout_are_errors() {
+    let gpu = common::gpu();
+    let w = MhaWeights::zeros(&gpu, 8, HEADS).unwrap();
+    let mut r = gpu.recorder("errors");
+    let x = gpu.zeros(&[5, 12], DType::F32).unwrap();
+    let y = gpu.zeros(&[5, 12], DType::F32).unwrap();
+    let opts = MhaOptions::default();
+    assert!(mha::mha_forward(&mut r, &w, &x, &y, &opts).is_err());
+    assert!(MhaWeights::zeros(&gpu, 10, HEADS).is_err());
+    let x = gpu.zeros(&[5, 8], DType::F32).unwrap();
+    let y = gpu.zeros(&[5, 8], DType::F32).unwrap();
+    let bad = MhaOptions {
+        dropout: Some(AttnDropout { p: 1.0, seed: 0 }),
+        ..MhaOptions::default()
+    };
+    assert!(mha::mha_forward(&mut r, &w, &x, &y, &bad).is_err());
+    assert!(mha::mha_forward(&mut r, &w, &x, &y, &opts).is_ok());
+}
