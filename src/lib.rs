@@ -8,6 +8,7 @@
 
 pub mod cpu;
 pub mod data;
+pub mod demo;
 pub mod doctor;
 pub mod error;
 pub mod eval;
@@ -16,6 +17,7 @@ pub mod model;
 pub mod ops;
 pub mod pyramid;
 pub mod rng;
+pub mod train;
 
 pub use error::{Error, Result};
 pub use gpu::{Gpu, GpuOptions, Tensor};

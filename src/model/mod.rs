@@ -10,18 +10,20 @@
 //! # Ok::<(), aegis::Error>(())
 //! ```
 
+pub mod head;
 pub mod init;
 pub mod kernel_points;
 pub mod keys;
+pub mod kpfcnn;
 pub mod params;
 pub mod preset;
 pub mod weights;
 
 pub use init::{init_model, init_weights};
 pub use keys::{encoder_keys, head_keys, kpfcnn_keys, model_keys, trainable_params, KeySpec, Kind};
+pub use params::{DeviceParam, DeviceParams};
 pub use preset::{
     nyu40_to_class, BlockKind, DecoderUnary, EncoderBlock, ModelConfig, Preset, NYU40_CLASSES,
     TAP_BLOCKS,
 };
-pub use params::{DeviceParam, DeviceParams};
 pub use weights::{Meta, Param, Weights};

@@ -99,7 +99,12 @@ pub fn radius_search(
         &SORT_POINTS,
         &[],
         &prep,
-        &[supports.count.bind(), cells.order.bind(), supports.xyz.bind(), sorted.bind()],
+        &[
+            supports.count.bind(),
+            cells.order.bind(),
+            supports.xyz.bind(),
+            sorted.bind(),
+        ],
         supports.cap as u32,
     )?;
     let cloud_runs = gpu.zeros(&[3 * supports.clouds.max(1)], DType::U32)?;

@@ -1,11 +1,15 @@
 //! The `aegis` command line: one module per subcommand.
 
+mod demo;
 mod device;
 mod eval;
+mod extract;
+mod features;
 mod info;
 mod init;
 mod pyramid;
 mod synth;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -19,6 +23,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole job on built-in synthetic rooms: train both stages of the tiny model and print
+    /// recall@1/2/3 beside the "w/o attention" variant, the untrained model and a hand-crafted
+    /// baseline.
+    Demo(demo::Args),
     /// List every Vulkan adapter with its driver, limits and features.
     Devices(device::DevicesArgs),
     /// Self-test the chosen adapter; exits non-zero on any failure.
@@ -27,6 +35,12 @@ enum Command {
     Eval(eval::Args),
     /// Write freshly initialised weights of the whole model (encoder, decoder, head).
     Init(init::Args),
+    /// Descriptors of PLY clouds through the whole model, as float32 [N, D] .npy plus ids.
+    Extract(extract::Args),
+    /// The encoder's taps F2, F4, F5 (and their points) of a cloud, as safetensors.
+    Features(features::Args),
+    /// Train stage 1 (semantic segmentation) or stage 2 (place recognition head).
+    Train(train::Args),
     /// Describe a PLY file: points, fields, colour and labels, bounding box.
     Info(info::Args),
     /// Grid-subsample a cloud on the device and write it in the ScanNetPR PLY layout.
@@ -42,10 +56,14 @@ enum Command {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
+        Command::Demo(a) => demo::run_demo(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Devices(a) => device::devices(a),
         Command::Doctor(a) => device::doctor(a),
         Command::Eval(a) => eval::run(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Init(a) => init::run(a).map(|_| std::process::ExitCode::SUCCESS),
+        Command::Extract(a) => extract::run(a),
+        Command::Features(a) => features::run(a).map(|_| std::process::ExitCode::SUCCESS),
+        Command::Train(a) => train::run(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Info(a) => info::run(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Subsample(a) => pyramid::subsample(a).map(|_| std::process::ExitCode::SUCCESS),
         Command::Pyramid(a) => pyramid::pyramid(a).map(|_| std::process::ExitCode::SUCCESS),

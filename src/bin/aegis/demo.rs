@@ -1,0 +1,71 @@
+//! `aegis demo`: the whole job on built-in synthetic data.
+
+use std::path::PathBuf;
+
+use aegis::demo::{run, DemoConfig};
+
+use crate::device::AdapterArgs;
+use crate::eval::{print_table, recall_json};
+
+/// `aegis demo`
+#[derive(clap::Args)]
+pub struct Args {
+    /// Keep the data, runs and weights here (default: a temporary folder, removed at the end).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Seed of the data, the initialisations and the tuples.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print JSON: {"seconds", "methods": [{"name", "recall": {"1", "2", "3"}}, ...]}.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    adapter: AdapterArgs,
+}
+
+pub fn run_demo(args: &Args) -> anyhow::Result<()> {
+    let gpu = args.adapter.open()?;
+    let (out, temporary) = match &args.out {
+        Some(p) => (p.clone(), false),
+        None => (
+            std::env::temp_dir().join(format!("aegis-demo-{}", std::process::id())),
+            true,
+        ),
+    };
+    let mut cfg = DemoConfig::new(&out);
+    cfg.seed = args.seed;
+    eprintln!(
+        "demo on {} (data and runs in {})",
+        gpu.adapter().name,
+        out.display()
+    );
+    let report = run(&gpu, &cfg);
+    if temporary {
+        let _ = std::fs::remove_dir_all(&out);
+    }
+    let report = report?;
+    if args.json {
+        let methods: Vec<_> = report
+            .methods
+            .iter()
+            .map(|m| {
+                serde_json::json!({ "name": m.name, "recall": recall_json(&m.recall)["recall"] })
+            })
+            .collect();
+        let v = serde_json::json!({ "seconds": report.seconds, "methods": methods });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "ScanNetPR protocol on the synthetic test split: {} queries, {} database entries",
+        report.queries, report.database
+    );
+    let rows: Vec<(&str, aegis::eval::Recall)> = report
+        .methods
+        .iter()
+        .map(|m| (m.name, m.recall.clone()))
+        .collect();
+    print_table(&rows);
+    println!("({:.0} s in all)", report.seconds);
+    Ok(())
+}

@@ -1,0 +1,132 @@
+//! `aegis extract`: descriptors of PLY clouds through the whole model (frozen encoder and head,
+//! inference mode), one cloud at a time, written as a float32 `[N, D]` `.npy` with one id per
+//! line beside it. A file that cannot be read or described is reported and skipped; the run
+//! then exits non-zero unless `--keep-going`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use aegis::data::npy::{write_ids, write_npy_f32};
+use aegis::data::ply::{read_ply, ReadOptions};
+use aegis::data::scannetpr::parse_frame_id;
+use aegis::model::{Preset, Weights};
+use aegis::pyramid::LEVELS;
+use aegis::train::stage2::Embedder;
+use anyhow::Context;
+
+use crate::device::AdapterArgs;
+
+/// `aegis extract`
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Model weights (safetensors with the encoder and the head, e.g. a stage-2 run's
+    /// model.safetensors).
+    #[arg(long)]
+    weights: PathBuf,
+    /// Input clouds (PLY).
+    #[arg(long, required = true, num_args = 1..)]
+    input: Vec<PathBuf>,
+    /// Output descriptors, float32 [N, D] in NumPy format.
+    #[arg(long)]
+    out: PathBuf,
+    /// Ids of the rows, one per line (default: the output with the extension `ids.txt`).
+    /// ScanNetPR files get `sceneXXXX_YY/<fid>`, others their path.
+    #[arg(long)]
+    ids: Option<PathBuf>,
+    /// Neighbour limits per level, e.g. 40,40,60,60,60 (default: the weights' own, else none).
+    #[arg(long, value_delimiter = ',')]
+    limits: Option<Vec<usize>>,
+    /// Preset, when the weights do not name one.
+    #[arg(long)]
+    preset: Option<Preset>,
+    /// Exit with success even when some inputs were skipped.
+    #[arg(long)]
+    keep_going: bool,
+    /// Drop points with NaN or infinite coordinates instead of rejecting the file.
+    #[arg(long)]
+    drop_invalid: bool,
+    #[command(flatten)]
+    adapter: AdapterArgs,
+}
+
+/// The id of an input: `sceneXXXX_YY/<fid>` for a ScanNetPR keyframe file, else its path.
+fn cloud_id(path: &Path) -> String {
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    let scene = name.get(..12).unwrap_or("");
+    match parse_frame_id(scene, name) {
+        Some(fid) if scene.starts_with("scene") => format!("{scene}/{fid}"),
+        _ => path.display().to_string(),
+    }
+}
+
+fn limits(args: &Args) -> anyhow::Result<Option<[usize; LEVELS]>> {
+    args.limits
+        .as_ref()
+        .map(|v| {
+            if v.len() != LEVELS || v.contains(&0) {
+                anyhow::bail!("--limits takes {LEVELS} positive numbers, e.g. 40,40,60,60,60");
+            }
+            Ok(std::array::from_fn(|i| v[i]))
+        })
+        .transpose()
+}
+
+/// Runs `aegis extract`.
+pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
+    let gpu = args.adapter.open()?;
+    let weights = Weights::load(&args.weights)
+        .with_context(|| format!("reading the weights {}", args.weights.display()))?;
+    let model = Embedder::new(&gpu, &weights, args.preset, limits(args)?)?;
+    let dim = model.config().descriptor_dim;
+    let opts = ReadOptions {
+        drop_invalid: args.drop_invalid,
+    };
+    let bar = indicatif::ProgressBar::new(args.input.len() as u64);
+    let start = Instant::now();
+    let (mut values, mut ids, mut failed) = (Vec::new(), Vec::new(), Vec::new());
+    for path in &args.input {
+        let described = read_ply(path, &opts).and_then(|c| model.describe(&gpu, &c));
+        match described {
+            Ok(d) => {
+                values.extend(d);
+                ids.push(cloud_id(path));
+            }
+            Err(e) => {
+                bar.suspend(|| eprintln!("skipped {}: {e}", path.display()));
+                failed.push(path.clone());
+            }
+        }
+        bar.inc(1);
+        bar.set_message(format!(
+            "{:.1} clouds/s",
+            bar.position() as f64 / start.elapsed().as_secs_f64().max(1e-9)
+        ));
+    }
+    bar.finish_and_clear();
+    write_npy_f32(&args.out, ids.len(), dim, &values)?;
+    let ids_path = args
+        .ids
+        .clone()
+        .unwrap_or_else(|| args.out.with_extension("ids.txt"));
+    write_ids(&ids_path, &ids)?;
+    eprintln!(
+        "{} descriptors of {dim} values in {:.1} s: {} and {}",
+        ids.len(),
+        start.elapsed().as_secs_f64(),
+        args.out.display(),
+        ids_path.display()
+    );
+    if failed.is_empty() {
+        return Ok(ExitCode::SUCCESS);
+    }
+    eprintln!("{} input(s) skipped:", failed.len());
+    for f in &failed {
+        eprintln!("  {}", f.display());
+    }
+    Ok(if args.keep_going {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}

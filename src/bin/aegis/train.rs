@@ -1,0 +1,164 @@
+//! `aegis train`: stage 1 (semantic segmentation of KP-FCNN) or stage 2 (the place-recognition
+//! head on the frozen encoder) on a ScanNetPR root, into a run folder with `log.jsonl`,
+//! `model.safetensors` and a checkpoint that `--resume` continues from.
+
+use std::path::PathBuf;
+
+use aegis::model::weights::parse_limits;
+use aegis::model::Preset;
+use aegis::pyramid::LEVELS;
+use aegis::train::stage1::{self, Stage1Config};
+use anyhow::{bail, Context};
+
+use crate::device::AdapterArgs;
+
+/// Train stage 1 (segmentation) or stage 2 (place recognition) of AEGIS-Net.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// 1: KP-FCNN semantic segmentation (SGD); 2: the attention head on the frozen encoder.
+    #[arg(long)]
+    pub stage: u8,
+    /// ScanNetPR root (the train split trains, the val split validates).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Model size: "paper" or "tiny".
+    #[arg(long, default_value = "paper")]
+    pub preset: Preset,
+    /// Run folder: log.jsonl, model.safetensors, checkpoint.safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Total epochs (a resumed run counts the epochs already done).
+    #[arg(long, default_value_t = 1)]
+    pub epochs: u64,
+    /// Clouds per batch.
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Initial weights (safetensors); default: a fresh initialisation from --seed.
+    #[arg(long, value_name = "W")]
+    pub init: Option<PathBuf>,
+    /// Continue from the run folder's checkpoint (a new run when there is none).
+    #[arg(long)]
+    pub resume: bool,
+    /// Neighbour limits per level, "a,b,c,d,e"; default: the calibration beside the data, else
+    /// one made now on a sample of the training clouds (and saved beside the data).
+    #[arg(long, value_name = "A,B,C,D,E")]
+    pub limits: Option<String>,
+    /// Also write a checkpoint every this many steps (one is always written per epoch).
+    #[arg(long, value_name = "S")]
+    pub checkpoint_every: Option<u64>,
+    /// Seed of the initialisation, the data order and the point caps.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Points per cloud at most (seeded random subsampling); default: the preset's cap.
+    #[arg(long, value_name = "N")]
+    pub max_points: Option<usize>,
+    /// Validate on at most this many clouds of the val split per epoch; default: all.
+    #[arg(long, value_name = "N")]
+    pub val_clouds: Option<usize>,
+    /// Stage 2: train the "w/o attention" head (the paper's ablation) instead.
+    #[arg(long)]
+    pub no_attention: bool,
+    /// Stage 2: the rule for the other negative n*: `paper` (a room different from the anchor's
+    /// and every negative's) or `reference` (the authors' code: the anchor's own room).
+    #[arg(long, default_value = "paper")]
+    pub other_negative: aegis::train::stage2::OtherNegative,
+    /// Stage 2: tuples per epoch at most (default: one per anchor).
+    #[arg(long, value_name = "N")]
+    pub max_tuples: Option<usize>,
+    #[command(flatten)]
+    pub adapter: AdapterArgs,
+}
+
+/// Parses `--limits`.
+pub fn limits(text: Option<&str>) -> anyhow::Result<Option<[usize; LEVELS]>> {
+    text.map(|s| {
+        parse_limits(s)
+            .filter(|l| l.iter().all(|&v| v > 0))
+            .with_context(|| format!("--limits {s:?}: expected five positive counts a,b,c,d,e"))
+    })
+    .transpose()
+}
+
+/// Runs `aegis train`.
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    match args.stage {
+        1 => stage1_entry(args),
+        2 => stage2_entry(args),
+        s => bail!("--stage {s}: there are two stages, 1 (segmentation) and 2 (place recognition)"),
+    }
+}
+
+fn stage1_entry(args: &Args) -> anyhow::Result<()> {
+    let gpu = args.adapter.open()?;
+    let cfg = Stage1Config {
+        epochs: args.epochs,
+        batch: args.batch,
+        init: args.init.clone(),
+        resume: args.resume,
+        limits: limits(args.limits.as_deref())?,
+        checkpoint_every: args.checkpoint_every,
+        seed: args.seed,
+        max_points: args.max_points,
+        val_clouds: args.val_clouds,
+        progress: true,
+        ..Stage1Config::new(&args.data, args.preset, &args.out)
+    };
+    eprintln!(
+        "stage 1: preset {}, {} epochs, batch {}, on {}",
+        cfg.preset,
+        cfg.epochs,
+        cfg.batch,
+        gpu.adapter().name
+    );
+    let records = stage1::run(&gpu, &cfg)
+        .with_context(|| format!("stage-1 training into {}", args.out.display()))?;
+    match records.last() {
+        Some(r) => eprintln!(
+            "done: epoch {}, val accuracy {:.1}%, val mIoU {:.1}%; weights in {}",
+            r.epoch,
+            100.0 * r.val_accuracy,
+            100.0 * r.val_miou,
+            args.out.join(aegis::train::MODEL_FILE).display()
+        ),
+        None => eprintln!("nothing to do: {} epochs are done", cfg.epochs),
+    }
+    Ok(())
+}
+
+/// Stage 2: the head on the frozen encoder of `--init` (SPEC.md 5).
+fn stage2_entry(args: &Args) -> anyhow::Result<()> {
+    let gpu = args.adapter.open()?;
+    let init = args
+        .init
+        .clone()
+        .context("stage 2 needs --init STAGE1.safetensors: the trained encoder")?;
+    let opts = aegis::train::stage2::Stage2Options {
+        preset: args.preset,
+        epochs: args.epochs as usize,
+        resume: args.resume,
+        seed: args.seed,
+        limits: limits(args.limits.as_deref())?,
+        max_points: args.max_points,
+        checkpoint_every: args.checkpoint_every,
+        attention: !args.no_attention,
+        other_negative: args.other_negative,
+        max_tuples: args.max_tuples,
+        ..aegis::train::stage2::Stage2Options::new(args.data.clone(), init, args.out.clone())
+    };
+    eprintln!(
+        "stage 2: preset {}, {} epochs, on {}",
+        opts.preset,
+        opts.epochs,
+        gpu.adapter().name
+    );
+    let report = aegis::train::stage2::run(&gpu, &opts)?;
+    if let Some(last) = report.epochs.last() {
+        eprintln!(
+            "epoch {}: val recall@1 {:.2} %; model: {}",
+            last.epoch,
+            last.val_recall1,
+            report.model.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,199 @@
+//! The built-in demo (`aegis demo`): synthetic ScanNetPR, stage 1 and stage 2 of the `tiny`
+//! preset, and the paper's Table 1 under the same protocol for the trained model, the
+//! "w/o attention" variant with the same budget, the untrained model and a hand-crafted
+//! baseline.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::data::ply::{read_ply, ReadOptions};
+use crate::data::scannetpr::{ScanNetPR, SceneSet, Split};
+use crate::data::synth::{generate, SynthConfig};
+use crate::eval::{evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
+use crate::gpu::Gpu;
+use crate::model::{init_model, ModelConfig, Preset, Weights};
+use crate::train::stage1::{self, Stage1Config};
+use crate::train::stage2::{self, Embedder, Stage2Options};
+use crate::Result;
+
+/// How big the demo is. The defaults fit in a few minutes on two CPU cores with lavapipe.
+#[derive(Clone, Debug)]
+pub struct DemoConfig {
+    /// Folder for the data, the runs and the weights.
+    pub out: PathBuf,
+    /// Seed of the data, the initialisations and the tuples.
+    pub seed: u64,
+    /// Synthetic rooms.
+    pub rooms: usize,
+    /// Scans per train/val room.
+    pub scans_per_room: usize,
+    /// Keyframes per scan at most.
+    pub keyframes_per_scan: usize,
+    /// Stage-1 epochs.
+    pub stage1_epochs: u64,
+    /// Stage-2 epochs (each head variant).
+    pub stage2_epochs: usize,
+    /// Stage-2 tuples per epoch at most.
+    pub stage2_tuples: usize,
+    /// Points per cloud at most.
+    pub max_points: usize,
+    /// Show progress bars.
+    pub progress: bool,
+}
+
+impl DemoConfig {
+    /// The default demo in `out`.
+    pub fn new(out: impl Into<PathBuf>) -> DemoConfig {
+        DemoConfig {
+            out: out.into(),
+            seed: 0,
+            rooms: 8,
+            scans_per_room: 2,
+            keyframes_per_scan: 12,
+            stage1_epochs: 3,
+            stage2_epochs: 3,
+            stage2_tuples: 20,
+            max_points: 600,
+            progress: true,
+        }
+    }
+}
+
+/// One row of the table.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct MethodRecall {
+    /// `aegis`, `aegis-no-attention`, `untrained` or `handcrafted`.
+    pub name: &'static str,
+    /// Its result.
+    #[serde(skip)]
+    pub recall: Recall,
+}
+
+/// What the demo measured.
+#[derive(Clone, Debug)]
+pub struct DemoReport {
+    /// Wall time of the whole demo.
+    pub seconds: f64,
+    /// The table rows, in the order above.
+    pub methods: Vec<MethodRecall>,
+    /// Test-split size.
+    pub queries: usize,
+    /// Database size.
+    pub database: usize,
+}
+
+fn say(cfg: &DemoConfig, msg: &str) {
+    if cfg.progress {
+        eprintln!("demo: {msg}");
+    }
+}
+
+/// Descriptors of every frame of `set` by `describe`, evaluated under the protocol.
+fn evaluate_with(
+    set: &SceneSet,
+    dim: usize,
+    progress: bool,
+    mut describe: impl FnMut(&crate::data::Cloud) -> Result<Vec<f32>>,
+) -> Result<Recall> {
+    let bar = if progress {
+        indicatif::ProgressBar::new(set.frames.len() as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut desc = Vec::with_capacity(set.frames.len() * dim);
+    for f in &set.frames {
+        desc.extend(describe(&read_ply(&f.cloud, &ReadOptions::default())?)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    evaluate(&set.keyframes(), &desc, dim)
+}
+
+fn evaluate_weights(gpu: &Gpu, set: &SceneSet, weights: &Path, progress: bool) -> Result<Recall> {
+    let w = Weights::load(weights)?;
+    let embedder = Embedder::new(gpu, &w, Some(Preset::Tiny), None)?;
+    let dim = embedder.config().descriptor_dim;
+    evaluate_with(set, dim, progress, |c| embedder.describe(gpu, c))
+}
+
+/// Run the whole demo.
+pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
+    let t0 = Instant::now();
+    let data = cfg.out.join("data");
+    say(
+        cfg,
+        &format!(
+            "generating {} synthetic rooms in {}",
+            cfg.rooms,
+            data.display()
+        ),
+    );
+    generate(
+        &data,
+        &SynthConfig {
+            rooms: cfg.rooms,
+            scans_per_room: cfg.scans_per_room,
+            keyframes_per_scan: cfg.keyframes_per_scan,
+            seed: cfg.seed,
+        },
+    )?;
+
+    say(cfg, "stage 1: semantic segmentation (tiny KP-FCNN)");
+    let mut s1 = Stage1Config::new(&data, Preset::Tiny, cfg.out.join("stage1"));
+    s1.epochs = cfg.stage1_epochs;
+    s1.max_points = Some(cfg.max_points);
+    s1.seed = cfg.seed;
+    s1.progress = cfg.progress;
+    stage1::run(gpu, &s1)?;
+    let stage1_model = cfg.out.join("stage1").join("model.safetensors");
+
+    let mut runs = Vec::new();
+    for (attention, dir) in [(true, "aegis"), (false, "aegis-no-attention")] {
+        say(cfg, &format!("stage 2: place recognition head ({dir})"));
+        let mut s2 = Stage2Options::new(data.clone(), stage1_model.clone(), cfg.out.join(dir));
+        s2.preset = Preset::Tiny;
+        s2.attention = attention;
+        s2.epochs = cfg.stage2_epochs;
+        s2.seed = cfg.seed;
+        s2.validate_initial = false;
+        s2.max_points = Some(cfg.max_points);
+        s2.max_tuples = Some(cfg.stage2_tuples);
+        s2.progress = cfg.progress;
+        runs.push(stage2::run(gpu, &s2)?.model);
+    }
+
+    // The untrained model: fresh weights of the whole network, with the stage-1 run's limits.
+    let mut untrained = init_model(&ModelConfig::new(Preset::Tiny), cfg.seed);
+    untrained.meta.limits = Weights::load(&stage1_model)?.meta.limits;
+    let untrained_path = cfg.out.join("untrained.safetensors");
+    untrained.save(&untrained_path)?;
+
+    let set = ScanNetPR::open(&data)?.load_split(Split::Test)?;
+    say(
+        cfg,
+        &format!("evaluating on the test split ({} clouds)", set.frames.len()),
+    );
+    let mut methods = Vec::new();
+    for (name, path) in [
+        ("aegis", &runs[0]),
+        ("aegis-no-attention", &runs[1]),
+        ("untrained", &untrained_path),
+    ] {
+        let recall = evaluate_weights(gpu, &set, path, cfg.progress)?;
+        methods.push(MethodRecall { name, recall });
+    }
+    let recall = evaluate_with(&set, HANDCRAFTED_DIM, cfg.progress, |c| {
+        Ok(handcrafted_descriptor(c))
+    })?;
+    methods.push(MethodRecall {
+        name: "handcrafted",
+        recall,
+    });
+    let (queries, database) = (methods[0].recall.queries, methods[0].recall.database);
+    Ok(DemoReport {
+        seconds: t0.elapsed().as_secs_f64(),
+        methods,
+        queries,
+        database,
+    })
+}

@@ -1,0 +1,624 @@
+//! The attention-guided embedding head (SPEC.md 4, KEYS.md 2) on the device, forward and
+//! backward, for one cloud at a time (unbatched, tokens = points).
+//!
+//! With attention (TransPRNet): each tap `F2`, `F4`, `F5` (`[N_i, d_i]`) goes through its own
+//! post-norm block `x = LN(x + Drop(MHA(x)))`, `y = LN(Drop(Linear(Drop(ReLU(Linear(x))))))`
+//! (no residual around the width-changing feed-forward, [`Block::Tap`]); the three results are
+//! concatenated along the tokens (`[N2 + N4 + N5, D]`) and pass one standard post-norm
+//! transformer layer ([`Block::Layer`], residuals around both sub-layers); NetVLAD with its
+//! final linear layer and L2 normalisation gives the `[1, descriptor_dim]` descriptor.
+//!
+//! Without attention (PRNet, the paper's ablation): `F2` and `F4` through Linear + bias +
+//! LeakyReLU(0.1) to `D`, `F5` raw, concatenated, then the same NetVLAD.
+//!
+//! The head reads its weights from, and accumulates its gradients into, a [`DeviceParams`] that
+//! holds [`head_keys`]. The forward returns the descriptor together with every intermediate the
+//! backward needs ([`HeadForward`]); the backward *adds* the weight gradients of one cloud to the
+//! parameters' gradient tensors, so a tuple of clouds sums its gradients between one
+//! [`DeviceParams::zero_grads`] and one optimiser step.
+//!
+//! Dropout (training only): every dropout site draws its mask from a counter-based hash seeded
+//! by [`dropout_seeds`] of the step's seed and the block, so the backward regenerates the masks
+//! and a CPU reference can rebuild them.
+
+use crate::gpu::{DType, Recorder, Tensor};
+use crate::model::{head_keys, DeviceParams, KeySpec, ModelConfig};
+use crate::ops::activation::{self, Dropout};
+use crate::ops::attention::{mha_backward, mha_forward, AttnDropout, MhaCache, MhaGradients};
+use crate::ops::attention::{MhaOptions, MhaWeights};
+use crate::ops::matmul::{self, MatmulSpec, Trans};
+use crate::ops::netvlad::NetVladWeights;
+use crate::ops::netvlad::{netvlad_backward, netvlad_forward, NetVladCache, NetVladGradients};
+use crate::ops::norm::{layer_norm_backward, layer_norm_forward, NormGradients};
+use crate::ops::pool::concat_rows;
+use crate::{Error, Result};
+
+/// Inference (dropout off) or training (dropout on, masks from `seed`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Every dropout is the identity.
+    Eval,
+    /// Dropout with the configured probability; draw a fresh seed per cloud and step.
+    Train {
+        /// Seed of every dropout mask of this forward.
+        seed: u32,
+    },
+}
+
+/// The two kinds of post-norm block of the head.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Block {
+    /// The per-tap `TransformerEncoderBlock`: no residual around the feed-forward.
+    Tap,
+    /// `nn.TransformerEncoderLayer`: residuals around both sub-layers.
+    Layer,
+}
+
+/// The seeds of one block's four dropout sites.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DropoutSeeds {
+    /// On the attention weights ([`AttnDropout`]).
+    pub attn: u32,
+    /// On the attention output, before the residual ([`Dropout`]).
+    pub attn_out: u32,
+    /// After the ReLU.
+    pub hidden: u32,
+    /// On the second linear layer's output.
+    pub ff_out: u32,
+}
+
+/// Wellons' lowbias32 mixer: independent-looking seeds from (seed, block, site).
+fn mix32(v: u32) -> u32 {
+    let mut x = v;
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb_352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846c_a68b);
+    x ^ (x >> 16)
+}
+
+/// The dropout seeds of block `block` (0 `TE_2`, 1 `TE_4`, 2 `TE_5`, 3 `TE.layers.0`) under the
+/// forward seed `seed`.
+pub fn dropout_seeds(seed: u32, block: usize) -> DropoutSeeds {
+    let site = |s: u32| mix32(mix32(seed) ^ mix32((block as u32) * 4 + s + 1));
+    DropoutSeeds {
+        attn: site(0),
+        attn_out: site(1),
+        hidden: site(2),
+        ff_out: site(3),
+    }
+}
+
+/// Key prefixes of the attention variant's blocks, in [`dropout_seeds`] block order.
+pub const BLOCK_PREFIXES: [&str; 4] = ["TE_2", "TE_4", "TE_5", "TE.layers.0"];
+
+/// The head of one model configuration.
+#[derive(Clone, Debug)]
+pub struct Head {
+    cfg: ModelConfig,
+}
+
+/// What one forward produced: the descriptor and what the backward needs.
+#[derive(Debug)]
+pub struct HeadForward {
+    /// The L2-normalised descriptor, `[1, descriptor_dim]`.
+    pub descriptor: Tensor,
+    tokens: Tensor,
+    netvlad: NetVladCache,
+    body: Body,
+}
+
+/// The variant-specific part of a forward.
+#[derive(Debug)]
+enum Body {
+    Attention(Box<AttentionCache>),
+    Plain {
+        taps: [Tensor; 2],
+        outputs: [Tensor; 2],
+        rows: [usize; 3],
+    },
+}
+
+/// The attention variant's intermediates (boxed: far larger than the plain variant's).
+#[derive(Debug)]
+struct AttentionCache {
+    taps: [BlockCache; 3],
+    layer: BlockCache,
+    rows: [usize; 3],
+}
+
+/// A block's weights (or, with [`Slot::Grad`], its gradients), shaped as PyTorch's.
+struct BlockParams {
+    attn: MhaWeights,
+    norm1: [Tensor; 2],
+    linear1: [Tensor; 2],
+    linear2: [Tensor; 2],
+    norm2: [Tensor; 2],
+    d_hidden: usize,
+    d_out: usize,
+}
+
+/// Intermediates of one block forward.
+#[derive(Debug)]
+struct BlockCache {
+    x: Tensor,
+    mha: MhaCache,
+    r1: Tensor,
+    ln1: Tensor,
+    x1: Tensor,
+    pre: Tensor,
+    hidden: Tensor,
+    r2: Tensor,
+    ln2: Tensor,
+    kind: Block,
+    drop: Option<(f32, DropoutSeeds)>,
+}
+
+/// Which tensor of a parameter to read.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Slot {
+    Value,
+    Grad,
+}
+
+/// The tensor `name` of `params` in its PyTorch shape.
+fn tensor(params: &DeviceParams, name: &str, slot: Slot) -> Result<Tensor> {
+    let p = params.param(name)?;
+    let t = match slot {
+        Slot::Value => &p.value,
+        Slot::Grad => params.grad(name)?,
+    };
+    t.reshape(&p.shape)
+}
+
+fn pair(params: &DeviceParams, prefix: &str, slot: Slot) -> Result<[Tensor; 2]> {
+    Ok([
+        tensor(params, &format!("{prefix}.weight"), slot)?,
+        tensor(params, &format!("{prefix}.bias"), slot)?,
+    ])
+}
+
+fn block_params(
+    params: &DeviceParams,
+    prefix: &str,
+    heads: usize,
+    slot: Slot,
+) -> Result<BlockParams> {
+    let attn = |leaf: &str| tensor(params, &format!("{prefix}.self_attn.{leaf}"), slot);
+    let in_proj_weight = attn("in_proj_weight")?;
+    let d = in_proj_weight.shape()[1];
+    let linear2 = pair(params, &format!("{prefix}.linear2"), slot)?;
+    let (d_out, d_hidden) = (linear2[0].shape()[0], linear2[0].shape()[1]);
+    Ok(BlockParams {
+        attn: MhaWeights {
+            d,
+            heads,
+            in_proj_weight,
+            in_proj_bias: attn("in_proj_bias")?,
+            out_proj_weight: attn("out_proj.weight")?,
+            out_proj_bias: attn("out_proj.bias")?,
+        },
+        norm1: pair(params, &format!("{prefix}.norm1"), slot)?,
+        linear1: pair(params, &format!("{prefix}.linear1"), slot)?,
+        linear2,
+        norm2: pair(params, &format!("{prefix}.norm2"), slot)?,
+        d_hidden,
+        d_out,
+    })
+}
+
+fn netvlad_params(params: &DeviceParams, cfg: &ModelConfig, slot: Slot) -> Result<NetVladWeights> {
+    let t = |leaf: &str| tensor(params, &format!("vlad_layer.{leaf}"), slot);
+    Ok(NetVladWeights {
+        dim: cfg.head_width,
+        clusters: cfg.clusters,
+        out_dim: cfg.descriptor_dim,
+        cluster_centers: t("cluster_centers")?,
+        fc1_weight: t("FC_1.weight")?,
+        fc1_bias: t("FC_1.bias")?,
+        fc2_weight: t("FC_2.weight")?,
+        fc2_bias: t("FC_2.bias")?,
+    })
+}
+
+/// `dL/dx` (overwritten, or added with `dx_beta` 1) and the accumulated weight gradients of
+/// `y = x W^T + b`.
+fn linear_backward(
+    r: &mut Recorder<'_>,
+    (x, w, dy): (&Tensor, &Tensor, &Tensor),
+    dx: Option<(&Tensor, f32)>,
+    dw: &Tensor,
+    db: &Tensor,
+) -> Result<()> {
+    if let Some((dx, beta)) = dx {
+        let spec = MatmulSpec {
+            beta,
+            ..MatmulSpec::default()
+        };
+        matmul::matmul(r, dy, w, dx, spec)?;
+    }
+    let spec = MatmulSpec {
+        ta: Trans::Yes,
+        beta: 1.0,
+        ..MatmulSpec::default()
+    };
+    matmul::matmul(r, dy, x, dw, spec)?;
+    matmul::column_sums(r, dy, db, 1.0)
+}
+
+fn mha_options(drop: Option<(f32, DropoutSeeds)>) -> MhaOptions {
+    MhaOptions {
+        dropout: drop.map(|(p, s)| AttnDropout { p, seed: s.attn }),
+        ..MhaOptions::default()
+    }
+}
+
+fn maybe_dropout(r: &mut Recorder<'_>, t: &Tensor, p: f32, seed: Option<u32>) -> Result<()> {
+    match seed {
+        Some(seed) => activation::dropout_inplace(r, t, Dropout { seed, p }),
+        None => Ok(()),
+    }
+}
+
+/// Dropout of `dy` into a fresh tensor, or `dy` itself without dropout.
+fn dropped_copy(r: &mut Recorder<'_>, dy: &Tensor, p: f32, seed: Option<u32>) -> Result<Tensor> {
+    match seed {
+        Some(seed) => {
+            let out = r.gpu().empty(dy.shape(), DType::F32)?;
+            activation::dropout(r, dy, &out, Dropout { seed, p })?;
+            Ok(out)
+        }
+        None => Ok(dy.clone()),
+    }
+}
+
+fn block_forward(
+    r: &mut Recorder<'_>,
+    w: &BlockParams,
+    kind: Block,
+    x: &Tensor,
+    drop: Option<(f32, DropoutSeeds)>,
+) -> Result<(Tensor, BlockCache)> {
+    let gpu = r.gpu();
+    let n = x.shape()[0];
+    let d = w.attn.d;
+    let p = drop.map_or(0.0, |(p, _)| p);
+    let seeds = drop.map(|(_, s)| s);
+    let att = gpu.empty(&[n, d], DType::F32)?;
+    let mha = mha_forward(r, &w.attn, x, &att, &mha_options(drop))?;
+    maybe_dropout(r, &att, p, seeds.map(|s| s.attn_out))?;
+    let r1 = gpu.empty(&[n, d], DType::F32)?;
+    activation::add(r, x, &att, &r1)?;
+    let x1 = gpu.empty(&[n, d], DType::F32)?;
+    let ln1 = layer_norm_forward(r, &r1, &w.norm1[0], &w.norm1[1], &x1)?;
+    let pre = gpu.empty(&[n, w.d_hidden], DType::F32)?;
+    matmul::linear_forward(r, &x1, &w.linear1[0], Some(&w.linear1[1]), &pre)?;
+    let hidden = gpu.empty(&[n, w.d_hidden], DType::F32)?;
+    activation::relu(r, &pre, &hidden)?;
+    maybe_dropout(r, &hidden, p, seeds.map(|s| s.hidden))?;
+    let r2 = gpu.empty(&[n, w.d_out], DType::F32)?;
+    matmul::linear_forward(r, &hidden, &w.linear2[0], Some(&w.linear2[1]), &r2)?;
+    maybe_dropout(r, &r2, p, seeds.map(|s| s.ff_out))?;
+    if kind == Block::Layer {
+        activation::add_inplace(r, &x1, &r2)?;
+    }
+    let y = gpu.empty(&[n, w.d_out], DType::F32)?;
+    let ln2 = layer_norm_forward(r, &r2, &w.norm2[0], &w.norm2[1], &y)?;
+    let cache = BlockCache {
+        x: x.clone(),
+        mha,
+        r1,
+        ln1,
+        x1,
+        pre,
+        hidden,
+        r2,
+        ln2,
+        kind,
+        drop,
+    };
+    Ok((y, cache))
+}
+
+/// Block backward from `dy`: accumulates the weight gradients into `g`; returns `dL/dx` when
+/// `want_dx`.
+fn block_backward(
+    r: &mut Recorder<'_>,
+    w: &BlockParams,
+    g: &BlockParams,
+    c: &BlockCache,
+    dy: &Tensor,
+    want_dx: bool,
+) -> Result<Option<Tensor>> {
+    let gpu = r.gpu();
+    let n = c.x.shape()[0];
+    let d = w.attn.d;
+    let p = c.drop.map_or(0.0, |(p, _)| p);
+    let seeds = c.drop.map(|(_, s)| s);
+    let dr2 = gpu.empty(&[n, w.d_out], DType::F32)?;
+    let norm2 = NormGradients {
+        dx: Some(&dr2),
+        dweight: &g.norm2[0],
+        dbias: &g.norm2[1],
+        accumulate: true,
+    };
+    layer_norm_backward(r, &c.r2, dy, &w.norm2[0], &c.ln2, &norm2)?;
+    let dff = dropped_copy(r, &dr2, p, seeds.map(|s| s.ff_out))?;
+    let dhidden = gpu.empty(&[n, w.d_hidden], DType::F32)?;
+    linear_backward(
+        r,
+        (&c.hidden, &w.linear2[0], &dff),
+        Some((&dhidden, 0.0)),
+        &g.linear2[0],
+        &g.linear2[1],
+    )?;
+    maybe_dropout(r, &dhidden, p, seeds.map(|s| s.hidden))?;
+    activation::activation_backward_inplace(r, &c.pre, &dhidden, 0.0)?;
+    // The layer's residual: dx1 starts as the gradient that bypassed the feed-forward.
+    let dx1 = gpu.empty(&[n, d], DType::F32)?;
+    let beta = if c.kind == Block::Layer {
+        r.copy(&dr2, 0, &dx1, 0, dr2.len())?;
+        1.0
+    } else {
+        0.0
+    };
+    linear_backward(
+        r,
+        (&c.x1, &w.linear1[0], &dhidden),
+        Some((&dx1, beta)),
+        &g.linear1[0],
+        &g.linear1[1],
+    )?;
+    let dr1 = gpu.empty(&[n, d], DType::F32)?;
+    let norm1 = NormGradients {
+        dx: Some(&dr1),
+        dweight: &g.norm1[0],
+        dbias: &g.norm1[1],
+        accumulate: true,
+    };
+    layer_norm_backward(r, &c.r1, &dx1, &w.norm1[0], &c.ln1, &norm1)?;
+    let datt = dropped_copy(r, &dr1, p, seeds.map(|s| s.attn_out))?;
+    // The attention's residual: dx starts as dr1 and the attention's dx is added to it.
+    let dx = if want_dx {
+        let dx = gpu.empty(&[n, d], DType::F32)?;
+        r.copy(&dr1, 0, &dx, 0, dr1.len())?;
+        Some(dx)
+    } else {
+        None
+    };
+    let grads = MhaGradients {
+        dx: dx.as_ref(),
+        weights: &g.attn,
+        accumulate: true,
+    };
+    mha_backward(
+        r,
+        &w.attn,
+        &c.x,
+        &c.mha,
+        &datt,
+        &grads,
+        &mha_options(c.drop),
+    )?;
+    Ok(dx)
+}
+
+/// Rows `[start, start + rows)` of `t` (`[N, C]`) as a fresh tensor.
+fn rows_of(r: &mut Recorder<'_>, t: &Tensor, start: usize, rows: usize) -> Result<Tensor> {
+    let c = t.shape()[1];
+    let out = r.gpu().empty(&[rows, c], DType::F32)?;
+    r.copy(t, start * c, &out, 0, rows * c)?;
+    Ok(out)
+}
+
+impl Head {
+    /// The head of `cfg` (checked with [`ModelConfig::validate`]).
+    pub fn new(cfg: &ModelConfig) -> Result<Head> {
+        cfg.validate()?;
+        Ok(Head { cfg: cfg.clone() })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The parameter names and shapes the head reads ([`head_keys`]).
+    pub fn keys(&self) -> Vec<KeySpec> {
+        head_keys(&self.cfg)
+    }
+
+    /// Checks the taps' shapes: `[N_i, w_i]` f32 with `N_i > 0` and the widths of
+    /// [`ModelConfig::tap_widths`].
+    fn check_taps(&self, taps: [&Tensor; 3]) -> Result<[usize; 3]> {
+        let widths = self.cfg.tap_widths();
+        let mut rows = [0; 3];
+        for (i, (t, w)) in taps.iter().zip(widths).enumerate() {
+            match t.shape() {
+                &[n, c] if c == w && n > 0 && t.dtype() == DType::F32 => rows[i] = n,
+                s => {
+                    return Err(Error::Invalid(format!(
+                        "head: tap {} is {s:?} {:?}, expected [N > 0, {w}] f32",
+                        ["F2", "F4", "F5"][i],
+                        t.dtype()
+                    )))
+                }
+            }
+        }
+        Ok(rows)
+    }
+
+    /// Record the forward of one cloud's taps `[F2, F4, F5]`.
+    pub fn forward(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        taps: [&Tensor; 3],
+        mode: Mode,
+    ) -> Result<HeadForward> {
+        let rows = self.check_taps(taps)?;
+        let gpu = r.gpu();
+        let (body, tokens) = if self.cfg.attention {
+            self.attention_forward(r, params, taps, mode, rows)?
+        } else {
+            self.plain_forward(r, params, taps, rows)?
+        };
+        let nv = netvlad_params(params, &self.cfg, Slot::Value)?;
+        let descriptor = gpu.empty(&[1, self.cfg.descriptor_dim], DType::F32)?;
+        let netvlad = netvlad_forward(r, &nv, &tokens, &descriptor, None)?;
+        Ok(HeadForward {
+            descriptor,
+            tokens,
+            netvlad,
+            body,
+        })
+    }
+
+    fn attention_forward(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        taps: [&Tensor; 3],
+        mode: Mode,
+        rows: [usize; 3],
+    ) -> Result<(Body, Tensor)> {
+        let drop = |block: usize| match mode {
+            Mode::Eval => None,
+            Mode::Train { seed } => Some((self.cfg.dropout, dropout_seeds(seed, block))),
+        };
+        let mut outs = Vec::with_capacity(3);
+        let mut caches = Vec::with_capacity(3);
+        for (i, x) in taps.iter().enumerate() {
+            let w = block_params(params, BLOCK_PREFIXES[i], self.cfg.heads, Slot::Value)?;
+            let (y, c) = block_forward(r, &w, Block::Tap, x, drop(i))?;
+            outs.push(y);
+            caches.push(c);
+        }
+        let total: usize = rows.iter().sum();
+        let concat = r.gpu().empty(&[total, self.cfg.head_width], DType::F32)?;
+        concat_rows(r, &[&outs[0], &outs[1], &outs[2]], &concat)?;
+        let w = block_params(params, BLOCK_PREFIXES[3], self.cfg.heads, Slot::Value)?;
+        let (tokens, layer) = block_forward(r, &w, Block::Layer, &concat, drop(3))?;
+        let taps: [BlockCache; 3] = caches
+            .try_into()
+            .map_err(|_| Error::Invalid("head: three tap blocks expected".into()))?;
+        let body = Body::Attention(Box::new(AttentionCache { taps, layer, rows }));
+        Ok((body, tokens))
+    }
+
+    fn plain_forward(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        taps: [&Tensor; 3],
+        rows: [usize; 3],
+    ) -> Result<(Body, Tensor)> {
+        let gpu = r.gpu();
+        let d = self.cfg.head_width;
+        let mut outputs = Vec::with_capacity(2);
+        for (x, prefix) in taps[..2].iter().zip(["FC_2", "FC_4"]) {
+            let w = tensor(params, &format!("{prefix}.mlp.weight"), Slot::Value)?;
+            let b = tensor(params, &format!("{prefix}.batch_norm.bias"), Slot::Value)?;
+            let y = gpu.empty(&[x.shape()[0], d], DType::F32)?;
+            matmul::linear_forward(r, x, &w, Some(&b), &y)?;
+            activation::leaky_relu_inplace(r, &y, self.cfg.leaky_slope)?;
+            outputs.push(y);
+        }
+        let total: usize = rows.iter().sum();
+        let tokens = gpu.empty(&[total, d], DType::F32)?;
+        concat_rows(r, &[&outputs[0], &outputs[1], taps[2]], &tokens)?;
+        let body = Body::Plain {
+            taps: [taps[0].clone(), taps[1].clone()],
+            outputs: [outputs[0].clone(), outputs[1].clone()],
+            rows,
+        };
+        Ok((body, tokens))
+    }
+
+    /// Record the backward of one forward from `d_descriptor` (`dL/d descriptor`, `[1, O]`):
+    /// ADDS every weight gradient to `params`' gradients (the taps get none: the encoder is
+    /// frozen). `params` must be the forward's.
+    pub fn backward(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        fwd: &HeadForward,
+        d_descriptor: &Tensor,
+    ) -> Result<()> {
+        let gpu = r.gpu();
+        let nv = netvlad_params(params, &self.cfg, Slot::Value)?;
+        let nvg = netvlad_params(params, &self.cfg, Slot::Grad)?;
+        // NetVLAD accumulates into dx as well: start from zeros.
+        let dtokens = gpu.zeros(fwd.tokens.shape(), DType::F32)?;
+        let grads = NetVladGradients {
+            dx: Some(&dtokens),
+            weights: &nvg,
+            accumulate: true,
+        };
+        netvlad_backward(
+            r,
+            &nv,
+            &fwd.tokens,
+            &fwd.netvlad,
+            d_descriptor,
+            &grads,
+            None,
+        )?;
+        match &fwd.body {
+            Body::Attention(c) => {
+                self.attention_backward(r, params, (&c.taps, &c.layer), c.rows, &dtokens)
+            }
+            Body::Plain {
+                taps,
+                outputs,
+                rows,
+            } => self.plain_backward(r, params, (taps, outputs), *rows, &dtokens),
+        }
+    }
+
+    fn attention_backward(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        (taps, layer): (&[BlockCache; 3], &BlockCache),
+        rows: [usize; 3],
+        dtokens: &Tensor,
+    ) -> Result<()> {
+        let heads = self.cfg.heads;
+        let w = block_params(params, BLOCK_PREFIXES[3], heads, Slot::Value)?;
+        let g = block_params(params, BLOCK_PREFIXES[3], heads, Slot::Grad)?;
+        let dconcat = block_backward(r, &w, &g, layer, dtokens, true)?
+            .ok_or_else(|| Error::Invalid("head: the layer returned no input gradient".into()))?;
+        let mut start = 0;
+        for (i, c) in taps.iter().enumerate() {
+            let dy = rows_of(r, &dconcat, start, rows[i])?;
+            start += rows[i];
+            let w = block_params(params, BLOCK_PREFIXES[i], heads, Slot::Value)?;
+            let g = block_params(params, BLOCK_PREFIXES[i], heads, Slot::Grad)?;
+            block_backward(r, &w, &g, c, &dy, false)?;
+        }
+        Ok(())
+    }
+
+    fn plain_backward(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        (taps, outputs): (&[Tensor; 2], &[Tensor; 2]),
+        rows: [usize; 3],
+        dtokens: &Tensor,
+    ) -> Result<()> {
+        let mut start = 0;
+        for (i, prefix) in ["FC_2", "FC_4"].iter().enumerate() {
+            let dy = rows_of(r, dtokens, start, rows[i])?;
+            start += rows[i];
+            // LeakyReLU with a positive slope: the output has the input's sign.
+            activation::activation_backward_inplace(r, &outputs[i], &dy, self.cfg.leaky_slope)?;
+            let w = tensor(params, &format!("{prefix}.mlp.weight"), Slot::Value)?;
+            let dw = tensor(params, &format!("{prefix}.mlp.weight"), Slot::Grad)?;
+            let db = tensor(params, &format!("{prefix}.batch_norm.bias"), Slot::Grad)?;
+            linear_backward(r, (&taps[i], &w, &dy), None, &dw, &db)?;
+        }
+        Ok(())
+    }
+}

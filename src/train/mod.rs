@@ -1,0 +1,223 @@
+//! Training: stage 1 (semantic segmentation, [`stage1`]), the clouds it reads ([`batch`]), and
+//! the pieces every stage shares: a run folder ([`RunDir`]: `log.jsonl` lines and
+//! `model.safetensors`) and checkpoints ([`Checkpoint`]: model, optimiser state, epoch, step
+//! and random state in one safetensors file), all written atomically so a kill -9 at any
+//! moment leaves either the old or the new file.
+
+pub mod batch;
+pub mod stage1;
+pub mod stage2;
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crate::model::Weights;
+use crate::{Error, Result};
+
+/// File name of the epoch log in a run folder (one JSON object per line).
+pub const LOG_FILE: &str = "log.jsonl";
+/// File name of the latest model in a run folder.
+pub const MODEL_FILE: &str = "model.safetensors";
+/// File name of the checkpoint in a run folder.
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+
+/// A run folder: `log.jsonl`, `model.safetensors`, `checkpoint.safetensors`.
+#[derive(Clone, Debug)]
+pub struct RunDir {
+    root: PathBuf,
+}
+
+impl RunDir {
+    /// Opens (creating it and its parents if needed) the run folder `root`.
+    pub fn create(root: impl AsRef<Path>) -> Result<RunDir> {
+        let root = root.as_ref().to_path_buf();
+        std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
+        Ok(RunDir { root })
+    }
+
+    /// The folder.
+    pub fn path(&self) -> &Path {
+        &self.root
+    }
+
+    /// `RUN/log.jsonl`.
+    pub fn log_path(&self) -> PathBuf {
+        self.root.join(LOG_FILE)
+    }
+
+    /// `RUN/model.safetensors`.
+    pub fn model_path(&self) -> PathBuf {
+        self.root.join(MODEL_FILE)
+    }
+
+    /// `RUN/checkpoint.safetensors`.
+    pub fn checkpoint_path(&self) -> PathBuf {
+        self.root.join(CHECKPOINT_FILE)
+    }
+
+    /// Appends one JSON line to `log.jsonl` and syncs it.
+    pub fn append_log(&self, line: &serde_json::Value) -> Result<()> {
+        let path = self.log_path();
+        let mut text = serde_json::to_string(line).map_err(|e| Error::Invalid(e.to_string()))?;
+        text.push('\n');
+        let io = |e| Error::io(&path, e);
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io)?;
+        f.write_all(text.as_bytes()).map_err(io)?;
+        f.sync_all().map_err(io)
+    }
+
+    /// The lines of `log.jsonl` (none when it does not exist).
+    pub fn read_log(&self) -> Result<Vec<serde_json::Value>> {
+        let path = self.log_path();
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(Error::io(&path, e)),
+        };
+        text.lines()
+            .filter(|l| !l.trim().is_empty())
+            .map(|l| {
+                serde_json::from_str(l)
+                    .map_err(|e| Error::checkpoint(&path, format!("a log line is not JSON: {e}")))
+            })
+            .collect()
+    }
+
+    /// Rewrites `log.jsonl` (atomically) with only the lines `keep` accepts: a resumed run
+    /// drops the lines of epochs its checkpoint does not cover. Kept lines are copied as
+    /// written (re-serialising could change a float's last digit).
+    pub fn retain_log(&self, keep: impl Fn(&serde_json::Value) -> bool) -> Result<()> {
+        let path = self.log_path();
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+            Err(e) => return Err(Error::io(&path, e)),
+        };
+        let mut out = String::new();
+        for line in text.lines().filter(|l| !l.trim().is_empty()) {
+            let v: serde_json::Value = serde_json::from_str(line)
+                .map_err(|e| Error::checkpoint(&path, format!("a log line is not JSON: {e}")))?;
+            if keep(&v) {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+        crate::data::npy::write_atomic(&path, out.as_bytes())
+    }
+
+    /// Writes `model.safetensors` atomically.
+    pub fn save_model(&self, weights: &Weights) -> Result<()> {
+        weights.save(&self.model_path())
+    }
+}
+
+/// Prefix of the optimiser-state tensors inside a checkpoint file.
+const OPTIMIZER_PREFIX: &str = "optimizer.";
+const META_EPOCH: &str = "aegis.checkpoint.epoch";
+const META_STEP: &str = "aegis.checkpoint.step";
+const META_RNG: &str = "aegis.checkpoint.rng";
+const META_EXTRA: &str = "aegis.checkpoint.extra.";
+
+/// Everything a run needs to continue where it stopped.
+#[derive(Clone, Debug, Default)]
+pub struct Checkpoint {
+    /// Parameters and buffers (with their metadata: preset, seed, limits).
+    pub model: Weights,
+    /// Optimiser state ([`crate::model::DeviceParams::download_state`] names).
+    pub optimizer: Weights,
+    /// Completed epochs.
+    pub epoch: u64,
+    /// Completed optimiser steps, in total.
+    pub step: u64,
+    /// State of the run's random generator ([`crate::rng::Rng::state`]).
+    pub rng: [u64; 4],
+    /// Anything else the stage needs (kept as strings).
+    pub extra: BTreeMap<String, String>,
+}
+
+impl Checkpoint {
+    /// Writes the checkpoint as one safetensors file, atomically.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut all = self.model.clone();
+        let mut opt = Weights::new();
+        for (name, p) in self.optimizer.iter() {
+            opt.insert(
+                &format!("{OPTIMIZER_PREFIX}{name}"),
+                p.shape.clone(),
+                p.data.clone(),
+            )?;
+        }
+        all.extend(opt)?;
+        let extra = &mut all.meta.extra;
+        extra.insert(META_EPOCH.into(), self.epoch.to_string());
+        extra.insert(META_STEP.into(), self.step.to_string());
+        let rng: Vec<String> = self.rng.iter().map(|v| format!("{v:016x}")).collect();
+        extra.insert(META_RNG.into(), rng.join(","));
+        for (k, v) in &self.extra {
+            extra.insert(format!("{META_EXTRA}{k}"), v.clone());
+        }
+        all.save(path)
+    }
+
+    /// Reads a checkpoint written by [`Checkpoint::save`].
+    pub fn load(path: &Path) -> Result<Checkpoint> {
+        let all = Weights::load(path)?;
+        let bad = |what: &str| Error::checkpoint(path, format!("not an aegis checkpoint: {what}"));
+        let mut model = Weights::new();
+        let mut optimizer = Weights::new();
+        for (name, p) in all.iter() {
+            match name.strip_prefix(OPTIMIZER_PREFIX) {
+                Some(n) => optimizer.insert(n, p.shape.clone(), p.data.clone())?,
+                None => model.insert(name, p.shape.clone(), p.data.clone())?,
+            }
+        }
+        for (name, v) in all.counters() {
+            model.set_counter(name, v);
+        }
+        let mut meta = all.meta.clone();
+        let mut take = |key: &str| meta.extra.remove(key);
+        let epoch = take(META_EPOCH)
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| bad("no epoch"))?;
+        let step = take(META_STEP)
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| bad("no step"))?;
+        let rng_text = take(META_RNG).ok_or_else(|| bad("no random state"))?;
+        let words: Vec<u64> = rng_text
+            .split(',')
+            .map(|w| u64::from_str_radix(w, 16))
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| bad("unreadable random state"))?;
+        let rng: [u64; 4] = words
+            .try_into()
+            .map_err(|_| bad("the random state is not 4 words"))?;
+        let extra = meta
+            .extra
+            .iter()
+            .filter_map(|(k, v)| {
+                k.strip_prefix(META_EXTRA)
+                    .map(|k| (k.to_string(), v.clone()))
+            })
+            .collect();
+        meta.extra.retain(|k, _| !k.starts_with(META_EXTRA));
+        model.meta = meta;
+        Ok(Checkpoint {
+            model,
+            optimizer,
+            epoch,
+            step,
+            rng,
+            extra,
+        })
+    }
+}
+
+/// Whether a checkpoint is due after `step` completed steps with `--checkpoint-every every`.
+pub fn checkpoint_due(step: u64, every: Option<u64>) -> bool {
+    every.is_some_and(|e| e > 0 && step.is_multiple_of(e))
+}

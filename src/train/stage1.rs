@@ -1,0 +1,539 @@
+//! Stage 1: semantic segmentation training of KP-FCNN on a ScanNetPR split (SPEC.md 3): SGD
+//! (lr 1e-2 decayed by 0.1^(1/150) per epoch, momentum 0.98, weight decay 1e-3, offsets at a
+//! tenth of the rate, gradient values clipped at 100) on cross-entropy plus the deformation
+//! regularisers; a validation pass per epoch; checkpoints that a resumed run continues from bit
+//! for bit.
+//!
+//! Reproducibility: the order of epoch `e` and every batch's point-cap draw come from the
+//! epoch generator `Rng::new(seed).fork(e)`, whose state the checkpoint stores; together with
+//! the parameters, BN statistics and momentum buffers this is the whole state of a run, so a
+//! run resumed from a checkpoint (at an epoch boundary or after `--checkpoint-every` steps)
+//! ends with the same weights as an uninterrupted one on the same device.
+//!
+//! Not done (the reference does): data augmentation (rotation, scaling, noise, colour drop).
+
+pub mod metrics;
+pub mod trainer;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::data::scannetpr::Split;
+use crate::gpu::Gpu;
+use crate::model::{init_weights, kpfcnn_keys, ModelConfig, Preset, Weights};
+use crate::ops::pyramid::{level0, neighbor_counts, PyramidConfig};
+use crate::pyramid::{Calibration, PyramidSpec, LEVELS};
+use crate::rng::Rng;
+use crate::train::batch::{batches, read_labelled, shuffled, Dataset, Prefetch};
+use crate::train::{checkpoint_due, Checkpoint, RunDir};
+use crate::{Error, Result};
+pub use metrics::Confusion;
+pub use trainer::{learning_rate, StepStats, Trainer};
+
+/// Share of neighbourhoods an on-the-fly calibration leaves untouched (KPConv's 90%).
+pub const CALIBRATION_RATIO: f64 = 0.9;
+/// Training clouds an on-the-fly calibration measures at most.
+pub const CALIBRATION_CLOUDS: usize = 64;
+
+/// What a stage-1 run does.
+#[derive(Clone, Debug)]
+pub struct Stage1Config {
+    /// ScanNetPR root (train split for training, val split for validation).
+    pub data: PathBuf,
+    /// Model size.
+    pub preset: Preset,
+    /// Run folder.
+    pub out: PathBuf,
+    /// Total epochs (a resumed run counts the ones already done).
+    pub epochs: u64,
+    /// Clouds per batch.
+    pub batch: usize,
+    /// Initial weights (KP-FCNN tensors; more are ignored); `None`: a fresh seeded init.
+    pub init: Option<PathBuf>,
+    /// Continue from `RUN/checkpoint.safetensors` when there is one.
+    pub resume: bool,
+    /// Neighbour limits; `None`: the calibration beside the data, else one made now.
+    pub limits: Option<[usize; LEVELS]>,
+    /// Also checkpoint every this many steps.
+    pub checkpoint_every: Option<u64>,
+    /// Seed of the initialisation, the data order and the point caps.
+    pub seed: u64,
+    /// Points per cloud at most; `None`: the preset's cap.
+    pub max_points: Option<usize>,
+    /// Validation clouds at most (the first ones of the val split); `None`: all.
+    pub val_clouds: Option<usize>,
+    /// Stop after this many steps in total, as if killed (checkpoints as usual): for tests of
+    /// resumption.
+    pub stop_after: Option<u64>,
+    /// Draw a progress bar.
+    pub progress: bool,
+}
+
+impl Stage1Config {
+    /// Defaults for `data`, `preset`, `out`: one epoch, batch 4, fresh weights, seed 0.
+    pub fn new(data: impl Into<PathBuf>, preset: Preset, out: impl Into<PathBuf>) -> Self {
+        Stage1Config {
+            data: data.into(),
+            preset,
+            out: out.into(),
+            epochs: 1,
+            batch: 4,
+            init: None,
+            resume: false,
+            limits: None,
+            checkpoint_every: None,
+            seed: 0,
+            max_points: None,
+            val_clouds: None,
+            stop_after: None,
+            progress: false,
+        }
+    }
+}
+
+/// One epoch's line of `log.jsonl`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpochRecord {
+    /// Completed epochs (1 for the first).
+    pub epoch: u64,
+    /// Mean training loss over the epoch's steps.
+    pub loss: f64,
+    /// Training accuracy over the epoch (training mode, before each update).
+    pub train_accuracy: f64,
+    /// Validation overall accuracy (inference mode); NaN (null) without validation clouds.
+    pub val_accuracy: f64,
+    /// Validation mIoU over the classes present.
+    pub val_miou: f64,
+    /// Learning rate of the epoch.
+    pub lr: f64,
+    /// Optimiser steps so far.
+    pub steps: u64,
+    /// Wall time of the epoch (training and validation).
+    pub seconds: f64,
+}
+
+/// Running sums of the current epoch (kept in mid-epoch checkpoints).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct EpochSums {
+    batches_done: usize,
+    loss: f64,
+    correct: u64,
+    labelled: u64,
+    seconds: f64,
+}
+
+impl EpochSums {
+    fn to_extra(self, out: &mut BTreeMap<String, String>) {
+        out.insert("batches_done".into(), self.batches_done.to_string());
+        // f64 bits, so a resumed epoch's mean is the uninterrupted one's.
+        out.insert("loss_sum".into(), format!("{:016x}", self.loss.to_bits()));
+        out.insert("correct".into(), self.correct.to_string());
+        out.insert("labelled".into(), self.labelled.to_string());
+        out.insert("seconds".into(), format!("{:016x}", self.seconds.to_bits()));
+    }
+
+    fn from_extra(path: &Path, m: &BTreeMap<String, String>) -> Result<EpochSums> {
+        let get = |k: &str| {
+            m.get(k)
+                .ok_or_else(|| Error::checkpoint(path, format!("no {k} in the checkpoint")))
+        };
+        let bad = |k: &str| Error::checkpoint(path, format!("unreadable {k}"));
+        let bits = |k: &str| -> Result<f64> {
+            u64::from_str_radix(get(k)?, 16)
+                .map(f64::from_bits)
+                .map_err(|_| bad(k))
+        };
+        Ok(EpochSums {
+            batches_done: get("batches_done")?
+                .parse()
+                .map_err(|_| bad("batches_done"))?,
+            loss: bits("loss_sum")?,
+            correct: get("correct")?.parse().map_err(|_| bad("correct"))?,
+            labelled: get("labelled")?.parse().map_err(|_| bad("labelled"))?,
+            seconds: bits("seconds")?,
+        })
+    }
+}
+
+/// Where a run starts: weights, optimiser state, position and the epoch generator.
+struct Start {
+    weights: Weights,
+    optimizer: Option<Weights>,
+    epoch: u64,
+    step: u64,
+    rng: [u64; 4],
+    sums: EpochSums,
+}
+
+/// The epoch generator's starting state.
+fn epoch_rng(seed: u64, epoch: u64) -> [u64; 4] {
+    Rng::new(seed).fork(epoch).state()
+}
+
+/// Checks that a checkpoint belongs to this configuration.
+fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<()> {
+    let mut problems = Vec::new();
+    if ck.model.meta.preset != Some(cfg.preset) {
+        problems.push(format!(
+            "preset {:?} (asked: {})",
+            ck.model.meta.preset, cfg.preset
+        ));
+    }
+    for (key, want) in [
+        ("seed", cfg.seed.to_string()),
+        ("batch", cfg.batch.to_string()),
+    ] {
+        if ck.extra.get(key) != Some(&want) {
+            problems.push(format!("{key} {:?} (asked: {want})", ck.extra.get(key)));
+        }
+    }
+    if let (Some(l), Some(m)) = (cfg.limits, ck.model.meta.limits) {
+        if l != m {
+            problems.push(format!("limits {m:?} (asked: {l:?})"));
+        }
+    }
+    if problems.is_empty() {
+        return Ok(());
+    }
+    Err(Error::checkpoint(
+        path,
+        format!(
+            "written by a different run: {}; resume with the same settings or use another --out",
+            problems.join(", ")
+        ),
+    ))
+}
+
+/// Fresh or `--init` weights of the KP-FCNN.
+fn initial_weights(model: &ModelConfig, cfg: &Stage1Config) -> Result<Weights> {
+    let keys = kpfcnn_keys(model);
+    let mut w = match &cfg.init {
+        Some(path) => {
+            let w = Weights::load_subset(path, &keys)?;
+            if let Some(p) = w.meta.preset.filter(|&p| p != cfg.preset) {
+                return Err(Error::checkpoint(
+                    path,
+                    format!("written for preset {p}, not {}", cfg.preset),
+                ));
+            }
+            w
+        }
+        None => {
+            let mut w = init_weights(&keys, cfg.seed);
+            w.meta.seed = Some(cfg.seed);
+            w
+        }
+    };
+    w.meta.preset = Some(cfg.preset);
+    w.meta.attention = None;
+    Ok(w)
+}
+
+fn start(run: &RunDir, model: &ModelConfig, cfg: &Stage1Config) -> Result<Start> {
+    let path = run.checkpoint_path();
+    if cfg.resume && path.exists() {
+        let ck = Checkpoint::load(&path)?;
+        check_resumable(&path, &ck, cfg)?;
+        let sums = EpochSums::from_extra(&path, &ck.extra)?;
+        // Epoch lines past the checkpoint were written by the killed run; they come again.
+        let done = ck.epoch;
+        run.retain_log(|l| l["epoch"].as_u64().is_some_and(|e| e <= done))?;
+        return Ok(Start {
+            weights: ck.model,
+            optimizer: Some(ck.optimizer),
+            epoch: ck.epoch,
+            step: ck.step,
+            rng: ck.rng,
+            sums,
+        });
+    }
+    if cfg.resume {
+        eprintln!(
+            "no checkpoint in {}: starting a new run",
+            run.path().display()
+        );
+    }
+    run.retain_log(|_| false)?;
+    Ok(Start {
+        weights: initial_weights(model, cfg)?,
+        optimizer: None,
+        epoch: 0,
+        step: 0,
+        rng: epoch_rng(cfg.seed, 0),
+        sums: EpochSums::default(),
+    })
+}
+
+/// Neighbour limits: asked for, stored in resumed weights, calibrated beside the data (with the
+/// same point cap), or calibrated now on a sample of the training clouds (saved beside the data
+/// unless a calibration for another cap is there).
+pub fn resolve_limits(
+    gpu: &Gpu,
+    data: &Path,
+    train: &Dataset,
+    asked: Option<[usize; LEVELS]>,
+    stored: Option<[usize; LEVELS]>,
+    max_points: Option<usize>,
+    seed: u64,
+) -> Result<[usize; LEVELS]> {
+    if let Some(l) = asked.or(stored) {
+        return Ok(l);
+    }
+    let existing = Calibration::load(data)?;
+    match &existing {
+        Some(c) if c.max_points == max_points => return Ok(c.limits),
+        Some(c) => eprintln!(
+            "the calibration beside the data was made with a cap of {:?} points, this run caps \
+             at {max_points:?}: calibrating anew (the file is kept)",
+            c.max_points
+        ),
+        None => {}
+    }
+    let picked = Rng::new(seed).sample_indices(train.len(), CALIBRATION_CLOUDS.min(train.len()));
+    let pcfg = PyramidConfig {
+        spec: PyramidSpec::default(),
+        limits: None,
+        max_points,
+        seed,
+    };
+    let mut counts: [Vec<u32>; LEVELS] = Default::default();
+    for chunk in picked.chunks(16) {
+        let clouds = chunk
+            .iter()
+            .map(|&i| read_labelled(&train.paths[i]))
+            .collect::<Result<Vec<_>>>()?;
+        let l0 = level0(gpu, &clouds, &pcfg)?;
+        let c = neighbor_counts(gpu, &l0, &pcfg.spec)?;
+        for l in 0..LEVELS {
+            counts[l].extend_from_slice(&c[l]);
+        }
+    }
+    let cal = Calibration::from_counts(&counts, CALIBRATION_RATIO, picked.len(), max_points);
+    if existing.is_some() {
+        eprintln!("calibrated neighbour limits {:?}", cal.limits);
+        return Ok(cal.limits);
+    }
+    match cal.save(data) {
+        Ok(p) => eprintln!(
+            "calibrated neighbour limits {:?} -> {}",
+            cal.limits,
+            p.display()
+        ),
+        Err(e) => eprintln!(
+            "calibrated neighbour limits {:?} (not saved: {e})",
+            cal.limits
+        ),
+    }
+    Ok(cal.limits)
+}
+
+/// Inference-mode accuracy and mIoU of `trainer`'s model on `data` (first `limit` clouds).
+pub fn validate(
+    trainer: &Trainer<'_>,
+    data: &Dataset,
+    batch: usize,
+    limit: Option<usize>,
+    seed: u64,
+) -> Result<Confusion> {
+    let mut confusion = Confusion::new(trainer.model().config().classes);
+    let n = limit.map_or(data.len(), |l| l.min(data.len()));
+    let order: Vec<usize> = (0..n).collect();
+    let groups = batches(&order, batch);
+    let files: Vec<Vec<PathBuf>> = groups.iter().map(|b| data.select(b)).collect();
+    for (i, clouds) in Prefetch::start(files).enumerate() {
+        // A fixed seed per batch: every epoch validates on the same capped clouds.
+        let (labels, pred) = trainer.predict(&clouds?, seed ^ (i as u64))?;
+        confusion.add(&labels, &pred);
+    }
+    Ok(confusion)
+}
+
+/// The progress bar of one epoch (hidden when not asked for or not on a terminal).
+fn epoch_bar(
+    cfg: &Stage1Config,
+    epoch: u64,
+    batches: usize,
+    done: usize,
+) -> indicatif::ProgressBar {
+    if !cfg.progress {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(batches as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "epoch {prefix} {bar:30} {pos}/{len} batches {msg} ({eta} left)",
+        )
+        .expect("valid progress template"),
+    );
+    bar.set_prefix(format!("{}/{}", epoch + 1, cfg.epochs));
+    bar.set_position(done as u64);
+    bar
+}
+
+/// Run stage-1 training as `cfg` says; returns the log records of the epochs run now.
+pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
+    let model_cfg = ModelConfig::new(cfg.preset);
+    model_cfg.validate()?;
+    if cfg.batch == 0 {
+        return Err(Error::Invalid("--batch must be at least 1".into()));
+    }
+    let max_points = Some(cfg.max_points.unwrap_or(model_cfg.max_points));
+    let train = Dataset::open(&cfg.data, Split::Train)?;
+    if train.is_empty() {
+        return Err(Error::dataset(
+            &cfg.data,
+            "the train split has no usable cloud",
+        ));
+    }
+    let val = Dataset::open(&cfg.data, Split::Val)?;
+    let run_dir = RunDir::create(&cfg.out)?;
+    let mut st = start(&run_dir, &model_cfg, cfg)?;
+    let limits = resolve_limits(
+        gpu,
+        &cfg.data,
+        &train,
+        cfg.limits,
+        st.weights.meta.limits,
+        max_points,
+        cfg.seed,
+    )?;
+    st.weights.meta.limits = Some(limits);
+    let mut trainer = Trainer::new(gpu, &model_cfg, &st.weights, limits, max_points)?;
+    if let Some(opt) = &st.optimizer {
+        trainer.restore_optimizer(opt)?;
+    }
+    let counters = Counters::of(&st.weights, st.step);
+    let mut records = Vec::new();
+    let mut epoch_state = st.rng;
+    let mut sums = st.sums;
+    let mut step = st.step;
+    for epoch in st.epoch..cfg.epochs {
+        let started = Instant::now();
+        let mut g = Rng::from_state(epoch_state);
+        let order = shuffled(train.len(), &mut g);
+        let groups = batches(&order, cfg.batch);
+        let lr = learning_rate(epoch);
+        let files = groups[sums.batches_done..]
+            .iter()
+            .map(|b| train.select(b))
+            .collect();
+        let bar = epoch_bar(cfg, epoch, groups.len(), sums.batches_done);
+        let first = sums.batches_done;
+        for (k, clouds) in Prefetch::start(files).enumerate() {
+            let bi = first + k;
+            let t = Instant::now();
+            let clouds = clouds?;
+            let seed = g.fork(bi as u64).next_u64();
+            let s = trainer.step(&clouds, lr, seed)?;
+            step += 1;
+            sums.batches_done = bi + 1;
+            sums.loss += s.loss;
+            sums.correct += s.correct;
+            sums.labelled += s.labelled;
+            bar.inc(1);
+            bar.set_message(format!(
+                "loss {:.3} acc {:.1}% {:.1} clouds/s",
+                s.loss,
+                100.0 * s.accuracy(),
+                clouds.len() as f64 / t.elapsed().as_secs_f64()
+            ));
+            let killed = cfg.stop_after.is_some_and(|n| step >= n);
+            if checkpoint_due(step, cfg.checkpoint_every) && sums.batches_done < groups.len() {
+                let mut s = sums;
+                s.seconds += started.elapsed().as_secs_f64();
+                let ck = checkpoint(&trainer, &counters, cfg, epoch, step, epoch_state, s)?;
+                ck.save(&run_dir.checkpoint_path())?;
+            }
+            if killed {
+                bar.abandon();
+                return Ok(records);
+            }
+        }
+        bar.finish_and_clear();
+        let confusion = validate(&trainer, &val, cfg.batch, cfg.val_clouds, cfg.seed)?;
+        let batches_run = sums.batches_done as f64;
+        let record = EpochRecord {
+            epoch: epoch + 1,
+            loss: sums.loss / batches_run,
+            train_accuracy: sums.correct as f64 / sums.labelled.max(1) as f64,
+            val_accuracy: confusion.accuracy(),
+            val_miou: confusion.miou(),
+            lr,
+            steps: step,
+            seconds: sums.seconds + started.elapsed().as_secs_f64(),
+        };
+        if cfg.progress {
+            eprintln!(
+                "epoch {}: loss {:.4}, train acc {:.1}%, val acc {:.1}%, val mIoU {:.1}% ({:.1} s)",
+                record.epoch,
+                record.loss,
+                100.0 * record.train_accuracy,
+                100.0 * record.val_accuracy,
+                100.0 * record.val_miou,
+                record.seconds
+            );
+        }
+        let line = serde_json::to_value(&record).map_err(|e| Error::Invalid(e.to_string()))?;
+        run_dir.append_log(&line)?;
+        epoch_state = epoch_rng(cfg.seed, epoch + 1);
+        sums = EpochSums::default();
+        let ck = checkpoint(&trainer, &counters, cfg, epoch + 1, step, epoch_state, sums)?;
+        run_dir.save_model(&ck.model)?;
+        ck.save(&run_dir.checkpoint_path())?;
+        records.push(record);
+        if cfg.stop_after.is_some_and(|n| step >= n) {
+            break;
+        }
+    }
+    Ok(records)
+}
+
+/// BatchNorm `num_batches_tracked` counters: their value at the run's start and the step then.
+struct Counters {
+    base: Vec<(String, i64)>,
+    start_step: u64,
+}
+
+impl Counters {
+    fn of(w: &Weights, step: u64) -> Counters {
+        Counters {
+            base: w.counters().map(|(n, v)| (n.to_string(), v)).collect(),
+            start_step: step,
+        }
+    }
+
+    /// Each counter advanced by the steps taken since the start.
+    fn apply(&self, w: &mut Weights, step: u64) {
+        for (n, v) in &self.base {
+            w.set_counter(n, v + (step - self.start_step) as i64);
+        }
+    }
+}
+
+/// The run's state after `step` steps with `sums` of epoch `epoch` done.
+fn checkpoint(
+    trainer: &Trainer<'_>,
+    counters: &Counters,
+    cfg: &Stage1Config,
+    epoch: u64,
+    step: u64,
+    rng: [u64; 4],
+    sums: EpochSums,
+) -> Result<Checkpoint> {
+    let mut model = trainer.weights()?;
+    counters.apply(&mut model, step);
+    let mut extra = BTreeMap::new();
+    extra.insert("stage".into(), "1".into());
+    extra.insert("seed".into(), cfg.seed.to_string());
+    extra.insert("batch".into(), cfg.batch.to_string());
+    sums.to_extra(&mut extra);
+    Ok(Checkpoint {
+        model,
+        optimizer: trainer.optimizer_state()?,
+        epoch,
+        step,
+        rng,
+        extra,
+    })
+}

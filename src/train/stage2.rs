@@ -1,0 +1,1058 @@
+//! Stage 2: the embedding head trained on tuples with the lazy quadruplet loss while the
+//! KP-FCNN encoder stays frozen in inference mode (SPEC.md 5).
+//!
+//! - A tuple is 10 clouds: the anchor, 2 positives (same scan, < 2 m), 6 negatives (at most one
+//!   from the anchor's scan at > 4 m, the rest from scans of other rooms) and the other
+//!   negative `n*` ([`OtherNegative`]). Anchors with fewer than 2 positives are skipped.
+//! - The encoder is frozen, so the taps of a cloud never change during the run: they are
+//!   computed once, on first use, and kept on the host ([`TapCache`]); an epoch then costs one
+//!   head forward and backward per tuple cloud and at most one encoder pass per cloud.
+//! - Adam (lr 1e-4, L2 weight decay 1e-3 added to the gradient), lr x 0.9 per epoch; after every
+//!   epoch recall@1 on the validation split (`eval::evaluate`), one JSON line in
+//!   `RUN/log.jsonl` ([`EpochLog`]; epoch 0 is the untrained head), and
+//!   `RUN/model.safetensors` (encoder + head) written atomically; `RUN/checkpoint.safetensors`
+//!   (head, Adam state, position in the epoch, random state) at every epoch end and every
+//!   `checkpoint_every` steps, for `resume`.
+//! - Everything random comes from the run's seed: the tuples of epoch `e` from a stream forked
+//!   by `e`, dropout masks from the global step and the cloud's slot, so a run resumed at an
+//!   epoch boundary repeats the uninterrupted one.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::data::ply::{read_ply, ReadOptions};
+use crate::data::scannetpr::{ScanNetPR, SceneSet, Split};
+use crate::data::Cloud;
+use crate::eval::evaluate;
+use crate::gpu::{DType, Gpu, Recorder, Tensor};
+use crate::model::head::{Head, Mode};
+use crate::model::kpfcnn::{input_features, Kpfcnn, Mode as EncoderMode};
+use crate::model::{head_keys, init_weights, DeviceParams, ModelConfig, Preset, Weights};
+use crate::ops::optim::AdamConfig;
+use crate::ops::pyramid::{build, level0, PyramidConfig};
+use crate::ops::quadruplet::{lazy_quadruplet, TupleShape};
+use crate::pyramid::{Calibration, Limits};
+use crate::rng::Rng;
+use crate::train::{checkpoint_due, Checkpoint, RunDir};
+use crate::{Error, Result};
+
+/// Positives per tuple.
+pub const POSITIVES: usize = crate::ops::quadruplet::TUPLE_POSITIVES;
+/// Negatives per tuple (without the other negative).
+pub const NEGATIVES: usize = crate::ops::quadruplet::TUPLE_NEGATIVES;
+/// Clouds per tuple: anchor, positives, negatives, other negative.
+pub const TUPLE: usize = 2 + POSITIVES + NEGATIVES;
+
+/// Where the other negative `n*` comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum OtherNegative {
+    /// The paper: a room different from the anchor's and from every negative's.
+    #[default]
+    Paper,
+    /// The authors' code (an inverted room test): a cloud of the anchor's own room that is not
+    /// the anchor, one of its positives or one of the tuple's negatives.
+    Reference,
+}
+
+impl std::str::FromStr for OtherNegative {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "paper" => Ok(OtherNegative::Paper),
+            "reference" => Ok(OtherNegative::Reference),
+            other => Err(Error::Invalid(format!(
+                "unknown other-negative rule {other:?}: use \"paper\" or \"reference\""
+            ))),
+        }
+    }
+}
+
+/// Draws the tuples of SPEC.md 5 from one split.
+#[derive(Clone, Debug)]
+pub struct TupleSampler {
+    /// Frames with at least [`POSITIVES`] positives, in frame order.
+    anchors: Vec<usize>,
+    positives: Vec<Vec<usize>>,
+    same_scan_negatives: Vec<Vec<usize>>,
+    /// Room id of every frame.
+    room: Vec<usize>,
+    /// Frames of each room.
+    rooms: Vec<Vec<usize>>,
+    rule: OtherNegative,
+}
+
+/// One tuple: frame indices in the order the loss expects.
+pub type Tuple = [usize; TUPLE];
+
+impl TupleSampler {
+    /// The sampler of `set` (its positives and negatives are computed here, once).
+    pub fn new(set: &SceneSet, rule: OtherNegative) -> Result<TupleSampler> {
+        let mut ids: HashMap<&str, usize> = HashMap::new();
+        let room: Vec<usize> = set
+            .frames
+            .iter()
+            .map(|f| {
+                let next = ids.len();
+                *ids.entry(f.room()).or_insert(next)
+            })
+            .collect();
+        let mut rooms = vec![Vec::new(); ids.len()];
+        for (i, &r) in room.iter().enumerate() {
+            rooms[r].push(i);
+        }
+        let positives: Vec<Vec<usize>> = (0..set.frames.len()).map(|i| set.positives(i)).collect();
+        let anchors: Vec<usize> = (0..set.frames.len())
+            .filter(|&i| positives[i].len() >= POSITIVES)
+            .collect();
+        let sampler = TupleSampler {
+            anchors,
+            positives,
+            same_scan_negatives: (0..set.frames.len()).map(|i| set.negatives(i)).collect(),
+            room,
+            rooms,
+            rule,
+        };
+        sampler.check()?;
+        Ok(sampler)
+    }
+
+    fn check(&self) -> Result<()> {
+        if self.anchors.is_empty() {
+            return Err(Error::Invalid(
+                "stage 2: no training frame has 2 positives (same scan, < 2 m)".into(),
+            ));
+        }
+        // The paper's rule needs a room for n* besides the anchor's and the negatives'; one
+        // negative room is enough when every other-room negative is drawn from it.
+        let needed = match self.rule {
+            OtherNegative::Paper => 3,
+            OtherNegative::Reference => 2,
+        };
+        if self.rooms.len() < needed {
+            return Err(Error::Invalid(format!(
+                "stage 2: the training split has {} room(s); tuples need at least {needed}",
+                self.rooms.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Anchors (frames with at least 2 positives).
+    pub fn anchors(&self) -> &[usize] {
+        &self.anchors
+    }
+
+    /// The anchors of one epoch, shuffled.
+    pub fn epoch_order(&self, rng: &mut Rng) -> Vec<usize> {
+        let mut order = self.anchors.clone();
+        rng.shuffle(&mut order);
+        order
+    }
+
+    /// A frame drawn uniformly from the rooms not in `avoid_rooms`, not in `taken`; `None`
+    /// when no such frame exists.
+    fn draw_outside(&self, rng: &mut Rng, avoid_rooms: &[usize], taken: &[usize]) -> Option<usize> {
+        let pool: Vec<usize> = (0..self.rooms.len())
+            .filter(|r| !avoid_rooms.contains(r))
+            .flat_map(|r| self.rooms[r].iter().copied())
+            .filter(|f| !taken.contains(f))
+            .collect();
+        (!pool.is_empty()).then(|| pool[rng.below(pool.len())])
+    }
+
+    /// The tuple of `anchor`.
+    pub fn tuple(&self, anchor: usize, rng: &mut Rng) -> Result<Tuple> {
+        let positives = &self.positives[anchor];
+        if positives.len() < POSITIVES {
+            return Err(Error::Invalid(format!(
+                "stage 2: frame {anchor} has {} positives, a tuple needs {POSITIVES}",
+                positives.len()
+            )));
+        }
+        let mut t: Vec<usize> = vec![anchor];
+        t.extend(
+            rng.sample_indices(positives.len(), POSITIVES)
+                .into_iter()
+                .map(|k| positives[k]),
+        );
+        let same = &self.same_scan_negatives[anchor];
+        if !same.is_empty() {
+            t.push(same[rng.below(same.len())]);
+        }
+        let own = self.room[anchor];
+        // The paper's n* room is fixed first, so the other-room negatives leave it free.
+        let star_room = match self.rule {
+            OtherNegative::Paper => {
+                let others: Vec<usize> = (0..self.rooms.len()).filter(|&r| r != own).collect();
+                Some(others[rng.below(others.len())])
+            }
+            OtherNegative::Reference => None,
+        };
+        let avoid: Vec<usize> = std::iter::once(own).chain(star_room).collect();
+        while t.len() < 1 + POSITIVES + NEGATIVES {
+            let f = self.draw_outside(rng, &avoid, &t).ok_or_else(|| {
+                Error::Invalid("stage 2: too few clouds in other rooms for 6 negatives".into())
+            })?;
+            t.push(f);
+        }
+        t.push(self.other_negative(rng, own, star_room, &t)?);
+        t.try_into()
+            .map_err(|_| Error::Invalid("stage 2: a tuple has 10 clouds".into()))
+    }
+
+    fn other_negative(
+        &self,
+        rng: &mut Rng,
+        own: usize,
+        star_room: Option<usize>,
+        taken: &[usize],
+    ) -> Result<usize> {
+        let pick = match star_room {
+            Some(room) => {
+                let avoid: Vec<usize> = (0..self.rooms.len()).filter(|&r| r != room).collect();
+                self.draw_outside(rng, &avoid, taken)
+            }
+            None => {
+                let anchor = taken[0];
+                let mut avoid = taken.to_vec();
+                avoid.extend_from_slice(&self.positives[anchor]);
+                let others: Vec<usize> = (0..self.rooms.len()).filter(|&r| r != own).collect();
+                self.draw_outside(rng, &others, &avoid)
+            }
+        };
+        pick.ok_or_else(|| {
+            Error::Invalid("stage 2: no cloud left for the other negative n*".into())
+        })
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Taps: the frozen encoder's outputs, computed once per cloud
+
+/// One cloud's taps `F2`, `F4`, `F5` on the host.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HostTaps {
+    /// Rows (tokens) of each tap.
+    pub rows: [usize; 3],
+    /// Row-major values of each tap, `rows[i] x width_i`.
+    pub data: [Vec<f32>; 3],
+}
+
+impl HostTaps {
+    /// Upload as three `[rows, width]` tensors.
+    pub fn upload(&self, gpu: &Gpu) -> Result<[Tensor; 3]> {
+        let t = |i: usize| {
+            let width = self.data[i].len() / self.rows[i].max(1);
+            gpu.upload(&self.data[i], &[self.rows[i], width])
+        };
+        Ok([t(0)?, t(1)?, t(2)?])
+    }
+
+    /// Read device taps back.
+    pub fn download(gpu: &Gpu, taps: &[Tensor; 3]) -> Result<HostTaps> {
+        Ok(HostTaps {
+            rows: [0, 1, 2].map(|i| taps[i].shape()[0]),
+            data: [
+                gpu.read(&taps[0])?,
+                gpu.read(&taps[1])?,
+                gpu.read(&taps[2])?,
+            ],
+        })
+    }
+}
+
+/// The pyramid settings of a model: its grids, its point cap, and `limits`.
+pub fn pyramid_config(cfg: &ModelConfig, limits: Limits, seed: u64) -> PyramidConfig {
+    PyramidConfig {
+        spec: cfg.pyramid.clone(),
+        limits,
+        max_points: Some(cfg.max_points),
+        seed,
+    }
+}
+
+/// Record the frozen encoder (inference mode) on one cloud and return its taps
+/// `[F2, F4, F5]`. The pyramid is built (and its sizes read) before anything is recorded.
+pub fn record_taps(
+    r: &mut Recorder<'_>,
+    encoder: &Kpfcnn,
+    cloud: &Cloud,
+    pyramid: &PyramidConfig,
+) -> Result<[Tensor; 3]> {
+    let gpu = r.gpu();
+    let l0 = level0(gpu, std::slice::from_ref(cloud), pyramid)?;
+    let pyr = build(gpu, &l0, pyramid)?;
+    let features = input_features(gpu, &l0, encoder.config().in_features)?;
+    let taps = encoder.forward_encoder(r, &pyr, &features, EncoderMode::Eval)?;
+    Ok([taps.f2, taps.f4, taps.f5])
+}
+
+/// The taps of one data-set cloud read from disk, on the host. `index` seeds the point cap, so
+/// a cloud is always subsampled the same way.
+pub fn frame_taps(
+    gpu: &Gpu,
+    encoder: &Kpfcnn,
+    path: &Path,
+    pyramid: &PyramidConfig,
+    index: usize,
+) -> Result<HostTaps> {
+    let cloud = read_ply(path, &ReadOptions::default())?;
+    if cloud.is_empty() {
+        return Err(Error::ply(path, "the cloud has no points"));
+    }
+    let cfg = PyramidConfig {
+        seed: pyramid.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        ..pyramid.clone()
+    };
+    let mut r = gpu.recorder("stage 2 taps");
+    let taps = record_taps(&mut r, encoder, &cloud, &cfg)?;
+    r.submit()?;
+    HostTaps::download(gpu, &taps)
+}
+
+/// The taps of every cloud of a split, filled on first use and kept for the whole run.
+#[derive(Debug)]
+pub struct TapCache {
+    paths: Vec<PathBuf>,
+    entries: Vec<Option<HostTaps>>,
+    /// Stream of the cap's subsampling (train and val clouds draw differently).
+    stream: u64,
+}
+
+impl TapCache {
+    /// An empty cache for the clouds of `set`.
+    pub fn new(set: &SceneSet, stream: u64) -> TapCache {
+        TapCache {
+            paths: set.frames.iter().map(|f| f.cloud.clone()).collect(),
+            entries: vec![None; set.frames.len()],
+            stream,
+        }
+    }
+
+    /// Clouds whose taps are cached.
+    pub fn filled(&self) -> usize {
+        self.entries.iter().filter(|e| e.is_some()).count()
+    }
+
+    /// The taps of cloud `i`, running the encoder the first time.
+    pub fn get(
+        &mut self,
+        gpu: &Gpu,
+        encoder: &Kpfcnn,
+        pyramid: &PyramidConfig,
+        i: usize,
+    ) -> Result<&HostTaps> {
+        if self.entries[i].is_none() {
+            let index = (self.stream << 32) as usize ^ i;
+            self.entries[i] = Some(frame_taps(gpu, encoder, &self.paths[i], pyramid, index)?);
+        }
+        Ok(self.entries[i].as_ref().expect("filled above"))
+    }
+}
+
+/// The whole model for inference (encoder in inference mode, head without dropout): cloud in,
+/// descriptor out. `aegis extract` uses it.
+#[derive(Debug)]
+pub struct Embedder {
+    encoder: Kpfcnn,
+    head: Head,
+    params: DeviceParams,
+    pyramid: PyramidConfig,
+}
+
+impl Embedder {
+    /// The model of `weights`: preset from the file's metadata (or `preset`), head variant from
+    /// the metadata (or from which head keys it holds), limits from `limits`, else the
+    /// metadata, else none.
+    pub fn new(
+        gpu: &Gpu,
+        weights: &Weights,
+        preset: Option<Preset>,
+        limits: Limits,
+    ) -> Result<Embedder> {
+        let preset = preset.or(weights.meta.preset).ok_or_else(|| {
+            Error::Invalid("the weights name no preset: pass --preset paper|tiny".into())
+        })?;
+        let attention = weights
+            .meta
+            .attention
+            .unwrap_or_else(|| weights.get("TE_2.self_attn.in_proj_weight").is_some());
+        let mut cfg = ModelConfig::new(preset).with_attention(attention);
+        if let Some(cap) = weights.meta.extra.get(META_MAX_POINTS) {
+            cfg.max_points = cap.parse().map_err(|_| {
+                Error::Invalid(format!(
+                    "the weights' {META_MAX_POINTS} {cap:?} is not a count"
+                ))
+            })?;
+        }
+        let head = Head::new(&cfg)?;
+        weights.check(Path::new("the weights"), &head.keys(), true)?;
+        Ok(Embedder {
+            encoder: Kpfcnn::new(gpu, &cfg, weights)?,
+            params: DeviceParams::upload(gpu, weights, &head.keys())?,
+            head,
+            pyramid: pyramid_config(&cfg, limits.or(weights.meta.limits), 0),
+        })
+    }
+
+    /// The model configuration.
+    pub fn config(&self) -> &ModelConfig {
+        self.head.config()
+    }
+
+    /// The descriptor of one cloud (`descriptor_dim` values, L2-normalised).
+    pub fn describe(&self, gpu: &Gpu, cloud: &Cloud) -> Result<Vec<f32>> {
+        if cloud.is_empty() {
+            return Err(Error::Invalid("the cloud has no points".into()));
+        }
+        let mut r = gpu.recorder("describe");
+        let taps = record_taps(&mut r, &self.encoder, cloud, &self.pyramid)?;
+        let fwd = self.head.forward(
+            &mut r,
+            &self.params,
+            [&taps[0], &taps[1], &taps[2]],
+            Mode::Eval,
+        )?;
+        r.submit()?;
+        gpu.read(&fwd.descriptor)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Training
+
+/// Settings of a stage-2 run (`aegis train --stage 2`).
+#[derive(Clone, Debug)]
+pub struct Stage2Options {
+    /// ScanNetPR root (train split for tuples, val split for the recall).
+    pub data: PathBuf,
+    /// Stage-1 weights: the encoder (required) and, if present and of the right variant, a head
+    /// to start from (otherwise the head is initialised from `seed`).
+    pub init: PathBuf,
+    /// Model preset.
+    pub preset: Preset,
+    /// The attention head (`false`: the "w/o attention" ablation).
+    pub attention: bool,
+    /// Run folder: `log.jsonl`, `model.safetensors`, `checkpoint.safetensors`.
+    pub out: PathBuf,
+    /// Epochs in all (a resumed run continues up to this many).
+    pub epochs: usize,
+    /// Continue from `out/checkpoint.safetensors`.
+    pub resume: bool,
+    /// Seed of the head's initialisation, the tuples and the dropout masks.
+    pub seed: u64,
+    /// Adam learning rate of the first epoch.
+    pub lr: f64,
+    /// L2 weight decay added to the gradient.
+    pub weight_decay: f64,
+    /// Learning-rate factor per epoch.
+    pub lr_decay: f64,
+    /// Rule for the other negative.
+    pub other_negative: OtherNegative,
+    /// Tuples per epoch at most (`None`: one per anchor).
+    pub max_tuples: Option<usize>,
+    /// Neighbour limits (`None`: the weights' metadata, then the data set's calibration).
+    pub limits: Limits,
+    /// Points per cloud at most (`None`: the preset's cap); kept in the model's metadata.
+    pub max_points: Option<usize>,
+    /// Also write the checkpoint every this many steps inside an epoch (`None`: at epoch
+    /// ends only).
+    pub checkpoint_every: Option<u64>,
+    /// Evaluate the untrained head on the val split before the first epoch.
+    pub validate_initial: bool,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+impl Stage2Options {
+    /// SPEC.md 5's settings for `data`, `init` and `out`: 20 epochs, Adam lr 1e-4, decay 1e-3,
+    /// lr x 0.9 per epoch, the paper's other negative, the `paper` preset with attention.
+    pub fn new(data: PathBuf, init: PathBuf, out: PathBuf) -> Stage2Options {
+        Stage2Options {
+            data,
+            init,
+            preset: Preset::Paper,
+            attention: true,
+            out,
+            epochs: 20,
+            resume: false,
+            seed: 0,
+            lr: 1e-4,
+            weight_decay: 1e-3,
+            lr_decay: 0.9,
+            other_negative: OtherNegative::Paper,
+            max_tuples: None,
+            limits: None,
+            max_points: None,
+            checkpoint_every: None,
+            validate_initial: true,
+            progress: true,
+        }
+    }
+}
+
+/// One epoch's record (also one line of `log.jsonl`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpochLog {
+    /// 1-based epoch (0: the untrained model, with no loss).
+    pub epoch: usize,
+    /// Mean tuple loss of the epoch.
+    pub loss: Option<f64>,
+    /// Recall@1 (%) on the val split after the epoch.
+    pub val_recall1: f64,
+    /// Wall-clock seconds of the epoch (training and validation).
+    pub seconds: f64,
+    /// Tuples trained.
+    pub tuples: usize,
+    /// Learning rate of the epoch.
+    pub lr: f64,
+}
+
+/// What a run did.
+#[derive(Clone, Debug)]
+pub struct Stage2Report {
+    /// Every epoch of `log.jsonl`, the untrained line (epoch 0) included when there is one.
+    pub epochs: Vec<EpochLog>,
+    /// The trained model (encoder + head).
+    pub model: PathBuf,
+}
+
+/// Metadata key of a point cap that differs from the preset's.
+pub const META_MAX_POINTS: &str = "aegis.max_points";
+const EXTRA_POSITION: &str = "stage2.position";
+const EXTRA_LOSS_SUM: &str = "stage2.loss_sum";
+const EXTRA_SECONDS: &str = "stage2.seconds";
+
+/// The frozen encoder, the head and its parameters, and the caches of both splits.
+struct Trainer<'g> {
+    gpu: &'g Gpu,
+    cfg: ModelConfig,
+    encoder: Kpfcnn,
+    head: Head,
+    params: DeviceParams,
+    pyramid: PyramidConfig,
+    val: SceneSet,
+    train_taps: TapCache,
+    val_taps: TapCache,
+    seed: u64,
+}
+
+/// The dropout seed of cloud `slot` in global step `step`.
+fn dropout_seed(seed: u64, step: u64, slot: usize) -> u32 {
+    let mut rng = Rng::new(seed ^ 0xD509_0A75).fork(step.wrapping_mul(16) + slot as u64);
+    rng.next_u64() as u32
+}
+
+impl<'g> Trainer<'g> {
+    /// One training step on `tuple` (taps from the cache); returns the loss.
+    fn step(&mut self, tuple: &Tuple, step: u64, adam: &AdamConfig) -> Result<f32> {
+        let gpu = self.gpu;
+        let mut uploads = Vec::with_capacity(TUPLE);
+        for &f in tuple {
+            let taps = self.train_taps.get(gpu, &self.encoder, &self.pyramid, f)?;
+            uploads.push(taps.upload(gpu)?);
+        }
+        let seeds: [u32; TUPLE] = std::array::from_fn(|slot| dropout_seed(self.seed, step, slot));
+        train_step(
+            gpu,
+            &self.head,
+            &mut self.params,
+            &uploads,
+            &seeds,
+            (step, adam),
+        )
+    }
+
+    /// Descriptors of every val cloud (inference mode), row-major.
+    fn val_descriptors(&mut self, bar: &indicatif::ProgressBar) -> Result<Vec<f32>> {
+        const CHUNK: usize = 32;
+        let gpu = self.gpu;
+        let dim = self.cfg.descriptor_dim;
+        let n = self.val.frames.len();
+        let mut out = Vec::with_capacity(n * dim);
+        for start in (0..n).step_by(CHUNK) {
+            let rows = CHUNK.min(n - start);
+            let mut uploads = Vec::with_capacity(rows);
+            for i in start..start + rows {
+                uploads.push(
+                    self.val_taps
+                        .get(gpu, &self.encoder, &self.pyramid, i)?
+                        .upload(gpu)?,
+                );
+            }
+            let desc = gpu.empty(&[rows, dim], DType::F32)?;
+            let mut r = gpu.recorder("stage 2 validation");
+            for (k, t) in uploads.iter().enumerate() {
+                let fwd =
+                    self.head
+                        .forward(&mut r, &self.params, [&t[0], &t[1], &t[2]], Mode::Eval)?;
+                r.copy(&fwd.descriptor, 0, &desc, k * dim, dim)?;
+            }
+            r.submit()?;
+            out.extend(gpu.read::<f32>(&desc)?);
+            bar.inc(rows as u64);
+        }
+        Ok(out)
+    }
+
+    /// Recall@1 (%) of the current head on the val split.
+    fn validate(&mut self, progress: bool) -> Result<f64> {
+        let bar = bar(self.val.frames.len(), "validation", progress);
+        let desc = self.val_descriptors(&bar)?;
+        bar.finish_and_clear();
+        let recall = evaluate(&self.val.keyframes(), &desc, self.cfg.descriptor_dim)?;
+        Ok(recall.recall[0])
+    }
+
+    /// The whole model: the init file's KP-FCNN tensors and the trained head.
+    fn model_weights(&self, init: &Weights) -> Result<Weights> {
+        let head = self.head.keys();
+        let mut w = Weights::new();
+        for (name, p) in init.iter() {
+            if !head.iter().any(|k| k.name == name) && !is_head_name(name) {
+                w.insert(name, p.shape.clone(), p.data.clone())?;
+            }
+        }
+        for (name, v) in init.counters() {
+            w.set_counter(name, v);
+        }
+        let mut trained = Weights::new();
+        self.params.download(self.gpu, &mut trained)?;
+        w.extend(trained)?;
+        w.meta = init.meta.clone();
+        w.meta.preset = Some(self.cfg.preset);
+        w.meta.attention = Some(self.cfg.attention);
+        w.meta.limits = self.pyramid.limits.or(init.meta.limits);
+        if self.cfg.max_points != ModelConfig::new(self.cfg.preset).max_points {
+            w.meta
+                .extra
+                .insert(META_MAX_POINTS.into(), self.cfg.max_points.to_string());
+        }
+        Ok(w)
+    }
+
+    /// The head, its Adam state and where the run stands.
+    fn checkpoint(&self, at: &Position, rng: &Rng) -> Result<Checkpoint> {
+        let mut model = Weights::new();
+        self.params.download(self.gpu, &mut model)?;
+        model.meta.preset = Some(self.cfg.preset);
+        model.meta.attention = Some(self.cfg.attention);
+        let mut optimizer = Weights::new();
+        self.params.download_state(self.gpu, &mut optimizer)?;
+        let extra = [
+            (EXTRA_POSITION, at.position.to_string()),
+            (EXTRA_LOSS_SUM, format!("{:e}", at.loss_sum)),
+            (EXTRA_SECONDS, format!("{:e}", at.seconds)),
+        ];
+        Ok(Checkpoint {
+            model,
+            optimizer,
+            epoch: at.epoch as u64,
+            step: at.step,
+            rng: rng.state(),
+            extra: extra.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+        })
+    }
+}
+
+/// Where a run stands: completed epochs, steps in all, and inside the current epoch the tuples
+/// done, their summed loss and the seconds spent.
+#[derive(Clone, Debug, Default, PartialEq)]
+struct Position {
+    epoch: usize,
+    step: u64,
+    position: usize,
+    loss_sum: f64,
+    seconds: f64,
+}
+
+impl Position {
+    fn of(c: &Checkpoint) -> Result<Position> {
+        let num = |k: &str| -> Result<f64> {
+            c.extra
+                .get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| Error::Invalid(format!("stage 2 checkpoint without {k}")))
+        };
+        Ok(Position {
+            epoch: c.epoch as usize,
+            step: c.step,
+            position: num(EXTRA_POSITION)? as usize,
+            loss_sum: num(EXTRA_LOSS_SUM)?,
+            seconds: num(EXTRA_SECONDS)?,
+        })
+    }
+}
+
+/// One stage-2 step on the taps of one tuple's clouds (anchor, positives, negatives, `n*`):
+/// the head forward of each (training mode, dropout seeded by `seeds`), the lazy quadruplet
+/// loss, the backward of each (gradients summed) and Adam step `step` (1-based), all in one
+/// submission. Returns the loss.
+pub fn train_step(
+    gpu: &Gpu,
+    head: &Head,
+    params: &mut DeviceParams,
+    taps: &[[Tensor; 3]],
+    seeds: &[u32; TUPLE],
+    (step, adam): (u64, &AdamConfig),
+) -> Result<f32> {
+    if taps.len() != TUPLE {
+        return Err(Error::Invalid(format!(
+            "stage 2: a tuple has {TUPLE} clouds, got {}",
+            taps.len()
+        )));
+    }
+    let dim = head.config().descriptor_dim;
+    let mut r = gpu.recorder("stage 2 step");
+    params.zero_grads(&mut r)?;
+    let desc = gpu.empty(&[TUPLE, dim], DType::F32)?;
+    let mut forwards = Vec::with_capacity(TUPLE);
+    for (slot, t) in taps.iter().enumerate() {
+        let mode = Mode::Train { seed: seeds[slot] };
+        let fwd = head.forward(&mut r, params, [&t[0], &t[1], &t[2]], mode)?;
+        r.copy(&fwd.descriptor, 0, &desc, slot * dim, dim)?;
+        forwards.push(fwd);
+    }
+    let loss = gpu.empty(&[1], DType::F32)?;
+    let grad = gpu.empty(&[TUPLE, dim], DType::F32)?;
+    lazy_quadruplet(&mut r, &desc, TupleShape::PAPER, &loss, &grad, 1.0)?;
+    for (slot, fwd) in forwards.iter().enumerate() {
+        let d = gpu.empty(&[1, dim], DType::F32)?;
+        r.copy(&grad, slot * dim, &d, 0, dim)?;
+        head.backward(&mut r, params, fwd, &d)?;
+    }
+    params.adam(&mut r, adam, step)?;
+    r.submit()?;
+    Ok(gpu.read::<f32>(&loss)?[0])
+}
+
+/// A head tensor of either variant (dropped from the init file: the trained head replaces it).
+fn is_head_name(name: &str) -> bool {
+    ["TE_", "TE.", "vlad_layer.", "FC_2.", "FC_4."]
+        .iter()
+        .any(|p| name.starts_with(p))
+}
+
+fn bar(len: usize, what: &str, show: bool) -> indicatif::ProgressBar {
+    if !show {
+        return indicatif::ProgressBar::hidden();
+    }
+    let b = indicatif::ProgressBar::new(len as u64);
+    let style = indicatif::ProgressStyle::with_template(
+        "{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})",
+    )
+    .map(|s| s.progress_chars("=> "))
+    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    b.set_style(style);
+    b.set_prefix(what.to_string());
+    b
+}
+
+/// The head's starting values: the init file's, when it holds this variant's head, else fresh.
+fn initial_head(init: &Weights, cfg: &ModelConfig, seed: u64) -> Weights {
+    let keys = head_keys(cfg);
+    if init.check(Path::new("init"), &keys, true).is_ok() {
+        let mut w = Weights::new();
+        for k in &keys {
+            if let Some(p) = init.get(&k.name) {
+                w.insert(&k.name, p.shape.clone(), p.data.clone())
+                    .expect("checked shape");
+            }
+        }
+        return w;
+    }
+    init_weights(&keys, seed)
+}
+
+fn resolve_limits(opts: &Stage2Options, init: &Weights) -> Result<Limits> {
+    if opts.limits.is_some() {
+        return Ok(opts.limits);
+    }
+    if init.meta.limits.is_some() {
+        return Ok(init.meta.limits);
+    }
+    Ok(Calibration::load(&opts.data)?.map(|c| c.limits))
+}
+
+fn append_log(run: &RunDir, line: &EpochLog) -> Result<()> {
+    let value = serde_json::to_value(line).map_err(|e| Error::Invalid(e.to_string()))?;
+    run.append_log(&value)
+}
+
+/// The log lines of epochs up to `done`; a resumed run drops any line past its checkpoint.
+fn resumed_log(run: &RunDir, done: usize) -> Result<Vec<EpochLog>> {
+    let covered = |v: &serde_json::Value| v["epoch"].as_u64().is_some_and(|e| e as usize <= done);
+    run.retain_log(covered)?;
+    Ok(run
+        .read_log()?
+        .into_iter()
+        .filter_map(|v| serde_json::from_value(v).ok())
+        .collect())
+}
+
+/// The model configuration of a run: the preset, the head variant and the point cap.
+fn run_config(opts: &Stage2Options) -> Result<ModelConfig> {
+    let mut cfg = ModelConfig::new(opts.preset).with_attention(opts.attention);
+    if let Some(cap) = opts.max_points {
+        if cap == 0 {
+            return Err(Error::Invalid(
+                "stage 2: the point cap must be positive".into(),
+            ));
+        }
+        cfg.max_points = cap;
+    }
+    Ok(cfg)
+}
+
+/// Trains the head (SPEC.md 5) and writes the run folder; see the module docs.
+pub fn run(gpu: &Gpu, opts: &Stage2Options) -> Result<Stage2Report> {
+    let run = RunDir::create(&opts.out)?;
+    let cfg = run_config(opts)?;
+    let init = Weights::load(&opts.init)?;
+    let dataset = ScanNetPR::open(&opts.data)?;
+    let train = dataset.load_split(Split::Train)?;
+    let val = dataset.load_split(Split::Val)?;
+    let sampler = TupleSampler::new(&train, opts.other_negative)?;
+    let head = Head::new(&cfg)?;
+    let pyramid = pyramid_config(&cfg, resolve_limits(opts, &init)?, opts.seed);
+    let mut trainer = Trainer {
+        gpu,
+        encoder: Kpfcnn::new(gpu, &cfg, &init)?,
+        params: DeviceParams::upload(gpu, &initial_head(&init, &cfg, opts.seed), &head.keys())?,
+        head,
+        pyramid,
+        train_taps: TapCache::new(&train, 0),
+        val_taps: TapCache::new(&val, 1),
+        val,
+        cfg,
+        seed: opts.seed,
+    };
+    let mut at = Position::default();
+    let mut resumed_rng = None;
+    let mut log = Vec::new();
+    if opts.resume && run.checkpoint_path().exists() {
+        let c = Checkpoint::load(&run.checkpoint_path())?;
+        trainer.params = DeviceParams::upload(gpu, &c.model, &trainer.head.keys())?;
+        trainer.params.upload_state(gpu, &c.optimizer)?;
+        at = Position::of(&c)?;
+        resumed_rng = Some(Rng::from_state(c.rng));
+        log = resumed_log(&run, at.epoch)?;
+    } else {
+        // A fresh run starts a fresh log.
+        run.retain_log(|_| false)?;
+        if opts.validate_initial {
+            let t = Instant::now();
+            let line = EpochLog {
+                epoch: 0,
+                loss: None,
+                val_recall1: trainer.validate(opts.progress)?,
+                seconds: t.elapsed().as_secs_f64(),
+                tuples: 0,
+                lr: 0.0,
+            };
+            append_log(&run, &line)?;
+            log.push(line);
+        }
+    }
+    while at.epoch < opts.epochs {
+        let line = train_epoch(
+            &mut trainer,
+            &sampler,
+            opts,
+            &run,
+            &mut at,
+            resumed_rng.take(),
+        )?;
+        trainer.model_weights(&init)?.save(&run.model_path())?;
+        let fresh = Rng::new(opts.seed).fork(1 + at.epoch as u64);
+        trainer
+            .checkpoint(&at, &fresh)?
+            .save(&run.checkpoint_path())?;
+        append_log(&run, &line)?;
+        log.push(line);
+    }
+    if !run.model_path().exists() {
+        trainer.model_weights(&init)?.save(&run.model_path())?;
+    }
+    Ok(Stage2Report {
+        epochs: log,
+        model: run.model_path(),
+    })
+}
+
+/// One epoch (`at.epoch` completed so far): the tuples of every anchor, from `at.position` on
+/// (with the checkpoint's `rng` when resuming inside the epoch), then the validation recall.
+/// Leaves `at` at the start of the next epoch.
+fn train_epoch(
+    trainer: &mut Trainer<'_>,
+    sampler: &TupleSampler,
+    opts: &Stage2Options,
+    run: &RunDir,
+    at: &mut Position,
+    resumed: Option<Rng>,
+) -> Result<EpochLog> {
+    let t = Instant::now();
+    let epoch = at.epoch;
+    let lr = opts.lr * opts.lr_decay.powi(epoch as i32);
+    let adam = AdamConfig::new(lr, opts.weight_decay);
+    // The order is drawn first from the epoch's stream; the tuples continue the same stream.
+    let mut rng = Rng::new(opts.seed).fork(1 + epoch as u64);
+    let mut order = sampler.epoch_order(&mut rng);
+    if let Some(r) = resumed.filter(|_| at.position > 0) {
+        rng = r;
+    }
+    if let Some(cap) = opts.max_tuples {
+        order.truncate(cap);
+    }
+    let label = format!("epoch {}/{}", epoch + 1, opts.epochs);
+    let bar = bar(order.len(), &label, opts.progress);
+    bar.set_position(at.position as u64);
+    let (start, before) = (at.position, at.seconds);
+    for k in at.position..order.len() {
+        let tuple = sampler.tuple(order[k], &mut rng)?;
+        let loss = trainer.step(&tuple, at.step + 1, &adam)?;
+        if !loss.is_finite() {
+            return Err(Error::Invalid(format!(
+                "stage 2: the loss became {loss} at step {}; lower the learning rate",
+                at.step + 1
+            )));
+        }
+        at.step += 1;
+        at.position = k + 1;
+        at.loss_sum += f64::from(loss);
+        at.seconds = before + t.elapsed().as_secs_f64();
+        bar.inc(1);
+        let rate = (k + 1 - start) as f64 / t.elapsed().as_secs_f64().max(1e-9);
+        bar.set_message(format!(
+            "loss {:.4} {rate:.1} tuples/s",
+            at.loss_sum / (k + 1) as f64
+        ));
+        if checkpoint_due(at.step, opts.checkpoint_every) && at.position < order.len() {
+            trainer.checkpoint(at, &rng)?.save(&run.checkpoint_path())?;
+        }
+    }
+    bar.finish_and_clear();
+    let val_recall1 = trainer.validate(opts.progress)?;
+    let line = EpochLog {
+        epoch: epoch + 1,
+        loss: Some(at.loss_sum / order.len().max(1) as f64),
+        val_recall1,
+        seconds: before + t.elapsed().as_secs_f64(),
+        tuples: order.len(),
+        lr,
+    };
+    *at = Position {
+        epoch: epoch + 1,
+        step: at.step,
+        ..Position::default()
+    };
+    Ok(line)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::scannetpr::Frame;
+
+    /// `rooms` rooms of `scans` scans each, frames along a line 1 m apart.
+    fn set(rooms: usize, scans: usize, frames: usize) -> SceneSet {
+        let mut s = SceneSet::default();
+        for room in 0..rooms {
+            for scan in 0..scans {
+                let scene = format!("scene{room:04}_{scan:02}");
+                let start = s.frames.len();
+                for f in 0..frames {
+                    s.frames.push(Frame {
+                        scene: scene.clone(),
+                        frame: f as u32,
+                        cloud: PathBuf::new(),
+                        raw: PathBuf::new(),
+                        pose: [[0.0; 4]; 4],
+                        centroid: [f as f64, 0.0, 0.0],
+                    });
+                }
+                s.scenes.push((scene, start..s.frames.len()));
+            }
+        }
+        s
+    }
+
+    fn check_tuple(s: &SceneSet, t: &Tuple, rule: OtherNegative) {
+        let a = &s.frames[t[0]];
+        let dist = |i: usize| (s.frames[i].centroid[0] - a.centroid[0]).abs();
+        let mut seen = t.to_vec();
+        seen.sort_unstable();
+        seen.dedup();
+        assert_eq!(seen.len(), TUPLE, "clouds of a tuple are distinct: {t:?}");
+        for &p in &t[1..1 + POSITIVES] {
+            assert_eq!(s.frames[p].scene, a.scene);
+            assert!(dist(p) < 2.0);
+        }
+        let negatives = &t[1 + POSITIVES..1 + POSITIVES + NEGATIVES];
+        let same: Vec<_> = negatives
+            .iter()
+            .filter(|&&n| s.frames[n].room() == a.room())
+            .collect();
+        assert!(same.len() <= 1, "at most one same-scan negative");
+        for &&n in &same {
+            assert_eq!(s.frames[n].scene, a.scene);
+            assert!(dist(n) > 4.0);
+        }
+        let star = &s.frames[t[TUPLE - 1]];
+        match rule {
+            OtherNegative::Paper => {
+                assert_ne!(star.room(), a.room());
+                for &n in negatives {
+                    assert_ne!(star.room(), s.frames[n].room());
+                }
+            }
+            OtherNegative::Reference => {
+                assert_eq!(star.room(), a.room());
+                assert!(!s.positives(t[0]).contains(&t[TUPLE - 1]));
+            }
+        }
+    }
+
+    #[test]
+    fn tuples_follow_the_paper_and_the_reference_rules() {
+        let s = set(4, 2, 8);
+        for rule in [OtherNegative::Paper, OtherNegative::Reference] {
+            let sampler = TupleSampler::new(&s, rule).unwrap();
+            // 1 m spacing: every frame but the two ends of a scan has 2 positives.
+            assert_eq!(sampler.anchors().len(), 4 * 2 * 6);
+            let mut rng = Rng::new(3);
+            for &a in &sampler.epoch_order(&mut rng) {
+                let t = sampler.tuple(a, &mut rng).unwrap();
+                check_tuple(&s, &t, rule);
+            }
+        }
+    }
+
+    #[test]
+    fn anchors_without_two_positives_are_skipped() {
+        // Two frames per scan: each has one positive only.
+        let s = set(3, 1, 2);
+        let e = TupleSampler::new(&s, OtherNegative::Paper).unwrap_err();
+        assert!(e.to_string().contains("2 positives"), "{e}");
+        // Four frames 1 m apart: the inner two of each scan have two positives (< 2 m).
+        let mut s = set(3, 1, 4);
+        assert_eq!(
+            TupleSampler::new(&s, OtherNegative::Paper)
+                .unwrap()
+                .anchors(),
+            [1, 2, 5, 6, 9, 10]
+        );
+        // Frame 2 of the first scan moved away: that scan has no anchor left.
+        s.frames[2].centroid = [50.0, 0.0, 0.0];
+        let sampler = TupleSampler::new(&s, OtherNegative::Paper).unwrap();
+        assert_eq!(sampler.anchors(), [5, 6, 9, 10]);
+    }
+
+    #[test]
+    fn too_few_rooms_is_an_error() {
+        let e = TupleSampler::new(&set(2, 2, 8), OtherNegative::Paper).unwrap_err();
+        assert!(e.to_string().contains("room"), "{e}");
+        assert!(TupleSampler::new(&set(2, 2, 8), OtherNegative::Reference).is_ok());
+    }
+}

@@ -1,0 +1,245 @@
+//! Stage-1 training end to end on synthetic rooms (aegis::data::synth), `tiny` preset, clouds
+//! capped at 600 points: the model overfits one cloud, beats the untrained model's validation
+//! mIoU clearly after a few epochs, and a run resumed from a checkpoint (after an epoch, and in
+//! the middle of one) ends bit for bit where an uninterrupted run does.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use aegis::data::synth::{generate, SynthConfig};
+use aegis::data::Split;
+use aegis::model::{init_weights, kpfcnn_keys, ModelConfig, Preset, Weights};
+use aegis::ops::pyramid::{level0, neighbor_counts, PyramidConfig};
+use aegis::pyramid::LEVELS;
+use aegis::train::batch::{read_labelled, Dataset};
+use aegis::train::stage1::{run, validate, Stage1Config, Trainer};
+
+use common::gpu;
+
+const CAP: usize = 600;
+/// Validation clouds per epoch in the training test.
+const VAL_CLOUDS: usize = 4;
+
+/// A fresh temporary folder (removed when dropped).
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(tag: &str) -> TempDir {
+        let p = std::env::temp_dir().join(format!(
+            "aegis-train1-{tag}-{}-{:?}",
+            std::process::id(),
+            std::thread::current().id()
+        ));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).unwrap();
+        TempDir(p)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn synth(dir: &Path, rooms: usize, keyframes: usize, seed: u64) -> PathBuf {
+    let root = dir.join("data");
+    let cfg = SynthConfig {
+        rooms,
+        scans_per_room: 1,
+        keyframes_per_scan: keyframes,
+        seed,
+    };
+    generate(&root, &cfg).expect("synthetic rooms");
+    root
+}
+
+/// Limits that truncate nothing on these clouds.
+fn no_truncation(gpu: &aegis::Gpu, clouds: &[aegis::data::Cloud]) -> [usize; LEVELS] {
+    let pcfg = PyramidConfig {
+        max_points: Some(CAP),
+        ..PyramidConfig::default()
+    };
+    let l0 = level0(gpu, clouds, &pcfg).unwrap();
+    let c = neighbor_counts(gpu, &l0, &pcfg.spec).unwrap();
+    std::array::from_fn(|l| c[l].iter().copied().max().unwrap_or(1).max(1) as usize)
+}
+
+/// The tiny model overfits one synthetic cloud: training accuracy above 90% within 150 steps
+/// of the stage-1 optimiser.
+#[test]
+fn tiny_model_overfits_one_cloud() {
+    let dir = TempDir::new("overfit");
+    let root = synth(&dir.0, 2, 2, 3);
+    let train = Dataset::open(&root, Split::Train).unwrap();
+    let cloud = read_labelled(&train.paths[0]).unwrap();
+    let gpu = gpu();
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let weights = init_weights(&kpfcnn_keys(&cfg), 0);
+    let limits = no_truncation(&gpu, std::slice::from_ref(&cloud));
+    let mut trainer = Trainer::new(&gpu, &cfg, &weights, limits, Some(CAP)).unwrap();
+    let mut history = Vec::new();
+    for step in 0..150 {
+        let s = trainer.step(std::slice::from_ref(&cloud), 1e-2, 7).unwrap();
+        history.push((s.loss, s.accuracy()));
+        if s.accuracy() > 0.9 {
+            eprintln!("overfit after {} steps: {:?}", step + 1, history.last());
+            return;
+        }
+    }
+    panic!("no step above 90% training accuracy in 150 steps: {history:?}");
+}
+
+/// Some epochs on a small synthetic set lift the validation mIoU (inference mode) clearly above
+/// that of the untrained model, under the same validation protocol. Inference mode normalises
+/// with the BN running statistics, which move by 2% a step (momentum 0.02, as the reference):
+/// they need ~140 steps before inference-mode predictions stop being one class, hence 160
+/// steps (batch 1) here.
+#[test]
+fn training_beats_the_untrained_model() {
+    let dir = TempDir::new("epochs");
+    let root = synth(&dir.0, 3, 8, 5);
+    let gpu = gpu();
+    let mut cfg = Stage1Config::new(&root, Preset::Tiny, dir.0.join("run"));
+    cfg.epochs = 20;
+    cfg.batch = 1;
+    cfg.max_points = Some(CAP);
+    cfg.val_clouds = Some(VAL_CLOUDS);
+    let records = run(&gpu, &cfg).unwrap();
+    assert_eq!(records.len(), 20);
+    assert_eq!(records[19].steps, 160, "8 training clouds, batch 1");
+    let log: Vec<serde_json::Value> = std::fs::read_to_string(dir.0.join("run/log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(log.len(), 20);
+    for key in ["epoch", "loss", "val_accuracy", "val_miou", "seconds"] {
+        assert!(
+            log[19][key].is_number(),
+            "log line lacks {key}: {}",
+            log[19]
+        );
+    }
+    // The untrained model, validated the same way (same limits, same capped clouds).
+    let model_cfg = ModelConfig::new(Preset::Tiny);
+    let trained = Weights::load(&dir.0.join("run/model.safetensors")).unwrap();
+    let limits = trained.meta.limits.expect("limits stored with the weights");
+    let fresh = init_weights(&kpfcnn_keys(&model_cfg), cfg.seed);
+    let untrained = Trainer::new(&gpu, &model_cfg, &fresh, limits, Some(CAP)).unwrap();
+    let val = Dataset::open(&root, Split::Val).unwrap();
+    let before = validate(&untrained, &val, cfg.batch, Some(VAL_CLOUDS), cfg.seed)
+        .unwrap()
+        .miou();
+    let after = records.last().unwrap().val_miou;
+    eprintln!("val mIoU untrained {before:.3}, trained {after:.3}");
+    assert!(
+        after > before + 0.1 && after > 1.5 * before,
+        "val mIoU {after:.3} is not clearly above the untrained {before:.3}"
+    );
+}
+
+/// The tensors of a weights file, by name (metadata aside: its order is not fixed).
+fn tensors(path: &Path) -> Vec<(String, Vec<u32>)> {
+    let w = Weights::load(path).unwrap();
+    let mut v: Vec<(String, Vec<u32>)> = w
+        .iter()
+        .map(|(n, p)| (n.to_string(), p.data.iter().map(|x| x.to_bits()).collect()))
+        .collect();
+    v.sort();
+    let mut c: Vec<(String, Vec<u32>)> = w
+        .counters()
+        .map(|(n, x)| (n.to_string(), vec![x as u32]))
+        .collect();
+    c.sort();
+    v.extend(c);
+    v
+}
+
+/// The log's lines as written, without their wall times (compared as text: parsing could
+/// hide a last-digit difference).
+fn log_lines(run: &Path) -> Vec<String> {
+    raw_log(run)
+        .iter()
+        .map(|l| {
+            l.split(',')
+                .filter(|field| !field.starts_with("\"seconds\""))
+                .collect::<Vec<_>>()
+                .join(",")
+        })
+        .collect()
+}
+
+/// The lines of a run's `log.jsonl`.
+fn raw_log(run: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
+    text.lines().map(str::to_string).collect()
+}
+
+/// The `steps` of a log line.
+fn steps_of(line: &str) -> u64 {
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    v["steps"].as_u64().unwrap()
+}
+
+/// Two epochs straight, one epoch then `--resume` to two, and a run killed after 3 steps (a
+/// checkpoint every step) then resumed: the same weights, BN statistics and log, bit for bit.
+#[test]
+fn resumed_runs_equal_an_uninterrupted_run() {
+    let dir = TempDir::new("resume");
+    let root = synth(&dir.0, 2, 4, 9);
+    let gpu = gpu();
+    let base = |out: &str| {
+        let mut c = Stage1Config::new(&root, Preset::Tiny, dir.0.join(out));
+        c.batch = 2;
+        c.max_points = Some(CAP);
+        c.val_clouds = Some(2);
+        c.seed = 4;
+        c
+    };
+    let mut straight = base("straight");
+    straight.epochs = 2;
+    run(&gpu, &straight).unwrap();
+
+    let mut first = base("epochwise");
+    first.epochs = 1;
+    run(&gpu, &first).unwrap();
+    let mut rest = base("epochwise");
+    rest.epochs = 2;
+    rest.resume = true;
+    run(&gpu, &rest).unwrap();
+
+    let mut killed = base("killed");
+    killed.epochs = 2;
+    killed.checkpoint_every = Some(1);
+    killed.stop_after = Some(3);
+    run(&gpu, &killed).unwrap();
+    let mut resumed = base("killed");
+    resumed.epochs = 2;
+    resumed.checkpoint_every = Some(1);
+    resumed.resume = true;
+    run(&gpu, &resumed).unwrap();
+
+    let want = tensors(&dir.0.join("straight/model.safetensors"));
+    let straight_log = log_lines(&dir.0.join("straight"));
+    assert_eq!(straight_log.len(), 2);
+    assert!(straight_log.iter().all(|l| !l.contains("seconds")));
+    let steps = steps_of(&raw_log(&dir.0.join("straight"))[1]);
+    assert!(
+        steps > 3,
+        "the kill at step 3 must fall before the end ({steps} steps)"
+    );
+    for run_name in ["epochwise", "killed"] {
+        let got = tensors(&dir.0.join(format!("{run_name}/model.safetensors")));
+        assert!(
+            got == want,
+            "{run_name}: weights differ from the uninterrupted run"
+        );
+        assert_eq!(
+            log_lines(&dir.0.join(run_name)),
+            straight_log,
+            "{run_name}: log differs"
+        );
+    }
+}

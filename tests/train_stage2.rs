@@ -1,0 +1,164 @@
+//! Stage 2: the training step fits a fixed tuple (the loss falls to zero), and end to end on a
+//! small synthetic ScanNetPR a run writes its folder (one log line per epoch, a loadable model
+//! with the encoder and the trained head), describes clouds through `Embedder`
+//! deterministically, and resumes from its checkpoint to the same weights as an uninterrupted
+//! run.
+
+mod common;
+
+use aegis::data::synth::{generate, SynthConfig};
+use aegis::gpu::Tensor;
+use aegis::model::head::Head;
+use aegis::model::{head_keys, init_model, model_keys, ModelConfig, Preset, Weights};
+use aegis::model::{init_weights, DeviceParams};
+use aegis::ops::optim::AdamConfig;
+use aegis::rng::Rng;
+use aegis::train::stage2::{run, train_step, Embedder, Stage2Options, TUPLE};
+use aegis::train::LOG_FILE;
+use std::path::{Path, PathBuf};
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("aegis-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn options(data: &Path, init: &Path, out: &Path, epochs: usize) -> Stage2Options {
+    let mut o = Stage2Options::new(data.into(), init.into(), out.into());
+    o.preset = Preset::Tiny;
+    o.epochs = epochs;
+    // A short run: a larger step than the paper's 20-epoch schedule.
+    o.lr = 3e-3;
+    // Attention costs grow with the square of the tokens: small clouds keep the test short.
+    o.max_points = Some(256);
+    o.max_tuples = Some(24);
+    o.progress = false;
+    o.seed = 5;
+    o
+}
+
+#[test]
+fn stage2_writes_its_run_describes_and_resumes() {
+    let gpu = common::gpu();
+    let dir = scratch("stage2");
+    let data = dir.join("data");
+    let synth = SynthConfig {
+        rooms: 8,
+        scans_per_room: 2,
+        keyframes_per_scan: 8,
+        seed: 11,
+    };
+    generate(&data, &synth).unwrap();
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let init = dir.join("init.safetensors");
+    init_model(&cfg, 3).save(&init).unwrap();
+
+    let out = dir.join("run");
+    let report = run(&gpu, &options(&data, &init, &out, 3)).unwrap();
+    let lines = &report.epochs;
+    assert_eq!(
+        lines.len(),
+        4,
+        "untrained line and one per epoch: {lines:?}"
+    );
+    assert!(
+        lines[1..]
+            .iter()
+            .all(|l| l.loss.is_some_and(f64::is_finite)),
+        "{lines:?}"
+    );
+    // Training moved the head away from its initialisation.
+    let trained_head = Weights::load(&report.model).unwrap();
+    let initial = Weights::load(&init).unwrap();
+    let moved = head_keys(&cfg)
+        .iter()
+        .any(|k| trained_head.get(&k.name).unwrap().data != initial.get(&k.name).unwrap().data);
+    assert!(moved, "the head did not change");
+    let log = std::fs::read_to_string(out.join(LOG_FILE)).unwrap();
+    assert_eq!(log.lines().count(), 4);
+    for l in log.lines() {
+        let v: serde_json::Value = serde_json::from_str(l).unwrap();
+        for key in ["epoch", "loss", "val_recall1", "seconds"] {
+            assert!(v.get(key).is_some(), "log line without {key}: {l}");
+        }
+    }
+    // The model holds the whole KP-FCNN and the head, and describes a cloud.
+    let model = Weights::load_checked(&report.model, &model_keys(&cfg)).unwrap();
+    let embedder = Embedder::new(&gpu, &model, None, None).unwrap();
+    let cloud = aegis::data::ply::read_ply(
+        &aegis::data::scannetpr::ScanNetPR::open(&data)
+            .unwrap()
+            .load_split(aegis::data::scannetpr::Split::Test)
+            .unwrap()
+            .frames[0]
+            .cloud,
+        &Default::default(),
+    )
+    .unwrap();
+    let d = embedder.describe(&gpu, &cloud).unwrap();
+    assert_eq!(d.len(), cfg.descriptor_dim);
+    assert_eq!(
+        d,
+        embedder.describe(&gpu, &cloud).unwrap(),
+        "inference is deterministic"
+    );
+
+    // Two epochs, then a resumed third, end where the uninterrupted run ended.
+    let short = |out: &Path, epochs: usize| {
+        let mut o = options(&data, &init, out, epochs);
+        o.max_tuples = Some(3);
+        o.validate_initial = false;
+        o
+    };
+    let whole = run(&gpu, &short(&dir.join("whole"), 2)).unwrap();
+    let resumed = dir.join("resumed");
+    run(&gpu, &short(&resumed, 1)).unwrap();
+    let mut o = short(&resumed, 2);
+    o.resume = true;
+    let again = run(&gpu, &o).unwrap();
+    assert_eq!(again.epochs.len(), 2, "{:?}", again.epochs);
+    assert_eq!(again.epochs[1].loss, whole.epochs[1].loss);
+    let a = Weights::load(&whole.model).unwrap();
+    let b = Weights::load(&again.model).unwrap();
+    for k in head_keys(&cfg) {
+        assert_eq!(
+            a.get(&k.name).unwrap().data,
+            b.get(&k.name).unwrap().data,
+            "{}: resumed run differs",
+            k.name
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_training_step_fits_a_fixed_tuple() {
+    let gpu = common::gpu();
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let head = Head::new(&cfg).unwrap();
+    let mut params =
+        DeviceParams::upload(&gpu, &init_weights(&head_keys(&cfg), 0), &head.keys()).unwrap();
+    let widths = cfg.tap_widths();
+    let rows = [60, 10, 4];
+    let mut rng = Rng::new(1);
+    let taps: Vec<[Tensor; 3]> = (0..TUPLE)
+        .map(|_| {
+            std::array::from_fn(|i| {
+                let v = common::uniform(&mut rng, rows[i] * widths[i], 0.0, 1.0);
+                gpu.upload(&v, &[rows[i], widths[i]]).unwrap()
+            })
+        })
+        .collect();
+    let adam = AdamConfig::new(1e-3, 1e-3);
+    let losses: Vec<f32> = (1..=12u64)
+        .map(|step| {
+            let seeds = std::array::from_fn(|slot| (step * 16) as u32 + slot as u32);
+            train_step(&gpu, &head, &mut params, &taps, &seeds, (step, &adam)).unwrap()
+        })
+        .collect();
+    // Margins 0.5 + 0.2: the untrained head's descriptors are close together.
+    assert!(losses[0] > 0.5, "{losses:?}");
+    let best = losses[8..].iter().fold(f32::INFINITY, |m, &l| m.min(l));
+    assert!(best < 0.25 * losses[0], "the loss must fall: {losses:?}");
+}
