@@ -264,3 +264,50 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn eval_with_weights_runs_the_whole_model() {
+    let dir = std::env::temp_dir().join(format!("aegis-evalw-{}", std::process::id()));
+    let d = dir.to_str().unwrap();
+    let out = aegis(&[
+        "synth",
+        "--out",
+        d,
+        "--rooms",
+        "3",
+        "--scans-per-room",
+        "1",
+        "--keyframes-per-scan",
+        "4",
+    ]);
+    assert!(out.status.success());
+    let w = dir.join("w.safetensors");
+    let out = aegis(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = aegis(&[
+        "eval",
+        "--data",
+        d,
+        "--weights",
+        w.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["queries"].as_u64().unwrap() > 0);
+    for k in ["1", "2", "3"] {
+        let r = v["recall"][k].as_f64().unwrap();
+        assert!((0.0..=100.0).contains(&r), "{k}: {r}");
+    }
+    // Recall is cumulative.
+    assert!(v["recall"]["1"].as_f64() <= v["recall"]["3"].as_f64());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -24,8 +24,13 @@ pub struct Args {
     #[arg(long, requires = "descriptors")]
     ids: Option<PathBuf>,
     /// Compute the descriptors with a built-in method instead of reading them.
-    #[arg(long, value_parser = ["handcrafted"])]
+    #[arg(long, value_parser = ["handcrafted"], conflicts_with = "weights")]
     method: Option<String>,
+    /// Compute the descriptors with the whole model from these weights.
+    #[arg(long, value_name = "W", conflicts_with = "descriptors")]
+    weights: Option<PathBuf>,
+    #[command(flatten)]
+    adapter: crate::device::AdapterArgs,
     /// Print JSON: {"queries", "database", "recall": {"1", "2", "3"}} (percentages).
     #[arg(long)]
     json: bool,
@@ -57,6 +62,14 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     for (scene, why) in &set.skipped {
         eprintln!("skipped {scene}: {why}");
     }
+    if let Some(w) = &args.weights {
+        let gpu = args.adapter.open()?;
+        let weights = aegis::model::Weights::load(w)?;
+        let embedder = aegis::train::stage2::Embedder::new(&gpu, &weights, None, None)?;
+        let dim = embedder.config().descriptor_dim;
+        let desc = describe_all(&set, dim, |c| embedder.describe(&gpu, c))?;
+        return report(args, "aegis", &evaluate(&set.keyframes(), &desc, dim)?);
+    }
     let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
         (Some(d), Some(i), None) => {
             let ([rows, dim], values) = read_npy_f32(d)?;
@@ -76,24 +89,37 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                 align_descriptors(&set, &ids, &values, dim)?,
             )
         }
-        (None, None, Some(_)) => {
-            let bar = indicatif::ProgressBar::new(set.frames.len() as u64);
-            let mut out = Vec::with_capacity(set.frames.len() * HANDCRAFTED_DIM);
-            for f in &set.frames {
-                out.extend(handcrafted_descriptor(&read_ply(
-                    &f.cloud,
-                    &ReadOptions::default(),
-                )?));
-                bar.inc(1);
-            }
-            bar.finish_and_clear();
-            ("handcrafted", HANDCRAFTED_DIM, out)
-        }
-        _ => anyhow::bail!("give --descriptors D.npy --ids IDS.txt, or --method handcrafted"),
+        (None, None, Some(_)) => (
+            "handcrafted",
+            HANDCRAFTED_DIM,
+            describe_all(&set, HANDCRAFTED_DIM, |c| Ok(handcrafted_descriptor(c)))?,
+        ),
+        _ => anyhow::bail!(
+            "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
+        ),
     };
-    let r = evaluate(&set.keyframes(), &desc, dim)?;
+    report(args, name, &evaluate(&set.keyframes(), &desc, dim)?)
+}
+
+/// Descriptors of every frame of the split, in frame order, with a progress bar.
+fn describe_all(
+    set: &aegis::data::scannetpr::SceneSet,
+    dim: usize,
+    mut describe: impl FnMut(&aegis::data::Cloud) -> aegis::Result<Vec<f32>>,
+) -> anyhow::Result<Vec<f32>> {
+    let bar = indicatif::ProgressBar::new(set.frames.len() as u64);
+    let mut out = Vec::with_capacity(set.frames.len() * dim);
+    for f in &set.frames {
+        out.extend(describe(&read_ply(&f.cloud, &ReadOptions::default())?)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(out)
+}
+
+fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&recall_json(&r))?);
+        println!("{}", serde_json::to_string_pretty(&recall_json(r))?);
     } else {
         println!(
             "{} split of {}: {} queries, {} database entries",
@@ -102,7 +128,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             r.queries,
             r.database
         );
-        print_table(&[(name, r)]);
+        print_table(&[(name, r.clone())]);
     }
     Ok(())
 }
