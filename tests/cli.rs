@@ -311,3 +311,74 @@ fn eval_with_weights_runs_the_whole_model() {
     assert!(v["recall"]["1"].as_f64() <= v["recall"]["3"].as_f64());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn extract_shards_partition_the_inputs_and_agree_bit_for_bit() {
+    let dir = std::env::temp_dir().join(format!("aegis-extract-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let w = dir.join("w.safetensors");
+    assert!(
+        aegis(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()])
+            .status
+            .success()
+    );
+    let root = fixture("redwood-scannetpr");
+    let run = |out: &str, extra: &[&str]| {
+        let npy = dir.join(out);
+        let mut a = vec![
+            "extract",
+            "--weights",
+            w.to_str().unwrap(),
+            "--input",
+            &root,
+            "--out",
+            npy.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        let o = aegis(&a);
+        (o, npy)
+    };
+    let read = |npy: &std::path::Path| {
+        let ([rows, cols], v) = aegis::data::npy::read_npy_f32(npy).unwrap();
+        let ids = aegis::data::npy::read_ids(&npy.with_extension("ids.txt")).unwrap();
+        assert_eq!(ids.len(), rows);
+        (ids, v, cols)
+    };
+    let (o, all) = run("all.npy", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (ids, v, d) = read(&all);
+    assert_eq!(
+        ids.len(),
+        5,
+        "the five zero-mean frames, not their input_pcd twins"
+    );
+    assert!(ids.iter().all(|i| i.starts_with("scene9000_00/")));
+    let mut seen = Vec::new();
+    for s in ["0/2", "1/2"] {
+        let (o, part) = run(&format!("part{}.npy", &s[..1]), &["--shard", s]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let (pids, pv, _) = read(&part);
+        for (k, id) in pids.iter().enumerate() {
+            let j = ids.iter().position(|x| x == id).unwrap();
+            assert_eq!(
+                &pv[k * d..(k + 1) * d],
+                &v[j * d..(j + 1) * d],
+                "{id}: same cloud, same bits"
+            );
+            seen.push(id.clone());
+        }
+    }
+    seen.sort();
+    let mut want = ids.clone();
+    want.sort();
+    assert_eq!(seen, want, "shards are disjoint and cover the inputs");
+    // A broken file is reported and skipped: failure unless --keep-going.
+    let bad = fixture("broken_truncated_binary.ply");
+    let (o, _) = run("bad.npy", &["--input", &bad]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("broken_truncated_binary.ply"));
+    let (o, badnpy) = run("bad2.npy", &["--input", &bad, "--keep-going"]);
+    assert!(o.status.success());
+    assert_eq!(read(&badnpy).0.len(), 5);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,6 +1,7 @@
 //! Data in and out: point clouds, PLY files, the ScanNetPR layout and synthetic indoor scenes.
 
 pub mod cloud;
+pub mod inputs;
 pub mod npy;
 pub mod ply;
 pub mod scannetpr;

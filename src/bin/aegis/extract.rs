@@ -1,7 +1,10 @@
 //! `aegis extract`: descriptors of PLY clouds through the whole model (frozen encoder and head,
-//! inference mode), one cloud at a time, written as a float32 `[N, D]` `.npy` with one id per
-//! line beside it. A file that cannot be read or described is reported and skipped; the run
-//! then exits non-zero unless `--keep-going`.
+//! inference mode), written as a float32 `[N, D]` `.npy` with one id per line beside it. Inputs
+//! are files, folders or a ScanNetPR root; a reader thread parses the next clouds while the
+//! device describes the current one, with a bounded queue so memory does not grow with the
+//! number of inputs. `--shard I/N` takes a disjoint part for job arrays. A file that cannot be
+//! read or described is reported and skipped; the run then exits non-zero unless
+//! `--keep-going`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -24,9 +27,15 @@ pub struct Args {
     /// model.safetensors).
     #[arg(long)]
     weights: PathBuf,
-    /// Input clouds (PLY).
+    /// Input clouds: PLY files, folders (searched for .ply), or a ScanNetPR root.
     #[arg(long, required = true, num_args = 1..)]
     input: Vec<PathBuf>,
+    /// Process only shard I of N (0-based), e.g. 0/4: disjoint parts whose outputs concatenate.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<aegis::data::inputs::Shard>,
+    /// Clouds read ahead of the device at most.
+    #[arg(long, default_value_t = 8)]
+    read_ahead: usize,
     /// Output descriptors, float32 [N, D] in NumPy format.
     #[arg(long)]
     out: PathBuf,
@@ -82,11 +91,27 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let opts = ReadOptions {
         drop_invalid: args.drop_invalid,
     };
-    let bar = indicatif::ProgressBar::new(args.input.len() as u64);
+    let mut inputs = aegis::data::inputs::expand(&args.input)?;
+    if let Some(s) = args.shard {
+        inputs = s.of(&inputs);
+    }
+    let bar = indicatif::ProgressBar::new(inputs.len() as u64);
     let start = Instant::now();
     let (mut values, mut ids, mut failed) = (Vec::new(), Vec::new(), Vec::new());
-    for path in &args.input {
-        let described = read_ply(path, &opts).and_then(|c| model.describe(&gpu, &c));
+    // Parse PLYs on a reader thread while the device works; the bounded queue caps memory.
+    let (tx, rx) = std::sync::mpsc::sync_channel(args.read_ahead.max(1));
+    let to_read = inputs.clone();
+    let reader = std::thread::spawn(move || {
+        for p in to_read {
+            let cloud = read_ply(&p, &opts);
+            if tx.send((p, cloud)).is_err() {
+                break;
+            }
+        }
+    });
+    for (path, cloud) in rx {
+        let path = &path;
+        let described = cloud.and_then(|c| model.describe(&gpu, &c));
         match described {
             Ok(d) => {
                 values.extend(d);
@@ -104,6 +129,9 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         ));
     }
     bar.finish_and_clear();
+    reader
+        .join()
+        .map_err(|_| anyhow::anyhow!("the PLY reader thread panicked"))?;
     write_npy_f32(&args.out, ids.len(), dim, &values)?;
     let ids_path = args
         .ids

@@ -1,0 +1,125 @@
+//! Turning command-line inputs into a list of clouds: files as given, folders searched for
+//! `.ply` files, a ScanNetPR root reduced to its network inputs (`input_pcd_0mean/`), in a
+//! sorted, reproducible order; and disjoint shards of that list for job runners.
+
+use std::path::{Path, PathBuf};
+
+use crate::{Error, Result};
+
+fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .map(|e| e.map(|e| e.path()).map_err(|err| Error::io(dir, err)))
+        .collect::<Result<_>>()?;
+    entries.sort();
+    // In a ScanNetPR scan, input_pcd/ holds the same clouds un-meaned: the network reads
+    // input_pcd_0mean/ only.
+    let has_zero_mean = entries
+        .iter()
+        .any(|p| p.file_name().is_some_and(|n| n == "input_pcd_0mean"));
+    for p in entries {
+        if p.is_dir() {
+            if has_zero_mean && p.file_name().is_some_and(|n| n == "input_pcd") {
+                continue;
+            }
+            walk(&p, out)?;
+        } else if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("ply")) {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+/// Every cloud named by `inputs`: a file is taken as it is; a folder (a ScanNetPR root, a scan,
+/// any tree) contributes its `.ply` files in sorted order. A path that does not exist is an
+/// error naming it.
+pub fn expand(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in inputs {
+        if p.is_dir() {
+            walk(p, &mut out)?;
+        } else if p.exists() {
+            out.push(p.clone());
+        } else {
+            return Err(Error::dataset(p, "no such file or folder"));
+        }
+    }
+    Ok(out)
+}
+
+/// A shard `I/N` of a list (0-based I): entries `I, I + N, I + 2N, ...`, so the N shards are
+/// disjoint, cover the list, and concatenate into a permutation of it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    /// This shard, `0..count`.
+    pub index: usize,
+    /// Number of shards.
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Shard> {
+        let bad = || {
+            Error::Invalid(format!(
+                "--shard {s:?}: expected I/N with 0 <= I < N, e.g. 0/4"
+            ))
+        };
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (
+            i.trim().parse().map_err(|_| bad())?,
+            n.trim().parse().map_err(|_| bad())?,
+        );
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl Shard {
+    /// This shard's part of `list`.
+    pub fn of<T: Clone>(&self, list: &[T]) -> Vec<T> {
+        list.iter()
+            .skip(self.index)
+            .step_by(self.count)
+            .cloned()
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_are_disjoint_and_cover() {
+        let list: Vec<usize> = (0..23).collect();
+        let mut all: Vec<usize> = (0..4)
+            .flat_map(|i| Shard { index: i, count: 4 }.of(&list))
+            .collect();
+        all.sort();
+        assert_eq!(all, list);
+        assert!("4/4".parse::<Shard>().is_err());
+        assert!("x".parse::<Shard>().is_err());
+        assert_eq!(
+            "1/3".parse::<Shard>().unwrap(),
+            Shard { index: 1, count: 3 }
+        );
+    }
+
+    #[test]
+    fn scannetpr_root_yields_zero_mean_clouds_only() {
+        let root = PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/redwood-scannetpr"
+        ));
+        let files = expand(&[root]).unwrap();
+        assert_eq!(files.len(), 5);
+        assert!(files
+            .iter()
+            .all(|f| f.to_string_lossy().contains("input_pcd_0mean")));
+        assert!(expand(&[PathBuf::from("/no/such/aegis/input")]).is_err());
+    }
+}
