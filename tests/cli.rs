@@ -9,6 +9,30 @@ fn aegis(args: &[&str]) -> std::process::Output {
         .expect("run aegis")
 }
 
+/// A fresh synthetic ScanNetPR of `rooms` rooms, one scan each, in a temporary folder named
+/// after `tag` (the caller removes it).
+fn synth(tag: &str, rooms: usize, keyframes: usize) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("aegis-{tag}-{}", std::process::id()));
+    let (r, k) = (rooms.to_string(), keyframes.to_string());
+    let out = aegis(&[
+        "synth",
+        "--out",
+        dir.to_str().unwrap(),
+        "--rooms",
+        &r,
+        "--scans-per-room",
+        "1",
+        "--keyframes-per-scan",
+        &k,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    dir
+}
+
 fn fixture(name: &str) -> String {
     format!("{}/tests/fixtures/{name}", env!("CARGO_MANIFEST_DIR"))
 }
@@ -132,24 +156,8 @@ fn subsample_then_pyramid_json() {
 
 #[test]
 fn synth_then_calibrate_writes_limits_beside_the_data() {
-    let dir = std::env::temp_dir().join(format!("aegis-cal-{}", std::process::id()));
+    let dir = synth("cal", 3, 4);
     let d = dir.to_str().unwrap();
-    let out = aegis(&[
-        "synth",
-        "--out",
-        d,
-        "--rooms",
-        "3",
-        "--scans-per-room",
-        "1",
-        "--keyframes-per-scan",
-        "4",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let out = aegis(&[
         "calibrate",
         "--data",
@@ -181,20 +189,8 @@ fn synth_then_calibrate_writes_limits_beside_the_data() {
 #[test]
 fn eval_of_descriptor_files_matches_the_builtin_method() {
     use aegis::data::scannetpr::{ScanNetPR, Split};
-    let dir = std::env::temp_dir().join(format!("aegis-eval-{}", std::process::id()));
+    let dir = synth("eval", 5, 8);
     let d = dir.to_str().unwrap();
-    let out = aegis(&[
-        "synth",
-        "--out",
-        d,
-        "--rooms",
-        "5",
-        "--scans-per-room",
-        "1",
-        "--keyframes-per-scan",
-        "8",
-    ]);
-    assert!(out.status.success());
     let builtin = aegis(&["eval", "--data", d, "--method", "handcrafted", "--json"]);
     assert!(
         builtin.status.success(),
@@ -267,20 +263,8 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
 
 #[test]
 fn eval_with_weights_runs_the_whole_model() {
-    let dir = std::env::temp_dir().join(format!("aegis-evalw-{}", std::process::id()));
+    let dir = synth("evalw", 3, 4);
     let d = dir.to_str().unwrap();
-    let out = aegis(&[
-        "synth",
-        "--out",
-        d,
-        "--rooms",
-        "3",
-        "--scans-per-room",
-        "1",
-        "--keyframes-per-scan",
-        "4",
-    ]);
-    assert!(out.status.success());
     let w = dir.join("w.safetensors");
     let out = aegis(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
     assert!(
