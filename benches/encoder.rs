@@ -72,7 +72,10 @@ fn bench(c: &mut Criterion) {
     g.bench_function("whole model (descriptor)", |b| {
         b.iter(|| {
             i += 1;
-            embedder.describe(&gpu, &clouds[i % clouds.len()]).unwrap().len()
+            embedder
+                .describe(&gpu, &clouds[i % clouds.len()])
+                .unwrap()
+                .len()
         })
     });
     g.finish();

@@ -243,3 +243,29 @@ fn resumed_runs_equal_an_uninterrupted_run() {
         );
     }
 }
+
+#[test]
+fn paper_preset_runs_a_training_step() {
+    // The paper-size network (about 15 M parameters with the decoder) on real-size clouds:
+    // one SGD step and a validation pass, so every paper-width kernel and binding is exercised.
+    let gpu = gpu();
+    let tmp = TempDir::new("paper-step");
+    let root = synth(&tmp.0, 3, 2, 7);
+    let mut cfg = Stage1Config::new(&root, Preset::Paper, tmp.0.join("run"));
+    cfg.batch = 1;
+    cfg.stop_after = Some(1);
+    cfg.checkpoint_every = Some(1);
+    cfg.val_clouds = Some(1);
+    cfg.max_points = Some(3000);
+    run(&gpu, &cfg).expect("a paper training step");
+    let loaded = Weights::load(&tmp.0.join("run").join("checkpoint.safetensors")).unwrap();
+    let p = loaded
+        .get("encoder_blocks.13.KPConv.weights")
+        .expect("the paper's last encoder KPConv");
+    assert_eq!(p.shape, vec![15, 256, 256]);
+    assert!(p.data.iter().all(|v| v.is_finite()));
+    // The step moved it away from the seeded initialisation.
+    let fresh = aegis::model::init_model(&ModelConfig::new(Preset::Paper), cfg.seed);
+    let before = fresh.get("encoder_blocks.13.KPConv.weights").unwrap();
+    assert_ne!(before.data, p.data, "one SGD step changed nothing");
+}
