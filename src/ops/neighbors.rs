@@ -3,7 +3,7 @@
 //! the shadow index. The CPU reference is [`crate::cpu::neighbors`].
 
 use crate::gpu::{Access, Bind, Chunk, DType, Kernel, Recorder, Shader, Tensor};
-use crate::ops::voxel::{bin, Points};
+use crate::ops::voxel::{bin, Cells, Points};
 use crate::{Error, Result};
 
 #[repr(C)]
@@ -72,21 +72,22 @@ fn rows(t: &Tensor, c: Chunk, limit: usize) -> Bind<'_> {
     }
 }
 
-/// Record a radius search of `queries` among `supports` (same clouds, same order).
-/// `limit` = 0 only counts.
-pub fn radius_search(
-    r: &mut Recorder<'_>,
-    queries: &Points,
-    supports: &Points,
+/// Supports binned into cells of side `radius` for repeated radius searches: the pyramid
+/// searches each level's supports twice with the same radius (conv and pool neighbours), and
+/// binning (a radix sort) costs as much as a search.
+#[derive(Clone, Debug)]
+pub struct SupportGrid {
+    cells: Cells,
+    /// `[3 * cap]` support coordinates in cell order.
+    sorted: Tensor,
+    /// `[3 * clouds]` first run, end run, end point per cloud.
+    cloud_runs: Tensor,
     radius: f32,
-    limit: usize,
-) -> Result<Neighbors> {
-    if queries.clouds != supports.clouds {
-        return Err(Error::Invalid(format!(
-            "radius search: {} query clouds but {} support clouds",
-            queries.clouds, supports.clouds
-        )));
-    }
+    clouds: usize,
+}
+
+/// Record the binning of `supports` for searches of radius `radius`.
+pub fn support_grid(r: &mut Recorder<'_>, supports: &Points, radius: f32) -> Result<SupportGrid> {
     let cells = bin(r, supports, radius)?;
     let gpu = r.gpu();
     let prep = PrepParams {
@@ -121,6 +122,46 @@ pub fn radius_search(
         ],
         supports.cap as u32,
     )?;
+    Ok(SupportGrid {
+        cells,
+        sorted,
+        cloud_runs,
+        radius,
+        clouds: supports.clouds,
+    })
+}
+
+/// Record a radius search of `queries` among `supports` (same clouds, same order).
+/// `limit` = 0 only counts.
+pub fn radius_search(
+    r: &mut Recorder<'_>,
+    queries: &Points,
+    supports: &Points,
+    radius: f32,
+    limit: usize,
+) -> Result<Neighbors> {
+    let grid = support_grid(r, supports, radius)?;
+    search_grid(r, queries, supports, &grid, limit)
+}
+
+/// Record a radius search of `queries` among `supports` already binned into `grid` (at the
+/// grid's radius).
+pub fn search_grid(
+    r: &mut Recorder<'_>,
+    queries: &Points,
+    supports: &Points,
+    grid: &SupportGrid,
+    limit: usize,
+) -> Result<Neighbors> {
+    if queries.clouds != supports.clouds || grid.clouds != supports.clouds {
+        return Err(Error::Invalid(format!(
+            "radius search: {} query clouds but {} support clouds",
+            queries.clouds, supports.clouds
+        )));
+    }
+    let gpu = r.gpu();
+    let radius = grid.radius;
+    let (cells, sorted, cloud_runs) = (&grid.cells, &grid.sorted, &grid.cloud_runs);
     let q_cap = queries.cap.max(1);
     let index = gpu.zeros(&[(q_cap * limit).max(1)], DType::U32)?;
     let dist = gpu.zeros(&[(q_cap * limit).max(1)], DType::F32)?;
@@ -177,7 +218,7 @@ pub fn radius_search(
         width: limit,
         index,
         count,
-        grid: cells.grid,
+        grid: cells.grid.clone(),
     })
 }
 

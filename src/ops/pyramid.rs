@@ -4,7 +4,7 @@
 
 use crate::data::Cloud;
 use crate::gpu::{Gpu, Tensor};
-use crate::ops::neighbors::{radius_search, Neighbors};
+use crate::ops::neighbors::{radius_search, search_grid, support_grid, Neighbors};
 use crate::ops::voxel::{check_grids, grid_subsample, Points};
 use crate::pyramid::{widths, HostLevel, HostNeighbors, HostPyramid, Limits, PyramidSpec, LEVELS};
 use crate::rng::Rng;
@@ -166,15 +166,11 @@ fn record(
     }
     let mut levels = Vec::with_capacity(LEVELS);
     for l in 0..LEVELS {
-        let neighbors = radius_search(&mut r, &points[l], &points[l], spec.radius[l], limits[l])?;
+        // Conv and pool neighbours search the same supports at the same radius: bin them once.
+        let grid = support_grid(&mut r, &points[l], spec.radius[l])?;
+        let neighbors = search_grid(&mut r, &points[l], &points[l], &grid, limits[l])?;
         let (pools, upsamples) = if l + 1 < LEVELS {
-            let pool = radius_search(
-                &mut r,
-                &points[l + 1],
-                &points[l],
-                spec.radius[l],
-                limits[l],
-            )?;
+            let pool = search_grid(&mut r, &points[l + 1], &points[l], &grid, limits[l])?;
             let up = radius_search(&mut r, &points[l], &points[l + 1], 2.0 * spec.radius[l], 1)?;
             (Some(pool), Some(up))
         } else {
