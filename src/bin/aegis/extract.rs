@@ -14,7 +14,6 @@ use aegis::data::npy::{write_ids, write_npy_f32};
 use aegis::data::ply::{read_ply, ReadOptions};
 use aegis::data::scannetpr::parse_frame_id;
 use aegis::model::{Preset, Weights};
-use aegis::pyramid::LEVELS;
 use aegis::train::stage2::Embedder;
 use anyhow::Context;
 
@@ -69,24 +68,17 @@ fn cloud_id(path: &Path) -> String {
     }
 }
 
-fn limits(args: &Args) -> anyhow::Result<Option<[usize; LEVELS]>> {
-    args.limits
-        .as_ref()
-        .map(|v| {
-            if v.len() != LEVELS || v.contains(&0) {
-                anyhow::bail!("--limits takes {LEVELS} positive numbers, e.g. 40,40,60,60,60");
-            }
-            Ok(std::array::from_fn(|i| v[i]))
-        })
-        .transpose()
-}
-
 /// Runs `aegis extract`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let gpu = args.adapter.open()?;
     let weights = Weights::load(&args.weights)
         .with_context(|| format!("reading the weights {}", args.weights.display()))?;
-    let model = Embedder::new(&gpu, &weights, args.preset, limits(args)?)?;
+    let model = Embedder::new(
+        &gpu,
+        &weights,
+        args.preset,
+        crate::pyramid::limits_arg(args.limits.as_deref())?,
+    )?;
     let dim = model.config().descriptor_dim;
     let opts = ReadOptions {
         drop_invalid: args.drop_invalid,

@@ -48,6 +48,17 @@ pub struct PyramidArgs {
     adapter: AdapterArgs,
 }
 
+/// A `--limits a,b,c,d,e` value (parsed by clap as a list) as per-level limits.
+pub fn limits_arg(v: Option<&[usize]>) -> anyhow::Result<Option<[usize; LEVELS]>> {
+    v.map(|v| {
+        if v.len() != LEVELS || v.contains(&0) {
+            anyhow::bail!("--limits takes {LEVELS} positive numbers, e.g. 40,40,60,60,60");
+        }
+        Ok(std::array::from_fn(|i| v[i]))
+    })
+    .transpose()
+}
+
 pub fn subsample(args: &SubsampleArgs) -> anyhow::Result<()> {
     let cloud = read_ply(
         &args.input,
@@ -85,16 +96,7 @@ pub fn pyramid(args: &PyramidArgs) -> anyhow::Result<()> {
         },
     )?;
     let gpu = args.adapter.open()?;
-    let limits = args
-        .limits
-        .as_ref()
-        .map(|v| -> anyhow::Result<[usize; LEVELS]> {
-            if v.len() != LEVELS || v.contains(&0) {
-                anyhow::bail!("--limits takes {LEVELS} positive numbers, e.g. 40,40,60,60,60");
-            }
-            Ok(std::array::from_fn(|i| v[i]))
-        })
-        .transpose()?;
+    let limits = limits_arg(args.limits.as_deref())?;
     let cfg = PyramidConfig {
         spec: PyramidSpec::default(),
         limits,
