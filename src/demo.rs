@@ -6,10 +6,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::data::ply::{read_ply, ReadOptions};
 use crate::data::scannetpr::{ScanNetPR, SceneSet, Split};
 use crate::data::synth::{generate, SynthConfig};
-use crate::eval::{evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
+use crate::eval::{describe_split, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
 use crate::gpu::Gpu;
 use crate::model::{init_model, ModelConfig, Preset, Weights};
 use crate::train::stage1::{self, Stage1Config};
@@ -93,20 +92,13 @@ fn evaluate_with(
     set: &SceneSet,
     dim: usize,
     progress: bool,
-    mut describe: impl FnMut(&crate::data::Cloud) -> Result<Vec<f32>>,
+    describe: impl FnMut(&crate::data::Cloud) -> Result<Vec<f32>>,
 ) -> Result<Recall> {
-    let bar = if progress {
-        indicatif::ProgressBar::new(set.frames.len() as u64)
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    let mut desc = Vec::with_capacity(set.frames.len() * dim);
-    for f in &set.frames {
-        desc.extend(describe(&read_ply(&f.cloud, &ReadOptions::default())?)?);
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    evaluate(&set.keyframes(), &desc, dim)
+    evaluate(
+        &set.keyframes(),
+        &describe_split(set, dim, progress, describe)?,
+        dim,
+    )
 }
 
 fn evaluate_weights(gpu: &Gpu, set: &SceneSet, weights: &Path, progress: bool) -> Result<Recall> {

@@ -239,3 +239,27 @@ pub fn align_descriptors(
     }
     Ok(out)
 }
+
+/// Descriptors of every frame of `set` by `describe`, in frame order (the order
+/// [`evaluate`] expects with `set.keyframes()`), with a progress bar when `progress`.
+pub fn describe_split(
+    set: &crate::data::scannetpr::SceneSet,
+    dim: usize,
+    progress: bool,
+    mut describe: impl FnMut(&Cloud) -> Result<Vec<f32>>,
+) -> Result<Vec<f32>> {
+    let bar = if progress {
+        indicatif::ProgressBar::new(set.frames.len() as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut out = Vec::with_capacity(set.frames.len() * dim);
+    for f in &set.frames {
+        let cloud =
+            crate::data::ply::read_ply(&f.cloud, &crate::data::ply::ReadOptions::default())?;
+        out.extend(describe(&cloud)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(out)
+}

@@ -4,7 +4,6 @@
 use std::path::PathBuf;
 
 use aegis::data::npy::{read_ids, read_npy_f32};
-use aegis::data::ply::{read_ply, ReadOptions};
 use aegis::data::scannetpr::{ScanNetPR, Split};
 use aegis::eval::{align_descriptors, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
 
@@ -105,16 +104,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 fn describe_all(
     set: &aegis::data::scannetpr::SceneSet,
     dim: usize,
-    mut describe: impl FnMut(&aegis::data::Cloud) -> aegis::Result<Vec<f32>>,
+    describe: impl FnMut(&aegis::data::Cloud) -> aegis::Result<Vec<f32>>,
 ) -> anyhow::Result<Vec<f32>> {
-    let bar = indicatif::ProgressBar::new(set.frames.len() as u64);
-    let mut out = Vec::with_capacity(set.frames.len() * dim);
-    for f in &set.frames {
-        out.extend(describe(&read_ply(&f.cloud, &ReadOptions::default())?)?);
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    Ok(out)
+    Ok(aegis::eval::describe_split(set, dim, true, describe)?)
 }
 
 fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {
