@@ -115,6 +115,37 @@ fn pipelines_are_built_once() {
 }
 
 #[test]
+fn the_profile_counts_every_dispatch_and_keeps_results() {
+    let gpu = Gpu::with_options(&GpuOptions {
+        profile: true,
+        ..Default::default()
+    })
+    .unwrap();
+    let t = gpu.zeros(&[1000], DType::F32).unwrap();
+    let mut r = gpu.recorder("profiled");
+    elementwise::fill(&mut r, &t, 2.0).unwrap();
+    for _ in 0..3 {
+        elementwise::affine(&mut r, &t, 3.0, 1.0).unwrap();
+    }
+    r.submit().unwrap();
+    // Dispatches submitted one by one still run in recording order.
+    let v: Vec<f32> = gpu.read(&t).unwrap();
+    assert!(v.iter().all(|&x| x == 67.0), "{}", v[0]);
+    let p = gpu.profile();
+    let count = |name: &str| p.iter().find(|e| e.0 == name).map(|e| e.1);
+    assert_eq!(count("fill"), Some(1), "{p:?}");
+    assert_eq!(p.iter().map(|e| e.1).sum::<u64>(), 4, "{p:?}");
+    assert!(gpu.profile_table().unwrap().contains("fill"));
+    gpu.profile_reset();
+    assert!(gpu.profile().is_empty());
+    // Without the option (and without AEGIS_PROFILE) nothing is collected.
+    if std::env::var(aegis::gpu::PROFILE_ENV).is_err() {
+        let plain = common::gpu();
+        assert!(!plain.profiling() && plain.profile_table().is_none());
+    }
+}
+
+#[test]
 fn tensor_past_the_binding_limit_is_processed_in_chunks() {
     let gpu = common::gpu();
     let limit = gpu.caps().max_storage_binding;

@@ -11,6 +11,9 @@ pub const ADAPTER_ENV: &str = "AEGIS_ADAPTER";
 /// Environment variable that, when set to anything but `0`, opens devices without the optional
 /// features (subgroups, f32 atomics, f16, timestamps) so the fallback kernels run.
 pub const NO_OPTIONAL_ENV: &str = "AEGIS_NO_OPTIONAL_FEATURES";
+/// Set (non-empty, not `0`) to time every kernel: each dispatch is then submitted alone and
+/// waited for, so runs get slower; the table goes to stderr when the [`Gpu`] is dropped.
+pub const PROFILE_ENV: &str = "AEGIS_PROFILE";
 
 /// What aegis needs to know about an adapter, independent of wgpu's types.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -191,6 +194,8 @@ pub struct GpuOptions {
     pub adapter: Option<String>,
     /// Open the device without the optional features (to test the fallback paths).
     pub no_optional_features: bool,
+    /// Time every kernel ([`Gpu::profile`]); also on when `AEGIS_PROFILE` is set.
+    pub profile: bool,
 }
 
 /// An opened device with its queue, capabilities and pipeline cache. Cheap to share by
@@ -203,6 +208,8 @@ pub struct Gpu {
     caps: Caps,
     lost: Arc<Mutex<Option<String>>>,
     uncaptured: Arc<Mutex<Vec<String>>>,
+    /// Per-kernel wall time when profiling (`AEGIS_PROFILE`): entry -> (dispatches, seconds).
+    pub(crate) profile: Option<Mutex<std::collections::BTreeMap<&'static str, (u64, f64)>>>,
 }
 
 impl std::fmt::Debug for Gpu {
@@ -210,6 +217,15 @@ impl std::fmt::Debug for Gpu {
         f.debug_struct("Gpu")
             .field("adapter", &self.desc.name)
             .finish()
+    }
+}
+
+impl Drop for Gpu {
+    /// With `AEGIS_PROFILE` set, the kernel profile goes to stderr when the device closes.
+    fn drop(&mut self) {
+        if let Some(table) = self.profile_table() {
+            eprintln!("{PROFILE_ENV}: kernels on {}\n{table}", self.desc.name);
+        }
     }
 }
 
@@ -271,7 +287,58 @@ impl Gpu {
             caps,
             lost,
             uncaptured,
+            profile: (opts.profile
+                || std::env::var(PROFILE_ENV).is_ok_and(|v| !v.is_empty() && v != "0"))
+            .then(Default::default),
         })
+    }
+
+    /// Whether dispatches are being profiled (`AEGIS_PROFILE=1`).
+    pub fn profiling(&self) -> bool {
+        self.profile.is_some()
+    }
+
+    /// The kernel profile so far, slowest first: `(entry, dispatches, seconds)`. Empty unless
+    /// profiling. Each dispatch was submitted alone and waited for, so the times include one
+    /// submission each and nothing overlaps.
+    pub fn profile(&self) -> Vec<(&'static str, u64, f64)> {
+        let Some(p) = &self.profile else {
+            return Vec::new();
+        };
+        let mut v: Vec<_> = p
+            .lock()
+            .expect("profile")
+            .iter()
+            .map(|(k, &(n, s))| (*k, n, s))
+            .collect();
+        v.sort_by(|a, b| b.2.total_cmp(&a.2));
+        v
+    }
+
+    /// Forget the profile so far.
+    pub fn profile_reset(&self) {
+        if let Some(p) = &self.profile {
+            p.lock().expect("profile").clear();
+        }
+    }
+
+    /// The profile as a table (kernel, dispatches, seconds, share), or `None` unless profiling.
+    pub fn profile_table(&self) -> Option<String> {
+        self.profile.as_ref()?;
+        let rows = self.profile();
+        let total: f64 = rows.iter().map(|r| r.2).sum();
+        let mut out = format!(
+            "{:<28} {:>10} {:>10} {:>6}\n",
+            "kernel", "dispatches", "seconds", "share"
+        );
+        for (k, n, s) in rows {
+            out += &format!(
+                "{k:<28} {n:>10} {s:>10.3} {:>5.1}%\n",
+                100.0 * s / total.max(1e-12)
+            );
+        }
+        out += &format!("{:<28} {:>10} {total:>10.3}\n", "total", "");
+        Some(out)
     }
 
     /// The adapter this device runs on.

@@ -65,13 +65,16 @@ impl Gpu {
         Ok(out)
     }
 
+    fn encoder(&self, label: &str) -> wgpu::CommandEncoder {
+        self.device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
+    }
+
     /// A new recorder on this device.
     pub fn recorder(&self, label: &str) -> Recorder<'_> {
         Recorder {
             gpu: self,
-            encoder: self
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) }),
+            encoder: self.encoder(label),
             label: label.to_string(),
             dispatches: 0,
         }
@@ -216,6 +219,18 @@ impl<'g> Recorder<'g> {
             pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         })?;
         self.dispatches += 1;
+        if let Some(profile) = &gpu.profile {
+            // Everything recorded before this dispatch is flushed first, so the time is its own.
+            let label = self.label.clone();
+            let dispatch = std::mem::replace(&mut self.encoder, gpu.encoder(&label));
+            let t = std::time::Instant::now();
+            gpu.queue.submit([dispatch.finish()]);
+            gpu.wait()?;
+            let mut p = profile.lock().expect("profile");
+            let e = p.entry(kernel.entry).or_insert((0, 0.0));
+            e.0 += 1;
+            e.1 += t.elapsed().as_secs_f64();
+        }
         Ok(())
     }
 
