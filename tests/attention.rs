@@ -8,7 +8,9 @@ mod common;
 
 use aegis::cpu::attention::{self as reference, HEADS};
 use aegis::gpu::DType;
-use aegis::ops::attention::{self as mha, AttnDropout, MhaGradients, MhaOptions, MhaWeights};
+use aegis::ops::attention::{
+    self as mha, AttnDropout, AttnKernel, MhaGradients, MhaOptions, MhaWeights,
+};
 use aegis::ops::elementwise;
 use aegis::ops::matmul::Variant;
 use aegis::rng::Rng;
@@ -60,8 +62,8 @@ impl Case {
 
     fn label(&self, what: &str, opts: &MhaOptions) -> String {
         format!(
-            "mha n={} d={} block={:?} variant={:?} dropout={:?}: {what}",
-            self.n, self.d, opts.block_rows, opts.variant, self.dropout
+            "mha n={} d={} kernel={:?} block={:?} variant={:?} dropout={:?}: {what}",
+            self.n, self.d, opts.kernel, opts.block_rows, opts.variant, self.dropout
         )
     }
 }
@@ -141,6 +143,7 @@ fn awkward_sizes_match_the_reference_in_one_and_many_blocks() {
         // Blocks of 16 queries: several blocks and a ragged last one (except at n = 1).
         let opts = MhaOptions {
             block_rows: Some(16),
+            kernel: Some(AttnKernel::Blocked),
             ..MhaOptions::default()
         };
         check(&gpu, &case, &opts);
@@ -155,6 +158,7 @@ fn every_matrix_kernel_gives_the_same_attention() {
         let opts = MhaOptions {
             block_rows: Some(24),
             variant: Some(variant),
+            kernel: Some(AttnKernel::Blocked),
             ..MhaOptions::default()
         };
         check(&gpu, &case, &opts);
@@ -173,9 +177,17 @@ fn attention_weight_dropout_matches_the_reference_with_the_host_mask() {
         let opts = MhaOptions {
             dropout: Some(dropout),
             block_rows: block,
+            kernel: Some(AttnKernel::Blocked),
             ..MhaOptions::default()
         };
         check(&gpu, &case, &opts);
+        if AttnKernel::Fused.available(&gpu, d / HEADS) {
+            let fused = MhaOptions {
+                kernel: Some(AttnKernel::Fused),
+                ..opts
+            };
+            check(&gpu, &case, &fused);
+        }
     }
 }
 
@@ -207,9 +219,69 @@ fn two_thousand_tokens_stream_through_query_blocks() {
     // 6 blocks of 384 queries (the last has 80): only a 384 x 2000 score block ever exists.
     let opts = MhaOptions {
         block_rows: Some(384),
+        kernel: Some(AttnKernel::Blocked),
         ..MhaOptions::default()
     };
     check(&gpu, &case, &opts);
+    if AttnKernel::Fused.available(&gpu, 64 / HEADS) {
+        let fused = MhaOptions {
+            kernel: Some(AttnKernel::Fused),
+            ..MhaOptions::default()
+        };
+        check(&gpu, &case, &fused);
+    }
+}
+
+#[test]
+fn the_fused_kernel_matches_the_reference_at_every_head_width_it_takes() {
+    let gpu = common::gpu();
+    // Head widths 1, 3, 4, 13, 16 (d = 4 heads x width), token counts off the 8-lane and
+    // 64-row grid, with and without dropout.
+    let dropout = AttnDropout { p: 0.1, seed: 11 };
+    let sizes = [
+        (1usize, 4usize),
+        (7, 12),
+        (9, 16),
+        (65, 64),
+        (130, 52),
+        (301, 16),
+    ];
+    let mut ran = 0;
+    for (i, &(n, d)) in sizes.iter().enumerate() {
+        if !AttnKernel::Fused.available(&gpu, d / HEADS) {
+            continue;
+        }
+        for drop in [None, Some(dropout)] {
+            let case = Case::new(700 + i as u64, n, d, drop);
+            let opts = MhaOptions {
+                dropout: drop,
+                kernel: Some(AttnKernel::Fused),
+                ..MhaOptions::default()
+            };
+            check(&gpu, &case, &opts);
+            ran += 1;
+        }
+    }
+    if gpu.is_cpu() && gpu.caps().subgroups {
+        // lavapipe has 8-lane subgroups: every size must have run, and it is the default there.
+        assert_eq!(ran, 2 * sizes.len());
+        assert_eq!(AttnKernel::pick(&gpu, 16), AttnKernel::Fused);
+    }
+    // Wider heads (and devices without subgroups) take the blocked kernel; forcing fused is an
+    // error, not a wrong answer.
+    assert_eq!(AttnKernel::pick(&gpu, 17), AttnKernel::Blocked);
+    let plain = common::gpu_plain();
+    assert!(!AttnKernel::Fused.available(&plain, 16));
+    let w = MhaWeights::zeros(&gpu, 256, HEADS).unwrap();
+    let x = gpu.zeros(&[5, 256], DType::F32).unwrap();
+    let y = gpu.zeros(&[5, 256], DType::F32).unwrap();
+    let forced = MhaOptions {
+        kernel: Some(AttnKernel::Fused),
+        ..MhaOptions::default()
+    };
+    let mut r = gpu.recorder("fused too wide");
+    let err = mha::mha_forward(&mut r, &w, &x, &y, &forced).unwrap_err();
+    assert!(err.to_string().contains("64 wide"), "{err}");
 }
 
 #[test]

@@ -38,6 +38,8 @@ pub enum Shader {
     Kpconv,
     /// Multi-head attention: head slices, block row softmax, the backward's element-wise step.
     Attention,
+    /// Fused narrow-head attention for CPU adapters with subgroups.
+    AttentionFused,
     /// NetVLAD: assignment softmax, residual and L2 normalisations, the split-k FC2 product.
     NetVlad,
     /// Lazy quadruplet loss of one tuple and its gradient.
@@ -94,6 +96,7 @@ shader_table! {
     Neighbors => "neighbors.wgsl", PLAIN;
     Kpconv => "kpconv.wgsl", PLAIN;
     Attention => "attention.wgsl", PLAIN;
+    AttentionFused => "attention_fused.wgsl", Needs { subgroups: true, ..PLAIN };
     NetVlad => "netvlad.wgsl", PLAIN;
     Quadruplet => "quadruplet.wgsl", PLAIN;
 }

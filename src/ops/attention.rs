@@ -12,6 +12,13 @@
 //! `dS = scale P (m dA' - D)` with `D_i = rowsum(dO_i O_i)`, `dQ_blk = dS K`, and `dK += dS^T Q`,
 //! `dV += (P m)^T dO` summed over the blocks in a fixed order (deterministic, no atomics).
 //!
+//! On CPU adapters with 8-lane subgroups and heads at most 16 wide, [`AttnKernel::Fused`]
+//! replaces that per-head, per-block chain (about 30 dispatches forward and 50 backward at 4
+//! heads) by one fused dispatch forward and two backward (`shaders/attention_fused.wgsl`, online
+//! softmax, rows shared by subgroup shuffles); the same logsumexp and mask conventions hold, so
+//! both kernels meet the same reference. On lavapipe it is 2-4x faster at the tiny preset's
+//! narrow tap blocks (405 tokens x 16: 3.5 ms forward against 7.7-14 ms blocked).
+//!
 //! Every matrix product, the projections and the per-block score and value products alike, goes
 //! through [`crate::ops::matmul`], which brings its adapter-specific kernels (the subgroup
 //! broadcast tile on lavapipe, portable register and workgroup tiles elsewhere). The kernels of
@@ -25,7 +32,7 @@
 use bytemuck::{Pod, Zeroable};
 
 use crate::cpu::attention as reference;
-use crate::gpu::{Access, DType, Gpu, Kernel, Recorder, Shader, Tensor};
+use crate::gpu::{Access, Bind, DType, Gpu, Kernel, Recorder, Shader, Tensor};
 use crate::ops::matmul::{self, MatmulSpec, Trans, Variant};
 use crate::{Error, Result};
 
@@ -82,6 +89,94 @@ const SOFTMAX_BWD: Kernel = Kernel {
     bindings: FOUR,
     workgroup: 64,
 };
+
+const FUSED_BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::ReadWrite,
+    Access::ReadWrite,
+    Access::Read,
+];
+const FUSED_BWD_BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::ReadWrite,
+    Access::ReadWrite,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+];
+const FUSED: Kernel = Kernel {
+    shader: Shader::AttentionFused,
+    entry: "attend_fused",
+    bindings: FUSED_BINDINGS,
+    workgroup: 64,
+};
+const FUSED_DQ: Kernel = Kernel {
+    shader: Shader::AttentionFused,
+    entry: "attend_fused_dq",
+    bindings: FUSED_BWD_BINDINGS,
+    workgroup: 64,
+};
+const FUSED_DKV: Kernel = Kernel {
+    shader: Shader::AttentionFused,
+    entry: "attend_fused_dkv",
+    bindings: FUSED_BWD_BINDINGS,
+    workgroup: 64,
+};
+/// Widest head the fused kernels take (their register arrays, `MAX_HD` in the shader).
+const FUSED_MAX_HEAD_WIDTH: usize = 16;
+
+/// How the score, softmax and value steps run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttnKernel {
+    /// Query blocks through [`crate::ops::matmul`] and row-softmax kernels, per head: any width,
+    /// any adapter; the fast path on GPUs and for wide heads.
+    Blocked,
+    /// One dispatch for the forward and two for the backward, all heads at once, rows shared by
+    /// subgroup shuffles (`shaders/attention_fused.wgsl`): CPU adapters with 8-lane subgroups and
+    /// heads at most 16 wide, where the blocked path is bound by its many small dispatches (at 32
+    /// the blocked path's matrix products win on lavapipe: 484 tokens x 128 took 21 ms fused
+    /// against 16 ms blocked forward).
+    Fused,
+}
+
+impl AttnKernel {
+    /// Both kernels.
+    pub const ALL: [AttnKernel; 2] = [AttnKernel::Blocked, AttnKernel::Fused];
+
+    /// Whether this kernel runs on `gpu` for heads `head_width` wide.
+    pub fn available(self, gpu: &Gpu, head_width: usize) -> bool {
+        match self {
+            AttnKernel::Blocked => true,
+            AttnKernel::Fused => {
+                gpu.caps().subgroups
+                    && gpu.caps().subgroup_size == (8, 8)
+                    && (1..=FUSED_MAX_HEAD_WIDTH).contains(&head_width)
+            }
+        }
+    }
+
+    /// The adapter's best kernel for heads `head_width` wide.
+    pub fn pick(gpu: &Gpu, head_width: usize) -> AttnKernel {
+        if gpu.is_cpu() && AttnKernel::Fused.available(gpu, head_width) {
+            AttnKernel::Fused
+        } else {
+            AttnKernel::Blocked
+        }
+    }
+}
+
+/// Uniform block of `shaders/attention_fused.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct FusedParams {
+    n: u32,
+    d: u32,
+    threshold: u32,
+    seed: u32,
+    scale: f32,
+    keep_scale: f32,
+    _pad: [u32; 2],
+}
 
 /// Dropout on the attention weights: weight `(h, i, j)` is kept when
 /// `lowbias32(j ^ lowbias32(i ^ lowbias32(h ^ lowbias32(seed)))) >> 8 >= round(p 2^24)` and
@@ -259,6 +354,9 @@ pub struct MhaOptions {
     pub block_rows: Option<usize>,
     /// Force a matrix-product kernel (tests, benchmarks); `None` picks the adapter's best.
     pub variant: Option<Variant>,
+    /// Force the score/softmax/value kernel (tests, benchmarks); `None` picks the adapter's
+    /// best for the head width ([`AttnKernel::pick`]). `block_rows` applies to the blocked one.
+    pub kernel: Option<AttnKernel>,
 }
 
 /// What [`mha_backward`] needs from [`mha_forward`].
@@ -305,6 +403,7 @@ struct Plan {
     block: usize,
     variant: Option<Variant>,
     dropout: Option<AttnDropout>,
+    kernel: AttnKernel,
 }
 
 impl Plan {
@@ -333,14 +432,26 @@ impl Plan {
             .block_rows
             .unwrap_or(budget / (4 * n.max(1)))
             .clamp(1, n.max(1));
+        let hd = d / w.heads;
+        let kernel = match opts.kernel {
+            Some(k) if !k.available(gpu, hd) => {
+                return Err(Error::Invalid(format!(
+                    "mha: the {k:?} attention kernel cannot run heads {hd} wide on {}",
+                    gpu.adapter().name
+                )))
+            }
+            Some(k) => k,
+            None => AttnKernel::pick(gpu, hd),
+        };
         Ok(Plan {
             n,
             d,
             heads: w.heads,
-            hd: d / w.heads,
+            hd,
             block,
             variant: opts.variant,
             dropout: opts.dropout,
+            kernel,
         })
     }
 
@@ -361,6 +472,41 @@ impl Plan {
             keep_scale: drop.keep_scale(),
             _pad: [0; 2],
         }
+    }
+
+    fn fused_params(&self) -> FusedParams {
+        let drop = self.dropout.unwrap_or(AttnDropout { p: 0.0, seed: 0 });
+        FusedParams {
+            n: self.n as u32,
+            d: self.d as u32,
+            threshold: drop.threshold(),
+            seed: drop.seed,
+            scale: 1.0 / (self.hd as f32).sqrt(),
+            keep_scale: drop.keep_scale(),
+            _pad: [0; 2],
+        }
+    }
+
+    /// Record a fused kernel over every (row, head): workgroup x covers 64 rows, y the head.
+    fn fused(&self, r: &mut Recorder<'_>, kernel: &Kernel, binds: &[Bind<'_>]) -> Result<()> {
+        if self.n == 0 {
+            return Ok(());
+        }
+        let groups = u32_of(self.n.div_ceil(kernel.workgroup as usize), "token blocks")?;
+        if groups > r.gpu().caps().max_workgroups_per_dim {
+            return Err(Error::Invalid(format!(
+                "mha: {} tokens exceed one fused dispatch; use the blocked kernel",
+                self.n
+            )));
+        }
+        let constants = [("HD", self.hd as u32)];
+        r.dispatch_groups(
+            kernel,
+            &constants,
+            &self.fused_params(),
+            binds,
+            [groups, self.heads as u32, 1],
+        )
     }
 
     fn spec<'a>(
@@ -528,7 +674,14 @@ pub fn mha_forward(
         heads_out: gpu.empty(&[n, d], DType::F32)?,
         lse: gpu.empty(&[plan.heads, n], DType::F32)?,
     };
-    attend(r, &plan, &cache)?;
+    match plan.kernel {
+        AttnKernel::Blocked => attend(r, &plan, &cache)?,
+        AttnKernel::Fused => plan.fused(
+            r,
+            &FUSED,
+            &[cache.heads_out.bind(), cache.lse.bind(), cache.qkv.bind()],
+        )?,
+    }
     let spec = plan.spec(Trans::No, Trans::Yes, Some(&w.out_proj_bias), 0.0);
     matmul::matmul(r, &cache.heads_out, &w.out_proj_weight, y, spec)?;
     Ok(cache)
@@ -636,6 +789,18 @@ fn attend_backward(
         ],
         u32_of(n * plan.heads, "tokens x heads")?,
     )?;
+    if plan.kernel == AttnKernel::Fused {
+        // dQ, then dK and dV, each into its own columns of dP.
+        let binds = [
+            dqkv.bind(),
+            cache.lse.bind(),
+            cache.qkv.bind(),
+            d_heads.bind(),
+            delta.bind(),
+        ];
+        plan.fused(r, &FUSED_DQ, &binds)?;
+        return plan.fused(r, &FUSED_DKV, &binds);
+    }
     let kv = plan.split_kv(r, &cache.qkv)?;
     let dkv: Vec<(Tensor, Tensor)> = (0..plan.heads)
         .map(|_| {

@@ -1,0 +1,264 @@
+// Multi-head self-attention for narrow heads (head width HD <= 16) on CPU adapters with 8-lane
+// subgroups (lavapipe): the whole softmax(Q K^T scale) m V of every head in ONE dispatch, and
+// its backward in two, instead of a chain of slicing copies, score matrix products and row
+// softmaxes per head and query block. Nothing of size tokens x tokens is ever stored.
+//
+// Layout: the packed projection P = [Q | K | V] is [N, 3d] (qkv), the head outputs O and their
+// gradient dO are [N, d], the logsumexp and D_i = rowsum(dO_i O_i) are [heads, N]. Workgroup y
+// is the head, so all lanes of a subgroup work on one head; each invocation owns one query row
+// (forward, dQ) or one key row (dK, dV).
+//
+// Why it is fast on llvmpipe (SPEC.md section 9): a storage load costs one lane and one
+// component at a time, even when all lanes read the same address. So the rows every lane needs
+// are loaded 8 at a time, one DIFFERENT row per lane, and travel to the other lanes by
+// subgroupShuffle with a loop-constant lane; no workgroup memory, no barriers.
+//
+// The forward keeps an online softmax per row (the running max m and sum l, rescaled once per
+// chunk of 8 keys). The backward recomputes the weights from the stored logsumexp
+// (FlashAttention-style): p = exp(s - lse_i), dS = scale p (mask dA' - D_i) with
+// dA' = dO_i . V_j; then dQ_i = sum_j dS_ij K_j, dK_j = sum_i dS_ij Q_i, dV_j = sum_i p m dO_i,
+// each sum taken in ascending order by one invocation (deterministic, no atomics).
+//
+// Dropout uses the same counter hash of (seed, head, i, j) as attention.wgsl, so both kernels
+// and the host mask (ops::attention::AttnDropout) agree bit for bit on which weights drop.
+
+struct Params {
+    // tokens N
+    n: u32,
+    // model width d = heads * HD
+    d: u32,
+    // dropout: keep when hash >> 8 >= threshold (0 disables), kept weights times keep_scale
+    threshold: u32,
+    seed: u32,
+    // 1 / sqrt(HD)
+    scale: f32,
+    keep_scale: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+const WG: u32 = 64u;
+// The subgroup width the host guarantees (llvmpipe at 256 bits).
+const LANES: u32 = 8u;
+// Register arrays are sized for the widest head this kernel accepts.
+const MAX_HD: u32 = 16u;
+
+// Head width, set by the host per pipeline (a constant, so the channel loops unroll).
+override HD: u32 = 16u;
+
+@group(0) @binding(0) var<uniform> params: Params;
+// Forward: O. Backward: dP = [dQ | dK | dV], [N, 3d].
+@group(0) @binding(1) var<storage, read_write> outp: array<f32>;
+// Logsumexp [heads, N]: written by the forward, read by the backward.
+@group(0) @binding(2) var<storage, read_write> lse: array<f32>;
+@group(0) @binding(3) var<storage, read> qkv: array<f32>;
+// Backward only: dO [N, d] and D [heads, N].
+@group(0) @binding(4) var<storage, read> dheads: array<f32>;
+@group(0) @binding(5) var<storage, read> delta: array<f32>;
+
+// "lowbias32" integer mixer (Wellons), as in attention.wgsl.
+fn mix32(v: u32) -> u32 {
+    var x = v;
+    x ^= x >> 16u;
+    x *= 0x7feb352du;
+    x ^= x >> 15u;
+    x *= 0x846ca68bu;
+    x ^= x >> 16u;
+    return x;
+}
+
+// The part of the dropout hash that depends on (head, query row) only.
+fn row_key(h: u32, i: u32) -> u32 {
+    return mix32(i ^ mix32(h ^ mix32(params.seed)));
+}
+
+// Dropout scale of weight (h, i, j) given row_key(h, i): 0 or keep_scale, 1 when off.
+fn drop_at(key: u32, j: u32) -> f32 {
+    if params.threshold == 0u {
+        return 1.0;
+    }
+    return select(0.0, params.keep_scale, (mix32(j ^ key) >> 8u) >= params.threshold);
+}
+
+// Offset of head h's channels of part (0 Q, 1 K, 2 V) of token t in qkv.
+fn at(t: u32, part: u32, h: u32) -> u32 {
+    return t * 3u * params.d + part * params.d + h * HD;
+}
+
+// O_i = sum_j softmax_j(scale Q_i . K_j) m_ij V_j for query row i of head wid.y, and lse.
+@compute @workgroup_size(WG)
+fn attend_fused(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let n = params.n;
+    let h = wid.y;
+    let i = wid.x * WG + li;
+    // Rows past the end still load (a valid row) and shuffle with their subgroup.
+    let row = min(i, n - 1u);
+    var q: array<f32, MAX_HD>;
+    for (var c = 0u; c < HD; c++) {
+        q[c] = qkv[at(row, 0u, h) + c] * params.scale;
+    }
+    let key = row_key(h, row);
+    var acc: array<f32, MAX_HD>;
+    var m = -3.0e38;
+    var l = 0.0;
+    for (var j0 = 0u; j0 < n; j0 += LANES) {
+        // This lane loads key row j0 + lane; the subgroup then has 8 keys.
+        let mine = min(j0 + lane, n - 1u);
+        var k: array<f32, MAX_HD>;
+        var v: array<f32, MAX_HD>;
+        for (var c = 0u; c < HD; c++) {
+            k[c] = qkv[at(mine, 1u, h) + c];
+            v[c] = qkv[at(mine, 2u, h) + c];
+        }
+        var s: array<f32, LANES>;
+        var cm = m;
+        for (var t = 0u; t < LANES; t++) {
+            var dot = 0.0;
+            for (var c = 0u; c < HD; c++) {
+                dot += q[c] * subgroupShuffle(k[c], t);
+            }
+            s[t] = select(-3.0e38, dot, j0 + t < n);
+            cm = max(cm, s[t]);
+        }
+        let corr = exp(m - cm);
+        l *= corr;
+        for (var c = 0u; c < HD; c++) {
+            acc[c] *= corr;
+        }
+        for (var t = 0u; t < LANES; t++) {
+            let p = exp(s[t] - cm);
+            l += p;
+            let w = p * drop_at(key, j0 + t);
+            for (var c = 0u; c < HD; c++) {
+                acc[c] += w * subgroupShuffle(v[c], t);
+            }
+        }
+        m = cm;
+    }
+    if i < n {
+        let inv = 1.0 / l;
+        for (var c = 0u; c < HD; c++) {
+            outp[i * params.d + h * HD + c] = acc[c] * inv;
+        }
+        lse[h * n + i] = m + log(l);
+    }
+}
+
+// dQ_i = sum_j dS_ij K_j for query row i of head wid.y, into the Q columns of dP.
+@compute @workgroup_size(WG)
+fn attend_fused_dq(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let n = params.n;
+    let h = wid.y;
+    let i = wid.x * WG + li;
+    let row = min(i, n - 1u);
+    var q: array<f32, MAX_HD>;
+    var dout: array<f32, MAX_HD>;
+    for (var c = 0u; c < HD; c++) {
+        q[c] = qkv[at(row, 0u, h) + c] * params.scale;
+        dout[c] = dheads[row * params.d + h * HD + c];
+    }
+    let lse_i = lse[h * n + row];
+    let d_i = delta[h * n + row];
+    let key = row_key(h, row);
+    var dq: array<f32, MAX_HD>;
+    for (var j0 = 0u; j0 < n; j0 += LANES) {
+        let mine = min(j0 + lane, n - 1u);
+        var k: array<f32, MAX_HD>;
+        var v: array<f32, MAX_HD>;
+        for (var c = 0u; c < HD; c++) {
+            k[c] = qkv[at(mine, 1u, h) + c];
+            v[c] = qkv[at(mine, 2u, h) + c];
+        }
+        for (var t = 0u; t < LANES; t++) {
+            var kt: array<f32, MAX_HD>;
+            var s = 0.0;
+            var da = 0.0;
+            for (var c = 0u; c < HD; c++) {
+                kt[c] = subgroupShuffle(k[c], t);
+                s += q[c] * kt[c];
+                da += dout[c] * subgroupShuffle(v[c], t);
+            }
+            let j = j0 + t;
+            let p = exp(s - lse_i);
+            let ds = select(0.0, params.scale * p * (drop_at(key, j) * da - d_i), j < n);
+            for (var c = 0u; c < HD; c++) {
+                dq[c] += ds * kt[c];
+            }
+        }
+    }
+    if i < n {
+        for (var c = 0u; c < HD; c++) {
+            outp[at(i, 0u, h) + c] = dq[c];
+        }
+    }
+}
+
+// dK_j = sum_i dS_ij Q_i and dV_j = sum_i p_ij m_ij dO_i for key row j of head wid.y, into the
+// K and V columns of dP.
+@compute @workgroup_size(WG)
+fn attend_fused_dkv(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let n = params.n;
+    let h = wid.y;
+    let j = wid.x * WG + li;
+    let col = min(j, n - 1u);
+    var k: array<f32, MAX_HD>;
+    var v: array<f32, MAX_HD>;
+    for (var c = 0u; c < HD; c++) {
+        k[c] = qkv[at(col, 1u, h) + c];
+        v[c] = qkv[at(col, 2u, h) + c];
+    }
+    var dk: array<f32, MAX_HD>;
+    var dv: array<f32, MAX_HD>;
+    for (var i0 = 0u; i0 < n; i0 += LANES) {
+        // This lane loads query row i0 + lane with its dO, lse, D and hash key.
+        let mine = min(i0 + lane, n - 1u);
+        var q: array<f32, MAX_HD>;
+        var dout: array<f32, MAX_HD>;
+        for (var c = 0u; c < HD; c++) {
+            q[c] = qkv[at(mine, 0u, h) + c];
+            dout[c] = dheads[mine * params.d + h * HD + c];
+        }
+        let lse_m = lse[h * n + mine];
+        let d_m = delta[h * n + mine];
+        let key_m = row_key(h, mine);
+        for (var t = 0u; t < LANES; t++) {
+            var qt: array<f32, MAX_HD>;
+            var ot: array<f32, MAX_HD>;
+            var s = 0.0;
+            var da = 0.0;
+            for (var c = 0u; c < HD; c++) {
+                qt[c] = subgroupShuffle(q[c], t);
+                ot[c] = subgroupShuffle(dout[c], t);
+                s += qt[c] * k[c];
+                da += ot[c] * v[c];
+            }
+            let valid = i0 + t < n;
+            let p = exp(s * params.scale - subgroupShuffle(lse_m, t));
+            let mask = drop_at(subgroupShuffle(key_m, t), col);
+            let ds = select(0.0, params.scale * p * (mask * da - subgroupShuffle(d_m, t)), valid);
+            let pm = select(0.0, p * mask, valid);
+            for (var c = 0u; c < HD; c++) {
+                dk[c] += ds * qt[c];
+                dv[c] += pm * ot[c];
+            }
+        }
+    }
+    if j < n {
+        for (var c = 0u; c < HD; c++) {
+            outp[at(j, 1u, h) + c] = dk[c];
+            outp[at(j, 2u, h) + c] = dv[c];
+        }
+    }
+}
