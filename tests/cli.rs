@@ -366,3 +366,191 @@ fn extract_shards_partition_the_inputs_and_agree_bit_for_bit() {
     assert_eq!(read(&badnpy).0.len(), 5);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A room-like cloud of `n` points with colours: floor, two walls and a table top, `scale`
+/// metres wide (seeded).
+fn room(seed: u64, n: usize, scale: f32) -> aegis::data::Cloud {
+    let mut rng = aegis::rng::Rng::new(seed);
+    let points = (0..n)
+        .map(|i| {
+            let (u, v) = (scale * (rng.f32() - 0.5), 0.75 * scale * (rng.f32() - 0.5));
+            match i % 4 {
+                0 => [u, v, -1.0],
+                1 => [u, 0.375 * scale, v * 0.7],
+                2 => [-0.5 * scale, v, u * 0.5],
+                _ => [0.3 * u, 0.3 * v, -0.25],
+            }
+        })
+        .collect();
+    aegis::data::Cloud {
+        colors: Some((0..n).map(|_| [rng.f32(), rng.f32(), rng.f32()]).collect()),
+        labels: None,
+        points,
+    }
+}
+
+#[test]
+fn describe_batch_gives_each_cloud_the_bits_it_gets_alone() {
+    use aegis::model::{init_model, ModelConfig, Preset};
+    use aegis::train::stage2::Embedder;
+    let gpu = match aegis::Gpu::new() {
+        Ok(g) => g,
+        Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
+    };
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let weights = init_model(&cfg, 7);
+    // Limits below the clouds' largest neighbourhoods, so truncation is part of what must not
+    // depend on the batch.
+    let model = Embedder::new(&gpu, &weights, None, Some([20, 30, 60, 60, 30])).unwrap();
+    // `a` and `c` are over the tiny cap after the level-0 grid; `b` is small and sparse.
+    let (a, b, c) = (room(1, 3000, 4.0), room(2, 300, 2.0), room(3, 2600, 5.0));
+    let pyramid = aegis::ops::pyramid::PyramidConfig::default();
+    for big in [&a, &c] {
+        let l0 = aegis::ops::pyramid::level0(&gpu, std::slice::from_ref(big), &pyramid).unwrap();
+        assert!(l0[0].len() > cfg.max_points, "{} points", l0[0].len());
+    }
+    let alone: Vec<Vec<f32>> = [&a, &b, &c]
+        .iter()
+        .map(|x| model.describe(&gpu, x).unwrap())
+        .collect();
+    assert!(alone.iter().flatten().all(|x| x.is_finite()));
+    assert_ne!(
+        alone[0], alone[2],
+        "different clouds, different descriptors"
+    );
+    let batch = model
+        .describe_batch(&gpu, &[a.clone(), b.clone(), c.clone()])
+        .unwrap();
+    assert_eq!(batch.len(), 3);
+    for (i, (got, want)) in batch.iter().zip(&alone).enumerate() {
+        assert_eq!(got.len(), cfg.descriptor_dim);
+        let same = got
+            .iter()
+            .zip(want)
+            .all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same, "cloud {i} of [a, b, c]: {got:?} vs {want:?}");
+    }
+    // Another position and other batch-mates: still the same bits.
+    let swapped = model.describe_batch(&gpu, &[c, a.clone()]).unwrap();
+    assert_eq!(swapped[0], alone[2]);
+    assert_eq!(swapped[1], alone[0]);
+    assert!(model.describe_batch(&gpu, &[]).unwrap().is_empty());
+    let empty = aegis::data::Cloud {
+        points: Vec::new(),
+        colors: None,
+        labels: None,
+    };
+    assert!(model.describe_batch(&gpu, &[b.clone(), empty]).is_err());
+    // Without limits a batch's matrices are as wide as its largest conv neighbourhood and pool
+    // rows are cut at that width, so batching would change frame 45 next to frame 15 (its
+    // level-0 width is 22 alone, 23 beside 15); the clouds are described one by one instead.
+    let unlimited = Embedder::new(&gpu, &weights, None, None).unwrap();
+    assert!(unlimited.limits().is_none());
+    let frame = |f: &str| {
+        let p = fixture(&format!(
+            "redwood-scannetpr/scans/scene9000_00/input_pcd_0mean/scene9000_00_{f}_sub.ply"
+        ));
+        aegis::data::ply::read_ply(std::path::Path::new(&p), &Default::default()).unwrap()
+    };
+    let (f15, f45) = (frame("15"), frame("45"));
+    let pair = unlimited
+        .describe_batch(&gpu, &[f15.clone(), f45.clone()])
+        .unwrap();
+    assert_eq!(pair[0], unlimited.describe(&gpu, &f15).unwrap());
+    assert_eq!(pair[1], unlimited.describe(&gpu, &f45).unwrap());
+}
+
+#[test]
+fn extract_writes_the_same_bits_at_any_batch_size() {
+    let dir = std::env::temp_dir().join(format!("aegis-extract-batch-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let w = dir.join("w.safetensors");
+    assert!(
+        aegis(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()])
+            .status
+            .success()
+    );
+    let frames = format!(
+        "{}/scans/scene9000_00/input_pcd_0mean",
+        fixture("redwood-scannetpr")
+    );
+    let mut files: Vec<String> = std::fs::read_dir(&frames)
+        .unwrap()
+        .map(|e| e.unwrap().path().to_str().unwrap().to_string())
+        .collect();
+    files.sort();
+    assert_eq!(files.len(), 5);
+    let run = |name: &str, inputs: &[String], extra: &[&str]| {
+        let npy = dir.join(name);
+        let mut a = vec!["extract", "--weights", w.to_str().unwrap(), "--input"];
+        a.extend(inputs.iter().map(String::as_str));
+        // Fixed limits (below some neighbourhoods), as calibrated weights carry: batching
+        // needs them.
+        a.extend_from_slice(&["--out", npy.to_str().unwrap(), "--limits", "20,30,60,60,30"]);
+        a.extend_from_slice(extra);
+        let o = aegis(&a);
+        let bytes = |p: &std::path::Path| std::fs::read(p).unwrap_or_default();
+        (o, bytes(&npy), bytes(&npy.with_extension("ids.txt")))
+    };
+    let (o, one, ids) = run("b1.npy", &files, &["--batch", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(String::from_utf8_lossy(&ids).lines().count(), 5);
+    // Batches of 3 and 2: the same file, byte for byte.
+    let (o, three, ids3) = run("b3.npy", &files, &["--batch", "3"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(ids3, ids);
+    assert!(
+        one == three,
+        "--batch 1 and --batch 3 wrote different descriptors"
+    );
+    // Broken and empty files in the middle never enter a batch: the others' rows are unchanged.
+    let mut mixed = files.clone();
+    mixed.insert(1, fixture("broken_truncated_binary.ply"));
+    mixed.insert(4, fixture("broken_zero_points.ply"));
+    let (o, kept, ids_kept) = run("mixed.npy", &mixed, &["--batch", "3", "--keep-going"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("broken_truncated_binary.ply"), "{err}");
+    assert!(err.contains("broken_zero_points.ply"), "{err}");
+    assert_eq!(ids_kept, ids);
+    assert!(
+        kept == one,
+        "a bad file changed its batch-mates' descriptors"
+    );
+    // Sharded and batched: the rows of a shard are the rows of the whole run.
+    let (o, part, part_ids) = run("s1.npy", &files, &["--batch", "2", "--shard", "1/2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ([rows, d], v) = aegis::data::npy::read_npy_f32(&dir.join("s1.npy")).unwrap();
+    let ([_, _], all) = aegis::data::npy::read_npy_f32(&dir.join("b1.npy")).unwrap();
+    let all_ids: Vec<String> = String::from_utf8_lossy(&ids)
+        .lines()
+        .map(String::from)
+        .collect();
+    let part_ids: Vec<String> = String::from_utf8_lossy(&part_ids)
+        .lines()
+        .map(String::from)
+        .collect();
+    assert!(!part.is_empty() && rows == part_ids.len() && rows > 0);
+    for (k, id) in part_ids.iter().enumerate() {
+        let j = all_ids.iter().position(|x| x == id).unwrap();
+        assert_eq!(&v[k * d..(k + 1) * d], &all[j * d..(j + 1) * d], "{id}");
+    }
+    assert_eq!(
+        aegis(&[
+            "extract",
+            "--weights",
+            w.to_str().unwrap(),
+            "--input",
+            &files[0],
+            "--out",
+            dir.join("b0.npy").to_str().unwrap(),
+            "--batch",
+            "0"
+        ])
+        .status
+        .code(),
+        Some(2),
+        "--batch 0 is a usage error"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

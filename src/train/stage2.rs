@@ -401,6 +401,12 @@ impl Embedder {
         self.head.config()
     }
 
+    /// The neighbour limits the pyramids are built with (`None`: each pyramid's own largest
+    /// neighbourhood, and no batching in [`Embedder::describe_batch`]).
+    pub fn limits(&self) -> Limits {
+        self.pyramid.limits
+    }
+
     /// The descriptor of one cloud (`descriptor_dim` values, L2-normalised).
     pub fn describe(&self, gpu: &Gpu, cloud: &Cloud) -> Result<Vec<f32>> {
         if cloud.is_empty() {
@@ -417,6 +423,84 @@ impl Embedder {
         r.submit()?;
         gpu.read(&fwd.descriptor)
     }
+
+    /// The descriptors of several clouds with one encoder pass and one readback: the clouds
+    /// share a pyramid (neighbours never cross clouds), and the head runs on each cloud's rows
+    /// of the taps in the same submission. Each descriptor is bit for bit what [`describe`]
+    /// gives for that cloud alone, whatever its batch-mates and its position: the point cap is
+    /// drawn per cloud from the same stream as for a lone cloud.
+    ///
+    /// Batching needs fixed neighbour limits ([`Embedder::limits`]). Without them a pyramid's
+    /// matrices are as wide as its largest conv neighbourhood and the pool rows are truncated
+    /// at that width, so a cloud's pool neighbours would depend on its batch-mates; the clouds
+    /// are then described one by one (same results, no batching).
+    ///
+    /// An empty cloud fails the whole batch (leave empty clouds out beforehand).
+    ///
+    /// [`describe`]: Embedder::describe
+    pub fn describe_batch(&self, gpu: &Gpu, clouds: &[Cloud]) -> Result<Vec<Vec<f32>>> {
+        if clouds.is_empty() {
+            return Ok(Vec::new());
+        }
+        if self.pyramid.limits.is_none() {
+            return clouds.iter().map(|c| self.describe(gpu, c)).collect();
+        }
+        let l0 = level0_alone(gpu, clouds, &self.pyramid)?;
+        let pyr = build(gpu, &l0, &self.pyramid)?;
+        let features = input_features(gpu, &l0, self.encoder.config().in_features)?;
+        let mut r = gpu.recorder("describe batch");
+        let taps = self
+            .encoder
+            .forward_encoder(&mut r, &pyr, &features, EncoderMode::Eval)?;
+        let dim = self.config().descriptor_dim;
+        let out = gpu.empty(&[clouds.len(), dim], DType::F32)?;
+        let tensors = [&taps.f2, &taps.f4, &taps.f5];
+        let mut start = [0usize; 3];
+        for b in 0..clouds.len() {
+            let mut own = Vec::with_capacity(3);
+            for (i, t) in tensors.iter().enumerate() {
+                let rows = taps.lengths[i][b];
+                own.push(tap_rows(&mut r, t, start[i], rows)?);
+                start[i] += rows;
+            }
+            let fwd = self.head.forward(
+                &mut r,
+                &self.params,
+                [&own[0], &own[1], &own[2]],
+                Mode::Eval,
+            )?;
+            r.copy(&fwd.descriptor, 0, &out, b * dim, dim)?;
+        }
+        r.submit()?;
+        let flat: Vec<f32> = gpu.read(&out)?;
+        Ok(flat.chunks_exact(dim).map(<[f32]>::to_vec).collect())
+    }
+}
+
+/// Level-0 clouds of a batch, each capped exactly as [`level0`] caps a batch of one (the cap's
+/// stream forked by position 0), so a cloud is subsampled the same way in any batch and at any
+/// position; the grid subsampling still runs once for the whole batch.
+fn level0_alone(gpu: &Gpu, clouds: &[Cloud], pyramid: &PyramidConfig) -> Result<Vec<Cloud>> {
+    let uncapped = PyramidConfig {
+        max_points: None,
+        ..pyramid.clone()
+    };
+    let sub = level0(gpu, clouds, &uncapped)?;
+    Ok(match pyramid.max_points {
+        Some(cap) => sub
+            .iter()
+            .map(|c| crate::ops::pyramid::cap_points(c, cap, &mut Rng::new(pyramid.seed).fork(0)))
+            .collect(),
+        None => sub,
+    })
+}
+
+/// Rows `[start, start + rows)` of a batched tap `[N, C]` as a fresh `[rows, C]` tensor.
+fn tap_rows(r: &mut Recorder<'_>, tap: &Tensor, start: usize, rows: usize) -> Result<Tensor> {
+    let c = tap.shape()[1];
+    let out = r.gpu().empty(&[rows, c], DType::F32)?;
+    r.copy(tap, start * c, &out, 0, rows * c)?;
+    Ok(out)
 }
 
 // ---------------------------------------------------------------------------------------------

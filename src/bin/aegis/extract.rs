@@ -1,10 +1,13 @@
 //! `aegis extract`: descriptors of PLY clouds through the whole model (frozen encoder and head,
 //! inference mode), written as a float32 `[N, D]` `.npy` with one id per line beside it. Inputs
 //! are files, folders or a ScanNetPR root; a reader thread parses the next clouds while the
-//! device describes the current one, with a bounded queue so memory does not grow with the
-//! number of inputs. `--shard I/N` takes a disjoint part for job arrays. A file that cannot be
-//! read or described is reported and skipped; the run then exits non-zero unless
-//! `--keep-going`.
+//! device describes the current batch, with a bounded queue so memory does not grow with the
+//! number of inputs. `--batch B` clouds share one pyramid, one encoder pass and one readback
+//! ([`Embedder::describe_batch`]); a cloud's descriptor does not depend on its batch, so any
+//! `--batch` and any `--shard I/N` (a disjoint part, for job arrays) give the same bits. A file
+//! that cannot be read is reported and never enters a batch; a batch that fails on the device
+//! is described again cloud by cloud, so only the cloud at fault is lost. Skipped files are
+//! listed at the end and the run exits non-zero unless `--keep-going`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -13,6 +16,7 @@ use std::time::Instant;
 use aegis::data::npy::{write_ids, write_npy_f32};
 use aegis::data::ply::{read_ply, ReadOptions};
 use aegis::data::scannetpr::parse_frame_id;
+use aegis::data::Cloud;
 use aegis::model::{Preset, Weights};
 use aegis::train::stage2::Embedder;
 use anyhow::Context;
@@ -32,7 +36,12 @@ pub struct Args {
     /// Process only shard I of N (0-based), e.g. 0/4: disjoint parts whose outputs concatenate.
     #[arg(long, value_name = "I/N")]
     shard: Option<aegis::data::inputs::Shard>,
-    /// Clouds read ahead of the device at most.
+    /// Clouds per device submission: they share one pyramid, one encoder pass and one
+    /// readback. Memory grows with it; the descriptors do not change with it. Needs neighbour
+    /// limits (the weights' or --limits); without them clouds go one at a time.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
+    batch: u64,
+    /// Clouds read ahead of the device at most (besides the batch being described).
     #[arg(long, default_value_t = 8)]
     read_ahead: usize,
     /// Output descriptors, float32 [N, D] in NumPy format.
@@ -68,6 +77,65 @@ fn cloud_id(path: &Path) -> String {
     }
 }
 
+/// What the run has produced so far: the rows in input order and the skipped inputs.
+#[derive(Default)]
+struct Collected {
+    values: Vec<f32>,
+    ids: Vec<String>,
+    failed: Vec<PathBuf>,
+}
+
+impl Collected {
+    fn skip(&mut self, bar: &indicatif::ProgressBar, path: &Path, why: &dyn std::fmt::Display) {
+        bar.suspend(|| eprintln!("skipped {}: {why}", path.display()));
+        self.failed.push(path.to_path_buf());
+    }
+
+    /// Describe one batch and keep its rows. When the batch fails as a whole, each cloud is
+    /// described alone (same bits), so one bad cloud does not take its batch-mates down.
+    fn describe(
+        &mut self,
+        gpu: &aegis::Gpu,
+        model: &Embedder,
+        (paths, clouds): (&[PathBuf], &[Cloud]),
+        bar: &indicatif::ProgressBar,
+    ) {
+        match model.describe_batch(gpu, clouds) {
+            Ok(descriptors) => {
+                for (path, d) in paths.iter().zip(descriptors) {
+                    self.values.extend(d);
+                    self.ids.push(cloud_id(path));
+                }
+            }
+            Err(e) if clouds.len() > 1 => {
+                bar.suspend(|| {
+                    eprintln!(
+                        "a batch of {} clouds failed ({e}): describing them one by one",
+                        clouds.len()
+                    )
+                });
+                for i in 0..clouds.len() {
+                    self.describe(gpu, model, (&paths[i..=i], &clouds[i..=i]), bar);
+                }
+            }
+            Err(e) => self.skip(bar, &paths[0], &e),
+        }
+    }
+
+    /// Inputs finished, described or skipped.
+    fn done(&self) -> u64 {
+        (self.ids.len() + self.failed.len()) as u64
+    }
+}
+
+/// The progress bar's rate message.
+fn rate(bar: &indicatif::ProgressBar, start: Instant) {
+    bar.set_message(format!(
+        "{:.1} clouds/s",
+        bar.position() as f64 / start.elapsed().as_secs_f64().max(1e-9)
+    ));
+}
+
 /// Runs `aegis extract`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let gpu = args.adapter.open()?;
@@ -80,6 +148,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         crate::pyramid::limits_arg(args.limits.as_deref())?,
     )?;
     let dim = model.config().descriptor_dim;
+    if model.limits().is_none() && args.batch > 1 {
+        eprintln!(
+            "note: the weights carry no neighbour limits, so clouds are described one at a \
+             time; pass --limits (see aegis calibrate) to batch them"
+        );
+    }
     let opts = ReadOptions {
         drop_invalid: args.drop_invalid,
     };
@@ -89,7 +163,6 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     }
     let bar = indicatif::ProgressBar::new(inputs.len() as u64);
     let start = Instant::now();
-    let (mut values, mut ids, mut failed) = (Vec::new(), Vec::new(), Vec::new());
     // Parse PLYs on a reader thread while the device works; the bounded queue caps memory.
     let (tx, rx) = std::sync::mpsc::sync_channel(args.read_ahead.max(1));
     let to_read = inputs.clone();
@@ -101,29 +174,37 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             }
         }
     });
-    for (path, cloud) in rx {
-        let path = &path;
-        let described = cloud.and_then(|c| model.describe(&gpu, &c));
-        match described {
-            Ok(d) => {
-                values.extend(d);
-                ids.push(cloud_id(path));
+    let batch = args.batch as usize;
+    let mut got = Collected::default();
+    let (mut paths, mut clouds) = (Vec::with_capacity(batch), Vec::with_capacity(batch));
+    let mut rx = rx.into_iter().peekable();
+    while let Some((path, cloud)) = rx.next() {
+        match cloud {
+            Ok(c) if c.is_empty() => got.skip(&bar, &path, &"the cloud has no points"),
+            Ok(c) => {
+                paths.push(path);
+                clouds.push(c);
             }
-            Err(e) => {
-                bar.suspend(|| eprintln!("skipped {}: {e}", path.display()));
-                failed.push(path.clone());
-            }
+            Err(e) => got.skip(&bar, &path, &e),
         }
-        bar.inc(1);
-        bar.set_message(format!(
-            "{:.1} clouds/s",
-            bar.position() as f64 / start.elapsed().as_secs_f64().max(1e-9)
-        ));
+        // A full batch goes at once; a partial one only when no input is left.
+        if clouds.len() == batch || (!clouds.is_empty() && rx.peek().is_none()) {
+            got.describe(&gpu, &model, (&paths, &clouds), &bar);
+            paths.clear();
+            clouds.clear();
+        }
+        bar.set_position(got.done());
+        rate(&bar, start);
     }
     bar.finish_and_clear();
     reader
         .join()
         .map_err(|_| anyhow::anyhow!("the PLY reader thread panicked"))?;
+    let Collected {
+        values,
+        ids,
+        failed,
+    } = got;
     write_npy_f32(&args.out, ids.len(), dim, &values)?;
     let ids_path = args
         .ids
