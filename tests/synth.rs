@@ -167,3 +167,24 @@ fn layout_labels_positives_and_recall_mean_something() {
     assert!(hand.recall[0] < 90.0, "the data set is too easy: {hand:?}");
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+#[test]
+fn train_rooms_are_rescanned_and_val_and_test_rooms_scanned_once() {
+    let root = scratch("scans");
+    let cfg = SynthConfig {
+        rooms: 5,
+        scans_per_room: 2,
+        keyframes_per_scan: 2,
+        seed: 3,
+    };
+    let summary = generate(&root, &cfg).unwrap();
+    // 3 train rooms x 2 scans; 1 val and 1 test room, one scan each (the protocol's "same scan"
+    // rule would count the other scan of a val room as a miss).
+    let [train, val, test] = &summary.scenes;
+    assert_eq!((train.len(), val.len(), test.len()), (6, 1, 1), "{summary:?}");
+    let room = |s: &String| s[..9].to_string();
+    let rooms: std::collections::BTreeSet<String> = train.iter().map(room).collect();
+    assert_eq!(rooms.len(), 3, "{train:?}");
+    assert!(val.iter().chain(test).all(|s| s.ends_with("_00")));
+    std::fs::remove_dir_all(root).unwrap();
+}

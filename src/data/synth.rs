@@ -16,10 +16,12 @@
 //!   than 0.7 m since the last keyframe.
 //! - Rooms are split about 60/20/20 into train/val/test (each split gets at least one room when
 //!   there are 3 or more; with fewer, every room is in train and the last one is also val and
-//!   test). Train and val rooms are scanned `scans_per_room` times along different trajectories
-//!   (with small furniture moves and exposure changes between scans, as when a real room is
-//!   rescanned); test rooms are scanned once, as in ScanNet v2's benchmark test split, where the
-//!   "same scan" rule of the protocol would otherwise count revisits of the room as errors.
+//!   test). Train rooms are scanned `scans_per_room` times along different trajectories (with
+//!   small furniture moves and exposure changes between scans, as when a real room is rescanned);
+//!   val and test rooms are scanned once, as in ScanNet v2's benchmark test split, where the
+//!   "same scan" rule of the protocol would otherwise count revisits of the room as errors (with
+//!   two scans per val room, half the correct-looking answers would be the other scan, and the
+//!   val recall that training reports would not predict the test recall).
 //! - Deterministic: one seed gives the same bytes on every machine (each scan draws from its own
 //!   forked generator, so threads do not change the output).
 
@@ -82,7 +84,7 @@ pub const LABELS: [i32; 21] = [
 pub struct SynthConfig {
     /// Number of rooms.
     pub rooms: usize,
-    /// Scans of each train/val room (test rooms are scanned once).
+    /// Scans of each train room (val and test rooms are scanned once).
     pub scans_per_room: usize,
     /// Keyframes per scan at most (fewer when the trajectory ends first).
     pub keyframes_per_scan: usize,
@@ -1106,8 +1108,11 @@ pub fn generate_with_progress(
     // Jobs: (room, scan, splits the scan is listed in).
     let mut jobs: Vec<(usize, usize, Vec<Split>)> = Vec::new();
     for (r, s) in splits.iter().enumerate() {
-        let test_only = s == &[Split::Test];
-        let scans = if test_only { 1 } else { cfg.scans_per_room };
+        let scans = if s.contains(&Split::Train) {
+            cfg.scans_per_room
+        } else {
+            1
+        };
         for k in 0..scans {
             // The test list names one scan per room (a room in every split only happens in tiny sets).
             let listed: Vec<Split> = s

@@ -15,7 +15,7 @@ pub struct Args {
     /// Number of rooms (split about 60/20/20 into train/val/test).
     #[arg(long, default_value_t = 8)]
     pub rooms: usize,
-    /// Scans of each train/val room along different trajectories (test rooms are scanned once).
+    /// Scans of each train room along different trajectories (val and test rooms are scanned once).
     #[arg(long, default_value_t = 3)]
     pub scans_per_room: usize,
     /// Keyframes per scan at most.
