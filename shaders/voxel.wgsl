@@ -24,7 +24,9 @@ struct Params {
     inv_dl: f32,
     has_color: u32,
     has_label: u32,
-    _pad0: u32,
+    // Most cells a cloud's grid may have: the host's bound, which sort key widths and output
+    // buffers were sized for (0xffffffff: none).
+    cell_limit: u32,
     _pad1: u32,
 }
 
@@ -84,8 +86,8 @@ fn cloud_bounds(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
 
 @group(0) @binding(0) var<uniform> gp: Params;
 @group(0) @binding(1) var<storage, read> g_bounds: array<u32>;
-// Per cloud: origin xyz (f32 bits), extents nx ny nz, and a flag set when the grid has more
-// than 2^32 - 1 cells.
+// Per cloud: origin xyz (f32 bits), extents nx ny nz, and a flag: 1 when the grid has more
+// than 2^32 - 1 cells, 2 when it has more than the host's bound (both make check_grids fail).
 @group(0) @binding(2) var<storage, read_write> g_grid: array<u32>;
 
 // One invocation per cloud: grid origin floor(min / dl) * dl and extents.
@@ -112,7 +114,13 @@ fn grid_setup(@builtin(global_invocation_id) gid: vec3<u32>) {
         g_grid[base + 3u + a] = extent;
         cells *= f32(extent);
     }
-    g_grid[base + 6u] = select(0u, 1u, cells >= 4294967040.0);
+    var flag = select(0u, 1u, cells >= 4294967040.0);
+    // Below 4e9 (f32) the exact u32 product cannot wrap.
+    let bounded = gp.cell_limit != EMPTY;
+    if flag == 0u && bounded && (cells > 4.0e9 || g_grid[base + 3u] * g_grid[base + 4u] * g_grid[base + 5u] > gp.cell_limit) {
+        flag = 2u;
+    }
+    g_grid[base + 6u] = flag;
     g_grid[base + 7u] = 0u;
 }
 

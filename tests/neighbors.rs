@@ -5,7 +5,7 @@ mod common;
 
 use aegis::cpu::neighbors::radius_neighbors;
 use aegis::ops::neighbors::radius_search;
-use aegis::ops::voxel::Points;
+use aegis::ops::voxel::{check_grids, Points};
 use aegis::rng::Rng;
 use aegis::Gpu;
 
@@ -29,17 +29,34 @@ fn check(
     r: f32,
     limit: usize,
 ) {
-    let qp = Points::upload(gpu, q, ql).unwrap();
-    let sp = Points::upload(gpu, s, sl).unwrap();
-    let mut rec = gpu.recorder("neighbors test");
-    let nb = radius_search(&mut rec, &qp, &sp, r, limit).unwrap();
-    rec.submit().unwrap();
     let want = radius_neighbors(q, ql, s, sl, r, limit);
-    let count: Vec<u32> = gpu.read(&nb.count).unwrap();
-    assert_eq!(&count[..q.len()], want.count.as_slice(), "counts");
-    if limit > 0 {
-        let index: Vec<u32> = gpu.read(&nb.index).unwrap();
-        assert_eq!(&index[..q.len() * limit], want.index.as_slice(), "indices");
+    // With the host-known extent (dense cell table, short sort keys) and without it (binary
+    // search over the cells, full-width keys): both must give the reference exactly.
+    for known in [true, false] {
+        let mut qp = Points::upload(gpu, q, ql).unwrap();
+        let mut sp = Points::upload(gpu, s, sl).unwrap();
+        if !known {
+            qp.extent = None;
+            sp.extent = None;
+        }
+        let mut rec = gpu.recorder("neighbors test");
+        let nb = radius_search(&mut rec, &qp, &sp, r, limit).unwrap();
+        rec.submit().unwrap();
+        check_grids(gpu, &nb.grid, r).unwrap();
+        let count: Vec<u32> = gpu.read(&nb.count).unwrap();
+        assert_eq!(
+            &count[..q.len()],
+            want.count.as_slice(),
+            "counts (extent known: {known})"
+        );
+        if limit > 0 {
+            let index: Vec<u32> = gpu.read(&nb.index).unwrap();
+            assert_eq!(
+                &index[..q.len() * limit],
+                want.index.as_slice(),
+                "indices (extent known: {known})"
+            );
+        }
     }
 }
 
@@ -50,6 +67,19 @@ fn self_neighbors_match_cpu() {
     for &(n, limit) in &[(1usize, 4usize), (7, 3), (65, 10), (1000, 17), (3001, 40)] {
         let p = cloud(&mut rng, &[n], 1.0);
         check(&gpu, &p, &[n], &p, &[n], 0.15, limit);
+    }
+}
+
+/// Dense neighbourhoods (about 340 neighbours, more than the device keeps from its first pass),
+/// so rows are filled by a second visit of the candidates; limits below and above the width
+/// that switches the device from one insertion sort to distance buckets.
+#[test]
+fn crowded_neighbourhoods_match_cpu() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(27);
+    let p = cloud(&mut rng, &[3000], 1.0);
+    for &limit in &[1usize, 8, 9, 40, 64] {
+        check(&gpu, &p, &[3000], &p, &[3000], 0.3, limit);
     }
 }
 

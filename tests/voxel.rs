@@ -36,8 +36,19 @@ fn random_case(rng: &mut Rng, lengths: &[usize], extent: f32, label_kinds: i32) 
     }
 }
 
+/// Both with the host-known extent (short sort keys, output sized by the grid bound) and
+/// without it (full-width keys, output as large as the input).
 fn check(gpu: &Gpu, case: &Case, dl: f32) {
-    let pts = Points::upload(gpu, &case.points, &case.lengths).unwrap();
+    for known in [true, false] {
+        check_with(gpu, case, dl, known);
+    }
+}
+
+fn check_with(gpu: &Gpu, case: &Case, dl: f32, extent_known: bool) {
+    let mut pts = Points::upload(gpu, &case.points, &case.lengths).unwrap();
+    if !extent_known {
+        pts.extent = None;
+    }
     let colors = gpu
         .upload(
             bytemuck::cast_slice::<[f32; 3], f32>(&case.colors),
@@ -144,6 +155,22 @@ fn real_sensor_frame_matches_cpu() {
         lengths: vec![n],
     };
     check(&gpu, &case, 0.04);
+}
+
+/// A host extent that understates a cloud (the sort would be cut short) is caught by the grid
+/// check rather than giving wrong voxels silently.
+#[test]
+fn an_understated_extent_is_an_error() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(14);
+    let case = random_case(&mut rng, &[500], 2.0, 3);
+    let mut pts = Points::upload(&gpu, &case.points, &case.lengths).unwrap();
+    pts.extent = Some([0.1; 3]);
+    let mut r = gpu.recorder("understated extent");
+    let out = grid_subsample(&mut r, &pts, None, None, 0.05).unwrap();
+    r.submit().unwrap();
+    let err = check_grids(&gpu, &out.grid, 0.05).unwrap_err().to_string();
+    assert!(err.contains("host-known extent"), "{err}");
 }
 
 #[test]

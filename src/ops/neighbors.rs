@@ -3,7 +3,7 @@
 //! the shadow index. The CPU reference is [`crate::cpu::neighbors`].
 
 use crate::gpu::{Access, Bind, Chunk, DType, Kernel, Recorder, Shader, Tensor};
-use crate::ops::voxel::{bin, Cells, Points};
+use crate::ops::voxel::{bin, cells_bound, Cells, Points};
 use crate::{Error, Result};
 
 #[repr(C)]
@@ -15,7 +15,9 @@ struct Params {
     inv_r: f32,
     q_base: u32,
     q_len: u32,
-    _pad: [u32; 2],
+    /// Entries per cloud of the dense cell table (0: no table, binary search).
+    table_stride: u32,
+    _pad: u32,
 }
 
 const U: Access = Access::Uniform;
@@ -25,7 +27,7 @@ const W: Access = Access::ReadWrite;
 const QUERY: Kernel = Kernel {
     shader: Shader::Neighbors,
     entry: "radius_query",
-    bindings: &[U, R, R, R, R, R, R, R, R, R, R, R, W, W, W],
+    bindings: &[U, R, R, R, R, R, R, R, R, R, R, R, W, W, W, R],
     workgroup: 64,
 };
 
@@ -43,6 +45,25 @@ const SORT_POINTS: Kernel = Kernel {
     bindings: &[U, R, R, R, W],
     workgroup: 64,
 };
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct TableParams {
+    cap: u32,
+    stride: u32,
+    _pad: [u32; 2],
+}
+
+const CELL_TABLE: Kernel = Kernel {
+    shader: Shader::Neighbors,
+    entry: "cell_table",
+    bindings: &[U, R, R, R, R, R, W],
+    workgroup: 64,
+};
+/// Dense cell tables are built when they hold at most this many entries per support slot (or
+/// 2^16 in all), and at most `TABLE_MAX` (64 MiB): a sparse scene (surfaces in a large box)
+/// keeps the binary search over the runs rather than a table mostly of empty cells.
+const TABLE_PER_POINT: usize = 16;
+const TABLE_MAX: usize = 1 << 24;
 const CLOUD_RUNS: Kernel = Kernel {
     shader: Shader::Neighbors,
     entry: "cloud_run_ranges",
@@ -82,8 +103,54 @@ pub struct SupportGrid {
     sorted: Tensor,
     /// `[3 * clouds]` first run, end run, end point per cloud.
     cloud_runs: Tensor,
+    /// Dense per-cloud table `[clouds * (stride + 1)]`: for every cell key, the first sorted
+    /// support whose cell key is >= it, so a row of cells is one range found by two loads
+    /// instead of a binary search; built when the supports' extent bounds the grid to a modest
+    /// size.
+    table: Option<(Tensor, usize)>,
     radius: f32,
     clouds: usize,
+}
+
+/// Record the dense cell table of `cells` (`stride` keys per cloud), or `None` when the grid
+/// has no host bound or the table would be large.
+fn cell_table(
+    r: &mut Recorder<'_>,
+    supports: &Points,
+    cells: &Cells,
+    radius: f32,
+) -> Result<Option<(Tensor, usize)>> {
+    let Some(stride) = cells_bound(supports.extent, radius) else {
+        return Ok(None);
+    };
+    let stride = stride as usize;
+    let entries = (stride + 1).saturating_mul(supports.clouds.max(1));
+    let most = (TABLE_PER_POINT * supports.cap).clamp(1 << 16, TABLE_MAX);
+    if entries > most || stride >= u32::MAX as usize {
+        return Ok(None);
+    }
+    let gpu = r.gpu();
+    let table = gpu.zeros(&[entries], DType::U32)?;
+    let p = TableParams {
+        cap: supports.cap as u32,
+        stride: stride as u32,
+        _pad: [0; 2],
+    };
+    r.dispatch(
+        &CELL_TABLE,
+        &[],
+        &p,
+        &[
+            cells.runs.bind(),
+            cells.run_cloud.bind(),
+            cells.key.bind(),
+            cells.start.bind(),
+            supports.count.bind(),
+            table.bind(),
+        ],
+        supports.cap as u32,
+    )?;
+    Ok(Some((table, stride)))
 }
 
 /// Record the binning of `supports` for searches of radius `radius`.
@@ -122,10 +189,12 @@ pub fn support_grid(r: &mut Recorder<'_>, supports: &Points, radius: f32) -> Res
         ],
         supports.cap as u32,
     )?;
+    let table = cell_table(r, supports, &cells, radius)?;
     Ok(SupportGrid {
         cells,
         sorted,
         cloud_runs,
+        table,
         radius,
         clouds: supports.clouds,
     })
@@ -166,6 +235,14 @@ pub fn search_grid(
     let index = gpu.zeros(&[(q_cap * limit).max(1)], DType::U32)?;
     let dist = gpu.zeros(&[(q_cap * limit).max(1)], DType::F32)?;
     let count = gpu.zeros(&[q_cap], DType::U32)?;
+    let no_table;
+    let (table, table_stride) = match &grid.table {
+        Some((t, stride)) => (t, *stride),
+        None => {
+            no_table = gpu.zeros(&[1], DType::U32)?;
+            (&no_table, 0)
+        }
+    };
     // Rows per dispatch: the whole matrix, or as many rows as one storage binding holds.
     let chunks = if limit == 0 {
         vec![Chunk {
@@ -189,7 +266,8 @@ pub fn search_grid(
             inv_r: 1.0 / radius,
             q_base: c.start as u32,
             q_len: c.len as u32,
-            _pad: [0; 2],
+            table_stride: table_stride as u32,
+            _pad: 0,
         };
         r.dispatch(
             &QUERY,
@@ -210,6 +288,7 @@ pub fn search_grid(
                 rows(&index, c, limit),
                 rows(&dist, c, limit),
                 count.bind(),
+                table.bind(),
             ],
             c.len as u32,
         )?;
@@ -294,7 +373,9 @@ pub fn invert(
         n as u32,
     )?;
     let count = gpu.upload(&[n as u32], &[1])?;
-    let sorted = crate::ops::scan::radix_sort(r, &count, n, pairs, 0)?;
+    // Keys are at most n_supports (shadows clamp to it).
+    let key_bits = u32::BITS - (n_supports as u32).leading_zeros();
+    let sorted = crate::ops::scan::radix_sort(r, &count, n, pairs, key_bits, 0)?;
     let start = gpu.zeros(&[n_supports + 1], DType::U32)?;
     r.dispatch(
         &INVERT_STARTS,

@@ -164,14 +164,25 @@ fn record(
         grids.push((s.grid, spec.dl[l]));
         points.push(s.points);
     }
+    // Conv and pool neighbours of a level search its supports at the same radius: bin them
+    // once. Upsampling l+1 -> l searches level l+1 within 2 r_l, which is r_{l+1} where the
+    // radius factor stays (levels 0 -> 1 of the paper's spec): that grid is reused too.
+    let bins = (0..LEVELS)
+        .map(|l| support_grid(&mut r, &points[l], spec.radius[l]))
+        .collect::<Result<Vec<_>>>()?;
     let mut levels = Vec::with_capacity(LEVELS);
     for l in 0..LEVELS {
-        // Conv and pool neighbours search the same supports at the same radius: bin them once.
-        let grid = support_grid(&mut r, &points[l], spec.radius[l])?;
-        let neighbors = search_grid(&mut r, &points[l], &points[l], &grid, limits[l])?;
+        let neighbors = search_grid(&mut r, &points[l], &points[l], &bins[l], limits[l])?;
         let (pools, upsamples) = if l + 1 < LEVELS {
-            let pool = search_grid(&mut r, &points[l + 1], &points[l], &grid, limits[l])?;
-            let up = radius_search(&mut r, &points[l], &points[l + 1], 2.0 * spec.radius[l], 1)?;
+            let pool = search_grid(&mut r, &points[l + 1], &points[l], &bins[l], limits[l])?;
+            let up_radius = 2.0 * spec.radius[l];
+            let up = if up_radius == spec.radius[l + 1] {
+                search_grid(&mut r, &points[l], &points[l + 1], &bins[l + 1], 1)?
+            } else {
+                let up = radius_search(&mut r, &points[l], &points[l + 1], up_radius, 1)?;
+                grids.push((up.grid.clone(), up_radius));
+                up
+            };
             (Some(pool), Some(up))
         } else {
             (None, None)

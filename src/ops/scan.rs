@@ -98,16 +98,24 @@ pub struct SortPairs {
     pub val: Tensor,
 }
 
-/// Record a stable ascending sort of the first `count[0]` (at most `cap`) pairs. `hi_bits` is
-/// how many bits of the high word can be non-zero (0 skips those passes). Returns the sorted
-/// pairs (new tensors; the inputs are scratch afterwards).
+/// Record a stable ascending sort of the first `count[0]` (at most `cap`) pairs. `lo_bits` and
+/// `hi_bits` are how many low bits of the low and high words can be non-zero (at most 32; one
+/// 8-bit pass per started byte, so a bound known on the host saves whole passes). Returns the
+/// sorted pairs (new tensors; the inputs are scratch afterwards, or returned as they are when no
+/// pass is needed).
 pub fn radix_sort(
     r: &mut Recorder<'_>,
     count: &Tensor,
     cap: usize,
     pairs: SortPairs,
+    lo_bits: u32,
     hi_bits: u32,
 ) -> Result<SortPairs> {
+    let lo_passes = lo_bits.min(32).div_ceil(8);
+    let hi_passes = hi_bits.min(32).div_ceil(8);
+    if lo_passes + hi_passes == 0 {
+        return Ok(pairs);
+    }
     let gpu = r.gpu();
     let tiles = cap.div_ceil(BLOCK).max(1);
     let hist = gpu.zeros(&[256 * tiles], DType::U32)?;
@@ -118,8 +126,7 @@ pub fn radix_sort(
         hi: gpu.zeros(&[cap.max(1)], DType::U32)?,
         val: gpu.zeros(&[cap.max(1)], DType::U32)?,
     };
-    let hi_passes = hi_bits.div_ceil(8);
-    let shifts = (0..4)
+    let shifts = (0..lo_passes)
         .map(|k| 8 * k)
         .chain((0..hi_passes).map(|k| 32 + 8 * k));
     for shift in shifts {

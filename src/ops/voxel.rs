@@ -22,6 +22,32 @@ pub struct Points {
     pub cloud: Tensor,
     /// `[clouds]` u32: points per cloud.
     pub lengths: Tensor,
+    /// A host-known upper bound on every cloud's bounding-box size per axis (metres), when
+    /// known: grids, sorts and output buffers are then sized without a readback (sort keys
+    /// need fewer bits, a coarse level needs fewer slots). Subsampled levels inherit it, since
+    /// barycentres stay inside the box.
+    pub extent: Option<[f32; 3]>,
+}
+
+/// The largest bounding-box size per axis over the clouds of `points` (`None` when a
+/// coordinate is not finite).
+fn host_extent(points: &[[f32; 3]], lengths: &[usize]) -> Option<[f32; 3]> {
+    let mut out = [0f32; 3];
+    let mut start = 0;
+    for &l in lengths {
+        let cloud = &points[start..start + l];
+        start += l;
+        for a in 0..3 {
+            let (lo, hi) = cloud.iter().fold((f32::MAX, f32::MIN), |(lo, hi), p| {
+                (lo.min(p[a]), hi.max(p[a]))
+            });
+            if l > 0 {
+                out[a] = out[a].max(hi - lo);
+            }
+        }
+    }
+    let finite = points.iter().flatten().all(|v| v.is_finite());
+    finite.then_some(out)
 }
 
 impl Points {
@@ -47,6 +73,7 @@ impl Points {
             xyz: gpu.upload(bytemuck::cast_slice::<[f32; 3], f32>(points), &[n * 3])?,
             cloud: gpu.upload(&cloud, &[n])?,
             lengths: gpu.upload(&lens, &[lengths.len()])?,
+            extent: host_extent(points, lengths),
         })
     }
 
@@ -69,7 +96,9 @@ struct Params {
     inv_dl: f32,
     has_color: u32,
     has_label: u32,
-    _pad: [u32; 2],
+    /// Most cells a cloud's grid may have (the host bound the sort and buffers rely on).
+    cell_limit: u32,
+    _pad: u32,
 }
 
 const U: Access = Access::Uniform;
@@ -138,8 +167,25 @@ fn params(pts: &Points, dl: f32, color: bool, label: bool) -> Params {
         inv_dl: 1.0 / dl,
         has_color: color as u32,
         has_label: label as u32,
-        _pad: [0; 2],
+        cell_limit: cells_bound(pts.extent, dl).map_or(u32::MAX, |c| c as u32),
+        _pad: 0,
     }
+}
+
+/// Most cells of side `dl` that the grid of a cloud within `extent` can have, when known and
+/// below 2^32: per axis floor(extent / dl) + 1, plus one cell for the origin's rounding down
+/// and one of slack for f32 rounding.
+pub(crate) fn cells_bound(extent: Option<[f32; 3]>, dl: f32) -> Option<u64> {
+    let cells = extent?
+        .iter()
+        .map(|&e| (f64::from(e) / f64::from(dl)).floor() + 3.0)
+        .product::<f64>();
+    (cells < u32::MAX as f64).then_some(cells as u64)
+}
+
+/// Bits of a cell key (keys are below the cell count): 32 when no bound is known.
+fn key_bits(extent: Option<[f32; 3]>, dl: f32) -> u32 {
+    cells_bound(extent, dl).map_or(32, |c| u64::BITS - (c.max(1) - 1).leading_zeros())
 }
 
 fn hi_bits(clouds: usize) -> u32 {
@@ -204,7 +250,14 @@ pub fn bin(r: &mut Recorder<'_>, pts: &Points, dl: f32) -> Result<Cells> {
         ],
         pts.cap as u32,
     )?;
-    let sorted = radix_sort(r, &pts.count, pts.cap, pairs, hi_bits(pts.clouds))?;
+    let sorted = radix_sort(
+        r,
+        &pts.count,
+        pts.cap,
+        pairs,
+        key_bits(pts.extent, dl),
+        hi_bits(pts.clouds),
+    )?;
     let flags = gpu.zeros(&[cap], DType::U32)?;
     r.dispatch(
         &HEADS,
@@ -271,14 +324,21 @@ pub fn grid_subsample(
 ) -> Result<Subsampled> {
     let cells = bin(r, pts, dl)?;
     let gpu = r.gpu();
-    let cap = pts.cap.max(1);
+    // One point per non-empty voxel: at most the input's points, and at most the cells of
+    // every cloud's grid (the grid check fails loudly if a grid exceeds that bound).
+    let out_cap = match cells_bound(pts.extent, dl) {
+        Some(c) => pts.cap.min(pts.clouds.saturating_mul(c as usize)),
+        None => pts.cap,
+    };
+    let cap = out_cap.max(1);
     let out = Points {
-        cap: pts.cap,
+        cap: out_cap,
         clouds: pts.clouds,
         count: cells.runs.clone(),
         xyz: gpu.zeros(&[3 * cap], DType::F32)?,
         cloud: gpu.zeros(&[cap], DType::U32)?,
         lengths: gpu.zeros(&[pts.clouds.max(1)], DType::U32)?,
+        extent: pts.extent,
     };
     // Unused bindings still need a buffer, and a buffer may not be both read and written.
     let dummy_f = gpu.zeros(&[4], DType::F32)?;
@@ -319,12 +379,19 @@ pub fn grid_subsample(
     })
 }
 
-/// Err when any cloud's grid had more cells than a 32-bit key can number (after the work ran).
+/// Err when any cloud's grid had more cells than a 32-bit key can number, or more than the
+/// host bound from the clouds' extent that sorts and buffers were sized for (after the work
+/// ran).
 pub fn check_grids(gpu: &Gpu, grid: &Tensor, dl: f32) -> Result<()> {
     let g: Vec<u32> = gpu.read(grid)?;
-    if let Some(c) = g.chunks(8).position(|c| c[6] != 0) {
+    if let Some(c) = g.chunks(8).position(|c| c[6] == 1) {
         return Err(Error::Invalid(format!(
             "cloud {c} spans more than 2^32 cells of {dl} m: it is far larger than an indoor scene (check its units)"
+        )));
+    }
+    if let Some(c) = g.chunks(8).position(|c| c[6] != 0) {
+        return Err(Error::Invalid(format!(
+            "cloud {c}: its grid of {dl} m has more cells than its host-known extent allows (results discarded)"
         )));
     }
     Ok(())
