@@ -65,6 +65,9 @@ pub struct Args {
     /// Stage 2: tuples per epoch at most (default: one per anchor).
     #[arg(long, value_name = "N")]
     pub max_tuples: Option<usize>,
+    /// Stage 2: initial Adam learning rate (default: the paper's 1e-4; x 0.9 per epoch).
+    #[arg(long, value_name = "LR")]
+    pub lr: Option<f64>,
     #[command(flatten)]
     pub adapter: AdapterArgs,
 }
@@ -81,6 +84,11 @@ pub fn limits(text: Option<&str>) -> anyhow::Result<Option<[usize; LEVELS]>> {
 
 /// Runs `aegis train`.
 pub fn run(args: &Args) -> anyhow::Result<()> {
+    if let Some(lr) = args.lr {
+        if !(lr.is_finite() && lr > 0.0) {
+            bail!("--lr {lr}: the learning rate must be a positive number");
+        }
+    }
     match args.stage {
         1 => stage1_entry(args),
         2 => stage2_entry(args),
@@ -89,6 +97,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 }
 
 fn stage1_entry(args: &Args) -> anyhow::Result<()> {
+    if args.lr.is_some() {
+        bail!("--lr is a stage-2 option (stage 1 follows the paper's SGD schedule)");
+    }
     let gpu = args.adapter.open()?;
     let cfg = Stage1Config {
         epochs: args.epochs,
@@ -103,6 +114,7 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
         progress: true,
         ..Stage1Config::new(&args.data, args.preset, &args.out)
     };
+
     eprintln!(
         "stage 1: preset {}, {} epochs, batch {}, on {}",
         cfg.preset,
@@ -144,6 +156,10 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         other_negative: args.other_negative,
         max_tuples: args.max_tuples,
         ..aegis::train::stage2::Stage2Options::new(args.data.clone(), init, args.out.clone())
+    };
+    let opts = aegis::train::stage2::Stage2Options {
+        lr: args.lr.unwrap_or(opts.lr),
+        ..opts
     };
     eprintln!(
         "stage 2: preset {}, {} epochs, on {}",
