@@ -12,7 +12,7 @@ use crate::eval::{describe_split, evaluate, handcrafted_descriptor, Recall, HAND
 use crate::gpu::Gpu;
 use crate::model::{init_model, ModelConfig, Preset, Weights};
 use crate::train::stage1::{self, Stage1Config};
-use crate::train::stage2::{self, Embedder, Stage2Options};
+use crate::train::stage2::{self, Embedder, Stage2Options, META_MAX_POINTS};
 use crate::Result;
 
 /// How big the demo is. The defaults fit in a few minutes on two CPU cores with lavapipe.
@@ -24,7 +24,7 @@ pub struct DemoConfig {
     pub seed: u64,
     /// Synthetic rooms.
     pub rooms: usize,
-    /// Scans per train/val room.
+    /// Scans per train room (val and test rooms are scanned once).
     pub scans_per_room: usize,
     /// Keyframes per scan at most.
     pub keyframes_per_scan: usize,
@@ -34,6 +34,8 @@ pub struct DemoConfig {
     pub stage2_epochs: usize,
     /// Stage-2 tuples per epoch at most.
     pub stage2_tuples: usize,
+    /// Stage-2 initial learning rate (both variants).
+    pub stage2_lr: f64,
     /// Points per cloud at most.
     pub max_points: usize,
     /// Show progress bars.
@@ -46,12 +48,18 @@ impl DemoConfig {
         DemoConfig {
             out: out.into(),
             seed: 0,
-            rooms: 8,
+            // 9 train rooms (2 scans each), 3 val and 3 test rooms: 180 + 30 + 30 clouds.
+            rooms: 15,
             scans_per_room: 2,
-            keyframes_per_scan: 12,
-            stage1_epochs: 3,
+            keyframes_per_scan: 10,
+            // The frozen encoder is what stage 2 builds on: fewer epochs left its features too
+            // weak for the head to learn from (val mIoU 9% after 3 epochs of 96 clouds).
+            stage1_epochs: 5,
             stage2_epochs: 3,
-            stage2_tuples: 20,
+            stage2_tuples: 40,
+            // The tiny head in a budget of 120 tuples: at the paper's 1e-4 it barely moves, at
+            // 1e-3 the post-norm attention head collapses every descriptor onto one point.
+            stage2_lr: 3e-4,
             max_points: 600,
             progress: true,
         }
@@ -150,13 +158,19 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
         s2.validate_initial = false;
         s2.max_points = Some(cfg.max_points);
         s2.max_tuples = Some(cfg.stage2_tuples);
+        s2.lr = cfg.stage2_lr;
         s2.progress = cfg.progress;
         runs.push(stage2::run(gpu, &s2)?.model);
     }
 
-    // The untrained model: fresh weights of the whole network, with the stage-1 run's limits.
+    // The untrained model: fresh weights of the whole network, with the stage-1 run's limits
+    // and the same point cap as the trained ones.
     let mut untrained = init_model(&ModelConfig::new(Preset::Tiny), cfg.seed);
     untrained.meta.limits = Weights::load(&stage1_model)?.meta.limits;
+    untrained
+        .meta
+        .extra
+        .insert(META_MAX_POINTS.into(), cfg.max_points.to_string());
     let untrained_path = cfg.out.join("untrained.safetensors");
     untrained.save(&untrained_path)?;
 

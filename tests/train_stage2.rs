@@ -2,7 +2,8 @@
 //! small synthetic ScanNetPR a run writes its folder (one log line per epoch, a loadable model
 //! with the encoder and the trained head), describes clouds through `Embedder`
 //! deterministically, and resumes from its checkpoint to the same weights as an uninterrupted
-//! run.
+//! run; and on tuples of a synthetic set with a trained encoder, the head's loss falls without
+//! its descriptors collapsing.
 
 mod common;
 
@@ -161,4 +162,92 @@ fn the_training_step_fits_a_fixed_tuple() {
     assert!(losses[0] > 0.5, "{losses:?}");
     let best = losses[8..].iter().fold(f32::INFINITY, |m, &l| m.min(l));
     assert!(best < 0.25 * losses[0], "the loss must fall: {losses:?}");
+}
+
+/// Learning on real tuples: a stage-1 encoder trained here (the frozen encoder must carry
+/// information for the head to learn from), then three epochs of the tiny head on it. Its loss
+/// falls over the epochs, and the val recall@1 does not collapse below that of the same head
+/// untrained (epoch 0 of the log), as it did when a too-large step squeezed every descriptor onto
+/// one point.
+///
+/// What this does NOT show, and issue 5 asks for: a val recall clearly ABOVE the untrained
+/// head's. On this set (17 val queries) it stays within one query of it (47.1 -> 52.9 -> 47.1);
+/// a head that generalises to unseen rooms needs more rooms and tuples than a test can train on
+/// lavapipe. The head is the "w/o attention" variant: the attention variant takes about 2 s a
+/// tuple on lavapipe at this size; its step is checked on a fixed tuple above and against the
+/// CPU reference in tests/head.rs.
+#[test]
+fn the_tiny_head_learns_from_tuples_without_collapsing() {
+    use aegis::train::stage1::{self, Stage1Config};
+    let gpu = common::gpu();
+    let dir = scratch("stage2-learns");
+    let data = dir.join("data");
+    // 8 train rooms (2 scans each), 3 val rooms (one scan each).
+    let synth = SynthConfig {
+        rooms: 14,
+        scans_per_room: 2,
+        keyframes_per_scan: 8,
+        seed: 21,
+    };
+    generate(&data, &synth).unwrap();
+    let mut s1 = Stage1Config::new(&data, Preset::Tiny, dir.join("stage1"));
+    s1.epochs = 4;
+    s1.max_points = Some(600);
+    s1.seed = 2;
+    s1.progress = false;
+    stage1::run(&gpu, &s1).unwrap();
+
+    let mut o = Stage2Options::new(
+        data.clone(),
+        dir.join("stage1").join(aegis::train::MODEL_FILE),
+        dir.join("stage2"),
+    );
+    o.preset = Preset::Tiny;
+    o.attention = false;
+    o.epochs = 3;
+    o.lr = 1e-3;
+    o.max_points = Some(600);
+    o.validate_initial = true;
+    o.progress = false;
+    o.seed = 4;
+    let report = run(&gpu, &o).unwrap();
+    let log = &report.epochs;
+    let (untrained, trained) = (log[0].val_recall1, log[log.len() - 1].val_recall1);
+    let (first, last) = (log[1].loss.unwrap(), log[log.len() - 1].loss.unwrap());
+    eprintln!("val recall@1 {untrained:.1} -> {trained:.1}, loss {first:.4} -> {last:.4}");
+    assert!(last < first - 0.03, "the loss did not fall: {log:?}");
+    // One val query is 5.9 points.
+    assert!(
+        trained >= untrained - 6.0,
+        "val recall@1 {untrained:.1} untrained, {trained:.1} trained: {log:?}"
+    );
+    // The trained descriptors of the val clouds are spread over the sphere, not squeezed
+    // together (a collapsed head still ranks, so the recall alone does not show it).
+    let model = Weights::load(&report.model).unwrap();
+    let embedder = Embedder::new(&gpu, &model, None, None).unwrap();
+    let val = aegis::data::scannetpr::ScanNetPR::open(&data)
+        .unwrap()
+        .load_split(aegis::data::scannetpr::Split::Val)
+        .unwrap();
+    let clouds: Vec<_> = val
+        .frames
+        .iter()
+        .map(|f| aegis::data::ply::read_ply(&f.cloud, &Default::default()).unwrap())
+        .collect();
+    let d = embedder.describe_batch(&gpu, &clouds).unwrap();
+    let mut dist: Vec<f32> = Vec::new();
+    for i in 0..d.len() {
+        for j in 0..i {
+            let s: f32 = d[i].iter().zip(&d[j]).map(|(a, b)| (a - b) * (a - b)).sum();
+            dist.push(s.sqrt());
+        }
+    }
+    dist.sort_by(f32::total_cmp);
+    let median = dist[dist.len() / 2];
+    eprintln!("median distance between val descriptors {median:.3}");
+    assert!(
+        median > 0.3,
+        "val descriptors collapsed: median distance {median}"
+    );
+    std::fs::remove_dir_all(dir).unwrap();
 }
