@@ -554,3 +554,63 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
+    let out = std::env::temp_dir().join(format!("aegis-cli-demo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let o = aegis(&[
+        "demo",
+        "--rooms",
+        "5",
+        "--stage1-epochs",
+        "1",
+        "--stage2-epochs",
+        "1",
+        "--tuples",
+        "2",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("stage 2"), "no progress shown: {stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["seconds"].as_f64().unwrap() > 0.0);
+    let names: Vec<&str> = v["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        ["aegis", "aegis-no-attention", "untrained", "handcrafted"]
+    );
+    for m in v["methods"].as_array().unwrap() {
+        let r: Vec<f64> = ["1", "2", "3"]
+            .iter()
+            .map(|k| m["recall"][k].as_f64().unwrap())
+            .collect();
+        assert!(
+            (0.0..=100.0).contains(&r[0]) && r[0] <= r[1] && r[1] <= r[2],
+            "{m}"
+        );
+    }
+    // --out keeps the data and every model.
+    for p in [
+        "data/views/Tasks/Benchmark/scannetv2_test.txt",
+        "stage1/model.safetensors",
+        "aegis/model.safetensors",
+        "aegis-no-attention/model.safetensors",
+        "untrained.safetensors",
+    ] {
+        assert!(out.join(p).exists(), "{p} missing");
+    }
+    // A demo too small to split is refused with a usage error.
+    let o = aegis(&["demo", "--rooms", "2"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("at least 3 rooms"));
+    std::fs::remove_dir_all(out).unwrap();
+}

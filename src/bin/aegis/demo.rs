@@ -19,6 +19,19 @@ pub struct Args {
     /// Print JSON: {"seconds", "methods": [{"name", "recall": {"1", "2", "3"}}, ...]}.
     #[arg(long)]
     json: bool,
+    /// Synthetic rooms (split 60/20/20 into train/val/test; default 15). More rooms and tuples
+    /// give the head more to learn from, at a cost in time.
+    #[arg(long, value_name = "N")]
+    rooms: Option<usize>,
+    /// Stage-1 epochs (default 5).
+    #[arg(long, value_name = "N")]
+    stage1_epochs: Option<u64>,
+    /// Stage-2 epochs of each head variant (default 3).
+    #[arg(long, value_name = "N")]
+    stage2_epochs: Option<usize>,
+    /// Stage-2 tuples per epoch at most (default 40).
+    #[arg(long, value_name = "N")]
+    tuples: Option<usize>,
     #[command(flatten)]
     adapter: AdapterArgs,
 }
@@ -34,6 +47,15 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
     };
     let mut cfg = DemoConfig::new(&out);
     cfg.seed = args.seed;
+    cfg.rooms = args.rooms.unwrap_or(cfg.rooms);
+    cfg.stage1_epochs = args.stage1_epochs.unwrap_or(cfg.stage1_epochs);
+    cfg.stage2_epochs = args.stage2_epochs.unwrap_or(cfg.stage2_epochs);
+    cfg.stage2_tuples = args.tuples.unwrap_or(cfg.stage2_tuples);
+    if cfg.rooms < 3 || cfg.stage1_epochs == 0 || cfg.stage2_epochs == 0 || cfg.stage2_tuples == 0 {
+        anyhow::bail!(
+            "the demo needs at least 3 rooms (one per split) and one epoch and tuple per stage"
+        );
+    }
     eprintln!(
         "demo on {} (data and runs in {})",
         gpu.adapter().name,
