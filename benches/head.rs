@@ -1,7 +1,8 @@
 //! Throughput (GFLOP/s) of the head's multi-head self-attention (4 heads, projections
 //! included), forward and backward, on the adapter in use, at 3,300 tokens x 1024 (the paper's
 //! transformer layer) and 3,000 x 128 (the F2 tap), beside the f64 CPU reference of
-//! `cpu::attention` at 3,000 x 128.
+//! `cpu::attention` at 3,000 x 128; and the tiny preset's two attention shapes at the demo's cap
+//! (405 x 16, 484 x 128) with each score/softmax kernel (`AttnKernel`) the adapter has.
 //!
 //! Run: `cargo bench --bench head` (needs `[[bench]] name = "head" harness = false` in
 //! Cargo.toml; pick the adapter with `AEGIS_ADAPTER`). One shared device; every iteration is one
@@ -14,7 +15,9 @@ use criterion::{
 
 use aegis::cpu::attention::{self as reference, HEADS};
 use aegis::gpu::DType;
-use aegis::ops::attention::{self as mha, MhaCache, MhaGradients, MhaOptions, MhaWeights};
+use aegis::ops::attention::{
+    self as mha, AttnKernel, MhaCache, MhaGradients, MhaOptions, MhaWeights,
+};
 use aegis::rng::Rng;
 use aegis::{Gpu, Tensor};
 
@@ -49,51 +52,80 @@ struct Setup {
     dx: Tensor,
 }
 
-fn forward(gpu: &Gpu, s: &Setup) -> MhaCache {
+fn forward(gpu: &Gpu, s: &Setup, opts: &MhaOptions) -> MhaCache {
     let mut r = gpu.recorder("bench mha forward");
-    let cache = mha::mha_forward(&mut r, &s.w, &s.x, &s.y, &MhaOptions::default()).expect("fwd");
+    let cache = mha::mha_forward(&mut r, &s.w, &s.x, &s.y, opts).expect("fwd");
     r.submit().expect("submit");
     gpu.wait().expect("wait");
     cache
 }
 
-fn backward(gpu: &Gpu, s: &Setup, cache: &MhaCache) {
+fn backward(gpu: &Gpu, s: &Setup, cache: &MhaCache, opts: &MhaOptions) {
     let mut r = gpu.recorder("bench mha backward");
     let grads = MhaGradients {
         dx: Some(&s.dx),
         weights: &s.g,
         accumulate: false,
     };
-    let opts = MhaOptions::default();
-    mha::mha_backward(&mut r, &s.w, &s.x, cache, &s.dy, &grads, &opts).expect("bwd");
+    mha::mha_backward(&mut r, &s.w, &s.x, cache, &s.dy, &grads, opts).expect("bwd");
     r.submit().expect("submit");
     gpu.wait().expect("wait");
+}
+
+fn setup(gpu: &Gpu, rng: &mut Rng, n: usize, d: usize) -> Setup {
+    Setup {
+        w: MhaWeights::upload(gpu, &random_weights(rng, d)).expect("weights"),
+        g: MhaWeights::zeros(gpu, d, HEADS).expect("grads"),
+        x: upload(gpu, &random(rng, n * d), &[n, d]),
+        y: gpu.empty(&[n, d], DType::F32).expect("y"),
+        dy: upload(gpu, &random(rng, n * d), &[n, d]),
+        dx: gpu.empty(&[n, d], DType::F32).expect("dx"),
+    }
+}
+
+/// Forward and backward of one shape under `opts`, as `{label} forward/backward`.
+fn shape_benches(
+    group: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+    gpu: &Gpu,
+    s: &Setup,
+    (n, d): (usize, usize),
+    (label, opts): (&str, MhaOptions),
+) {
+    // The first runs compile the shaders; keep them out of the samples.
+    let cache = forward(gpu, s, &opts);
+    backward(gpu, s, &cache, &opts);
+    let shape = format!("{n}x{d}");
+    group.throughput(Throughput::Elements(mha::forward_flops(n, d) as u64));
+    group.bench_function(BenchmarkId::new(format!("{label} forward"), &shape), |b| {
+        b.iter(|| forward(gpu, s, &opts))
+    });
+    group.throughput(Throughput::Elements(mha::backward_flops(n, d) as u64));
+    group.bench_function(BenchmarkId::new(format!("{label} backward"), &shape), |b| {
+        b.iter(|| backward(gpu, s, &cache, &opts))
+    });
 }
 
 fn gpu_benches(c: &mut Criterion, gpu: &Gpu, rng: &mut Rng) {
     let mut group = c.benchmark_group("attention");
     group.sample_size(10);
     for (n, d) in GPU_SHAPES {
-        let s = Setup {
-            w: MhaWeights::upload(gpu, &random_weights(rng, d)).expect("weights"),
-            g: MhaWeights::zeros(gpu, d, HEADS).expect("grads"),
-            x: upload(gpu, &random(rng, n * d), &[n, d]),
-            y: gpu.empty(&[n, d], DType::F32).expect("y"),
-            dy: upload(gpu, &random(rng, n * d), &[n, d]),
-            dx: gpu.empty(&[n, d], DType::F32).expect("dx"),
-        };
-        // The first runs compile the shaders; keep them out of the samples.
-        let cache = forward(gpu, &s);
-        backward(gpu, &s, &cache);
-        let shape = format!("{n}x{d}");
-        group.throughput(Throughput::Elements(mha::forward_flops(n, d) as u64));
-        group.bench_function(BenchmarkId::new("gpu forward", &shape), |b| {
-            b.iter(|| forward(gpu, &s))
-        });
-        group.throughput(Throughput::Elements(mha::backward_flops(n, d) as u64));
-        group.bench_function(BenchmarkId::new("gpu backward", &shape), |b| {
-            b.iter(|| backward(gpu, &s, &cache))
-        });
+        let s = setup(gpu, rng, n, d);
+        shape_benches(&mut group, gpu, &s, (n, d), ("gpu", MhaOptions::default()));
+    }
+    // The tiny preset's attention calls at the demo's 600-point cap (F2's tap block, 4 heads of
+    // width 4, and the transformer layer, width 32), with each score/softmax kernel available.
+    for (n, d) in [(405, 16), (484, 128)] {
+        let s = setup(gpu, rng, n, d);
+        for kernel in AttnKernel::ALL {
+            if kernel.available(gpu, d / HEADS) {
+                let opts = MhaOptions {
+                    kernel: Some(kernel),
+                    ..MhaOptions::default()
+                };
+                let label = format!("gpu {kernel:?}");
+                shape_benches(&mut group, gpu, &s, (n, d), (&label, opts));
+            }
+        }
     }
     group.finish();
 }

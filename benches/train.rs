@@ -61,7 +61,7 @@ fn bench(c: &mut Criterion) {
     g.sample_size(10).measurement_time(Duration::from_secs(20));
     for (label, rows) in [
         ("tiny, 600-point cap", [405, 57, 22]),
-        ("tiny, 2000-point cap", [1300, 180, 60]),
+        ("tiny, 2000-point cap", [657, 62, 25]),
     ] {
         let mut s = setup(&gpu, Preset::Tiny, rows);
         let mut k = 1;
