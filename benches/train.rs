@@ -1,7 +1,8 @@
 //! One stage-2 training step (a tuple of 10 clouds: head forward in training mode, lazy
 //! quadruplet loss, head backward, Adam) on the adapter in use, with the encoder's taps given
 //! (stage 2 caches them, so a step costs the head only). Tap sizes are those of real clouds:
-//! the `tiny` preset at the demo's 600-point cap and at its default 2000-point cap, and the
+//! the `tiny` preset at the demo's 600-point cap (with and without attention) and at its default
+//! 2000-point cap, and the
 //! `paper` preset on 9000-point clouds (F2 1356, F4 335, F5 94 tokens, as `cargo bench --bench
 //! encoder` measures them).
 //!
@@ -29,8 +30,8 @@ struct Setup {
 
 /// Random taps of `rows` tokens per tap for every cloud of a tuple (values do not change the
 /// cost; a little variation in the token counts keeps the clouds distinct).
-fn setup(gpu: &Gpu, preset: Preset, rows: [usize; 3]) -> Setup {
-    let cfg = ModelConfig::new(preset);
+fn setup(gpu: &Gpu, preset: Preset, attention: bool, rows: [usize; 3]) -> Setup {
+    let cfg = ModelConfig::new(preset).with_attention(attention);
     let head = Head::new(&cfg).unwrap();
     let params = DeviceParams::upload(gpu, &init_model(&cfg, 0), &head.keys()).unwrap();
     let widths = cfg.tap_widths();
@@ -59,11 +60,12 @@ fn bench(c: &mut Criterion) {
     eprintln!("adapter: {adapter}");
     let mut g = c.benchmark_group(format!("stage-2 step, 10 clouds [{adapter}]"));
     g.sample_size(10).measurement_time(Duration::from_secs(20));
-    for (label, rows) in [
-        ("tiny, 600-point cap", [405, 57, 22]),
-        ("tiny, 2000-point cap", [657, 62, 25]),
+    for (label, attention, rows) in [
+        ("tiny, 600-point cap", true, [405, 57, 22]),
+        ("tiny, 2000-point cap", true, [657, 62, 25]),
+        ("tiny w/o attention, 600-point cap", false, [405, 57, 22]),
     ] {
-        let mut s = setup(&gpu, Preset::Tiny, rows);
+        let mut s = setup(&gpu, Preset::Tiny, attention, rows);
         let mut k = 1;
         step(&gpu, &mut s, k);
         g.bench_function(label, |b| {
@@ -75,7 +77,7 @@ fn bench(c: &mut Criterion) {
     }
     g.finish();
     if std::env::var("AEGIS_BENCH_PAPER").is_ok_and(|v| v == "1") {
-        let mut s = setup(&gpu, Preset::Paper, [1356, 335, 94]);
+        let mut s = setup(&gpu, Preset::Paper, true, [1356, 335, 94]);
         step(&gpu, &mut s, 1);
         let t = Instant::now();
         step(&gpu, &mut s, 2);
