@@ -1,6 +1,7 @@
 //! Input-pyramid throughput on the device beside the CPU reference, in the same run: grid
 //! subsampling and radius neighbours at 10k, 100k and 1M points (points/s), and the whole
-//! 5-level pyramid of a 100k-point raw room scan.
+//! 5-level pyramid of a 100k-point raw room scan. Where the device offers both radius-search
+//! kernels (subgroup and portable), both are measured in the same run.
 //!
 //! Run: `cargo bench --bench pyramid` (pick the adapter with `AEGIS_ADAPTER`). One shared
 //! device; every iteration is one submission followed by a readback of the result, so the
@@ -11,7 +12,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
 use aegis::data::Cloud;
-use aegis::ops::neighbors::radius_search;
+use aegis::ops::neighbors::{radius_search_with, Variant};
 use aegis::ops::pyramid::{build, level0, PyramidConfig};
 use aegis::ops::voxel::{grid_subsample, Points};
 use aegis::rng::Rng;
@@ -64,9 +65,9 @@ fn gpu_subsample(gpu: &Gpu, pts: &Points, dl: f32) -> usize {
     gpu.read::<u32>(&s.points.count).unwrap()[0] as usize
 }
 
-fn gpu_neighbors(gpu: &Gpu, pts: &Points, radius: f32, limit: usize) -> u32 {
+fn gpu_neighbors(gpu: &Gpu, pts: &Points, radius: f32, limit: usize, v: Variant) -> u32 {
     let mut r = gpu.recorder("bench neighbors");
-    let nb = radius_search(&mut r, pts, pts, radius, limit).unwrap();
+    let nb = radius_search_with(&mut r, pts, pts, radius, limit, v).unwrap();
     r.submit().unwrap();
     gpu.read::<u32>(&nb.count).unwrap()[0]
 }
@@ -99,11 +100,20 @@ fn bench(c: &mut Criterion) {
     for &n in &[10_000usize, 100_000, 1_000_000] {
         let cloud = level0_hall(n, 2);
         let pts = Points::upload(&gpu, &cloud, &[n]).unwrap();
-        gpu_neighbors(&gpu, &pts, 0.1, 40);
         g.throughput(Throughput::Elements(n as u64));
-        g.bench_with_input(BenchmarkId::new("gpu", n), &n, |b, _| {
-            b.iter(|| gpu_neighbors(&gpu, &pts, 0.1, 40))
-        });
+        // The default kernel choice, and the portable kernel where the default is another.
+        let fits = (n * 40 * 4) as u64 <= gpu.caps().max_storage_binding;
+        let default = Variant::for_search(&gpu, fits, 40);
+        for v in Variant::ALL
+            .into_iter()
+            .filter(|&v| v == default || v == Variant::Portable)
+        {
+            gpu_neighbors(&gpu, &pts, 0.1, 40, v);
+            let id = BenchmarkId::new(format!("gpu {}", v.name()), n);
+            g.bench_with_input(id, &n, |b, _| {
+                b.iter(|| gpu_neighbors(&gpu, &pts, 0.1, 40, v))
+            });
+        }
         g.bench_with_input(BenchmarkId::new("cpu", n), &n, |b, _| {
             b.iter(|| {
                 aegis::cpu::neighbors::radius_neighbors(&cloud, &[n], &cloud, &[n], 0.1, 40).count
@@ -131,7 +141,15 @@ fn bench(c: &mut Criterion) {
             .len()
     };
     run_gpu();
+    // The default kernel choice per search, then the portable kernel everywhere (forced with
+    // AEGIS_NEIGHBORS, which the library reads per search).
     g.bench_function("gpu", |b| b.iter(run_gpu));
+    if Variant::Subgroup.available(&gpu) && std::env::var("AEGIS_NEIGHBORS").is_err() {
+        std::env::set_var("AEGIS_NEIGHBORS", "portable");
+        run_gpu();
+        g.bench_function("gpu portable search", |b| b.iter(run_gpu));
+        std::env::remove_var("AEGIS_NEIGHBORS");
+    }
     g.bench_function("cpu", |b| {
         b.iter(|| {
             let l0 = aegis::cpu::voxel::grid_subsample(&scan.points, None, None, 0.04);

@@ -1,10 +1,13 @@
 //! GPU radius neighbours against the CPU reference, exactly: order (nearest first, ties by
 //! index), truncation, shadow padding, counts before truncation; batches never cross clouds.
+//! Every case runs with each search kernel the device offers (subgroup and portable), with and
+//! without the host-known extent, and self searches also with the queries being the supports'
+//! own tensors (the subgroup kernel then takes the queries in cell order).
 
 mod common;
 
 use aegis::cpu::neighbors::radius_neighbors;
-use aegis::ops::neighbors::radius_search;
+use aegis::ops::neighbors::{radius_search, radius_search_with, Variant};
 use aegis::ops::voxel::{check_grids, Points};
 use aegis::rng::Rng;
 use aegis::Gpu;
@@ -30,34 +33,81 @@ fn check(
     limit: usize,
 ) {
     let want = radius_neighbors(q, ql, s, sl, r, limit);
+    let same = q.as_ptr() == s.as_ptr() && ql == sl;
     // With the host-known extent (dense cell table, short sort keys) and without it (binary
-    // search over the cells, full-width keys): both must give the reference exactly.
-    for known in [true, false] {
-        let mut qp = Points::upload(gpu, q, ql).unwrap();
-        let mut sp = Points::upload(gpu, s, sl).unwrap();
-        if !known {
-            qp.extent = None;
-            sp.extent = None;
-        }
-        let mut rec = gpu.recorder("neighbors test");
-        let nb = radius_search(&mut rec, &qp, &sp, r, limit).unwrap();
-        rec.submit().unwrap();
-        check_grids(gpu, &nb.grid, r).unwrap();
-        let count: Vec<u32> = gpu.read(&nb.count).unwrap();
-        assert_eq!(
-            &count[..q.len()],
-            want.count.as_slice(),
-            "counts (extent known: {known})"
-        );
-        if limit > 0 {
-            let index: Vec<u32> = gpu.read(&nb.index).unwrap();
-            assert_eq!(
-                &index[..q.len() * limit],
-                want.index.as_slice(),
-                "indices (extent known: {known})"
-            );
+    // search over the cells, full-width keys), each kernel, and for self searches with one
+    // tensor on both sides: all must give the reference exactly.
+    let variants: Vec<Variant> = Variant::ALL
+        .into_iter()
+        .filter(|v| v.available(gpu))
+        .collect();
+    assert!(variants.contains(&Variant::Portable));
+    for variant in variants {
+        for known in [true, false] {
+            for shared in [false, true] {
+                if shared && !same {
+                    continue;
+                }
+                let mut qp = Points::upload(gpu, q, ql).unwrap();
+                let mut sp = Points::upload(gpu, s, sl).unwrap();
+                if !known {
+                    qp.extent = None;
+                    sp.extent = None;
+                }
+                let supports = if shared { &qp } else { &sp };
+                let mut rec = gpu.recorder("neighbors test");
+                let nb = radius_search_with(&mut rec, &qp, supports, r, limit, variant).unwrap();
+                rec.submit().unwrap();
+                check_grids(gpu, &nb.grid, r).unwrap();
+                let what = format!("{variant:?}, extent known: {known}, one tensor: {shared}");
+                let count: Vec<u32> = gpu.read(&nb.count).unwrap();
+                assert_eq!(&count[..q.len()], want.count.as_slice(), "counts ({what})");
+                if limit > 0 {
+                    let index: Vec<u32> = gpu.read(&nb.index).unwrap();
+                    assert_eq!(
+                        &index[..q.len() * limit],
+                        want.index.as_slice(),
+                        "indices ({what})"
+                    );
+                }
+            }
         }
     }
+}
+
+/// The default kernel is the subgroup one exactly on CPU adapters with subgroups of 8, and it
+/// agrees with [`radius_search`] (the entry point the pyramid uses).
+#[test]
+fn default_variant_follows_the_adapter() {
+    let gpu = common::gpu();
+    let want = if gpu.is_cpu() && Variant::Subgroup.available(&gpu) {
+        Variant::Subgroup
+    } else {
+        Variant::Portable
+    };
+    if std::env::var("AEGIS_NEIGHBORS").is_err() {
+        assert_eq!(Variant::best(&gpu), want);
+        // Pool searches (other queries, wide rows) keep the portable kernel.
+        assert_eq!(Variant::for_search(&gpu, true, 12), want);
+        assert_eq!(Variant::for_search(&gpu, false, 1), want);
+        assert_eq!(Variant::for_search(&gpu, false, 12), Variant::Portable);
+        // Without optional features there are no subgroups: the portable kernel, and asking
+        // for the subgroup one is an error, not a wrong answer.
+        let plain = common::gpu_plain();
+        assert_eq!(Variant::best(&plain), Variant::Portable);
+        let pts = Points::upload(&plain, &[[0.0; 3]], &[1]).unwrap();
+        let mut rec = plain.recorder("neighbors plain");
+        assert!(radius_search_with(&mut rec, &pts, &pts, 0.1, 4, Variant::Subgroup).is_err());
+    }
+    let mut rng = Rng::new(26);
+    let p = cloud(&mut rng, &[400], 1.0);
+    let pts = Points::upload(&gpu, &p, &[400]).unwrap();
+    let mut rec = gpu.recorder("neighbors default");
+    let nb = radius_search(&mut rec, &pts, &pts, 0.2, 12).unwrap();
+    rec.submit().unwrap();
+    let index: Vec<u32> = gpu.read(&nb.index).unwrap();
+    let cpu = radius_neighbors(&p, &[400], &p, &[400], 0.2, 12);
+    assert_eq!(&index[..400 * 12], cpu.index.as_slice());
 }
 
 #[test]

@@ -181,7 +181,11 @@ fn train_rooms_are_rescanned_and_val_and_test_rooms_scanned_once() {
     // 3 train rooms x 2 scans; 1 val and 1 test room, one scan each (the protocol's "same scan"
     // rule would count the other scan of a val room as a miss).
     let [train, val, test] = &summary.scenes;
-    assert_eq!((train.len(), val.len(), test.len()), (6, 1, 1), "{summary:?}");
+    assert_eq!(
+        (train.len(), val.len(), test.len()),
+        (6, 1, 1),
+        "{summary:?}"
+    );
     let room = |s: &String| s[..9].to_string();
     let rooms: std::collections::BTreeSet<String> = train.iter().map(room).collect();
     assert_eq!(rooms.len(), 3, "{train:?}");

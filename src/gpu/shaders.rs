@@ -20,6 +20,8 @@ pub enum Shader {
     Voxel,
     /// Radius neighbour search.
     Neighbors,
+    /// Radius neighbour search for CPU adapters: candidates shared by subgroup broadcast.
+    NeighborsSubgroup,
     /// Portable matrix products (workgroup-tiled, register-tiled) and column sums.
     Matmul,
     /// Matrix product for CPU adapters: 32x4 tiles shared by subgroup broadcast.
@@ -94,6 +96,7 @@ shader_table! {
     Scan => "scan.wgsl", PLAIN;
     Voxel => "voxel.wgsl", PLAIN;
     Neighbors => "neighbors.wgsl", PLAIN;
+    NeighborsSubgroup => "neighbors_subgroup.wgsl", Needs { subgroups: true, ..PLAIN };
     Kpconv => "kpconv.wgsl", PLAIN;
     Attention => "attention.wgsl", PLAIN;
     AttentionFused => "attention_fused.wgsl", Needs { subgroups: true, ..PLAIN };

@@ -1,8 +1,13 @@
 //! Radius neighbours on the device (`shaders/neighbors.wgsl`): for each query, the supports of
 //! its cloud with `d < r`, nearest first (ties by index), truncated to a limit and padded with
 //! the shadow index. The CPU reference is [`crate::cpu::neighbors`].
+//!
+//! Two kernels give the same rows bit for bit (SPEC.md section 9): [`Variant::Subgroup`] for CPU
+//! adapters with subgroups of 8 (the lanes of a subgroup are neighbouring queries and share
+//! every candidate they load by `subgroupBroadcast`), [`Variant::Portable`] (one invocation per
+//! query, on its own) for GPUs and devices without subgroups.
 
-use crate::gpu::{Access, Bind, Chunk, DType, Kernel, Recorder, Shader, Tensor};
+use crate::gpu::{Access, Bind, Chunk, DType, Gpu, Kernel, Recorder, Shader, Tensor};
 use crate::ops::voxel::{bin, cells_bound, Cells, Points};
 use crate::{Error, Result};
 
@@ -17,7 +22,8 @@ struct Params {
     q_len: u32,
     /// Entries per cloud of the dense cell table (0: no table, binary search).
     table_stride: u32,
-    _pad: u32,
+    /// Subgroup kernel only: 1 when the queries are the supports, taken in cell order.
+    self_query: u32,
 }
 
 const U: Access = Access::Uniform;
@@ -30,6 +36,93 @@ const QUERY: Kernel = Kernel {
     bindings: &[U, R, R, R, R, R, R, R, R, R, R, R, W, W, W, R],
     workgroup: 64,
 };
+const QUERY_SUBGROUP: Kernel = Kernel {
+    shader: Shader::NeighborsSubgroup,
+    entry: "radius_query_subgroup",
+    bindings: &[U, R, R, R, R, R, R, R, R, R, R, R, W, W, W, R],
+    workgroup: 64,
+};
+
+/// Which kernel runs a radius search; both give the same rows bit for bit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Variant {
+    /// Candidates shared across the 8 lanes of a subgroup (queries in cell order); needs
+    /// subgroups of exactly 8 lanes (llvmpipe at 256 bits).
+    Subgroup,
+    /// One invocation per query, loading its own candidates: GPUs and any device.
+    Portable,
+}
+
+impl Variant {
+    /// Every variant, for tests and benchmarks.
+    pub const ALL: [Variant; 2] = [Variant::Subgroup, Variant::Portable];
+
+    /// Short name for reports (and for `AEGIS_NEIGHBORS`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Subgroup => "subgroup",
+            Variant::Portable => "portable",
+        }
+    }
+
+    /// Whether this variant can run on `gpu`.
+    pub fn available(self, gpu: &Gpu) -> bool {
+        match self {
+            Variant::Subgroup => gpu.caps().subgroups && gpu.caps().subgroup_size == (8, 8),
+            Variant::Portable => true,
+        }
+    }
+
+    /// The variant forced by `AEGIS_NEIGHBORS=portable|subgroup` (for comparing the two in
+    /// one process), if that names one `gpu` offers.
+    fn forced(gpu: &Gpu) -> Option<Variant> {
+        let name = std::env::var("AEGIS_NEIGHBORS").ok()?;
+        Variant::ALL
+            .into_iter()
+            .find(|x| x.name() == name && x.available(gpu))
+    }
+
+    /// The variant for `gpu` (unless forced): the subgroup kernel on CPU adapters that have
+    /// it, else the portable one.
+    pub fn best(gpu: &Gpu) -> Variant {
+        Variant::forced(gpu).unwrap_or(if gpu.is_cpu() && Variant::Subgroup.available(gpu) {
+            Variant::Subgroup
+        } else {
+            Variant::Portable
+        })
+    }
+
+    /// The variant [`search_grid`] uses for one search (unless forced). The subgroup kernel
+    /// pays where the lanes of a subgroup are neighbouring queries: `cell_order` self searches
+    /// (the queries are the supports and the matrix fits one binding, so they are taken in the
+    /// supports' cell order) and rows of one (upsampling: queries in voxel order, as the
+    /// pyramid's levels are, in cells of twice the radius). Otherwise the queries come in
+    /// their own order: pool searches (coarse queries, a finer level's cells) spread a subgroup
+    /// over many cells and were slower with it on llvmpipe, and queries in random order were
+    /// about 3x slower (BENCHMARKS.md), so they keep the portable kernel.
+    pub fn for_search(gpu: &Gpu, cell_order: bool, limit: usize) -> Variant {
+        if let Some(v) = Variant::forced(gpu) {
+            return v;
+        }
+        match Variant::best(gpu) {
+            Variant::Subgroup if cell_order || limit <= 1 => Variant::Subgroup,
+            _ => Variant::Portable,
+        }
+    }
+}
+
+/// Whether a search's queries are its supports (the same tensors).
+fn same_points(queries: &Points, supports: &Points) -> bool {
+    std::sync::Arc::ptr_eq(&queries.xyz.buffer, &supports.xyz.buffer)
+        && std::sync::Arc::ptr_eq(&queries.count.buffer, &supports.count.buffer)
+}
+
+/// Whether the subgroup kernel can take a search's queries in the supports' cell order: a
+/// self search whose matrix fits one storage binding (its rows are then written anywhere).
+fn cell_order(gpu: &Gpu, queries: &Points, supports: &Points, limit: usize) -> bool {
+    same_points(queries, supports)
+        && (queries.cap.max(1) * limit * 4) as u64 <= gpu.caps().max_storage_binding
+}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -209,12 +302,26 @@ pub fn radius_search(
     radius: f32,
     limit: usize,
 ) -> Result<Neighbors> {
+    let ordered = cell_order(r.gpu(), queries, supports, limit);
+    let variant = Variant::for_search(r.gpu(), ordered, limit);
+    radius_search_with(r, queries, supports, radius, limit, variant)
+}
+
+/// [`radius_search`] with the kernel chosen by the caller.
+pub fn radius_search_with(
+    r: &mut Recorder<'_>,
+    queries: &Points,
+    supports: &Points,
+    radius: f32,
+    limit: usize,
+    variant: Variant,
+) -> Result<Neighbors> {
     let grid = support_grid(r, supports, radius)?;
-    search_grid(r, queries, supports, &grid, limit)
+    search_grid_with(r, queries, supports, &grid, limit, variant)
 }
 
 /// Record a radius search of `queries` among `supports` already binned into `grid` (at the
-/// grid's radius).
+/// grid's radius), with the kernel of [`Variant::for_search`].
 pub fn search_grid(
     r: &mut Recorder<'_>,
     queries: &Points,
@@ -222,6 +329,27 @@ pub fn search_grid(
     grid: &SupportGrid,
     limit: usize,
 ) -> Result<Neighbors> {
+    let ordered = cell_order(r.gpu(), queries, supports, limit);
+    let variant = Variant::for_search(r.gpu(), ordered, limit);
+    search_grid_with(r, queries, supports, grid, limit, variant)
+}
+
+/// [`search_grid`] with the kernel chosen by the caller.
+pub fn search_grid_with(
+    r: &mut Recorder<'_>,
+    queries: &Points,
+    supports: &Points,
+    grid: &SupportGrid,
+    limit: usize,
+    variant: Variant,
+) -> Result<Neighbors> {
+    if !variant.available(r.gpu()) {
+        return Err(Error::Invalid(format!(
+            "radius search: the {} kernel needs subgroups of 8 lanes, which {} does not offer",
+            variant.name(),
+            r.gpu().adapter().name
+        )));
+    }
     if queries.clouds != supports.clouds || grid.clouds != supports.clouds {
         return Err(Error::Invalid(format!(
             "radius search: {} query clouds but {} support clouds",
@@ -258,6 +386,14 @@ pub fn search_grid(
             })
             .collect()
     };
+    // The subgroup kernel takes self-search queries in the supports' cell order, so that a
+    // subgroup's lanes are neighbouring queries; rows then land anywhere, so one chunk only.
+    let self_query =
+        variant == Variant::Subgroup && chunks.len() == 1 && same_points(queries, supports);
+    let kernel = match variant {
+        Variant::Subgroup => &QUERY_SUBGROUP,
+        Variant::Portable => &QUERY,
+    };
     for c in chunks {
         let p = Params {
             q_cap: queries.cap as u32,
@@ -267,10 +403,10 @@ pub fn search_grid(
             q_base: c.start as u32,
             q_len: c.len as u32,
             table_stride: table_stride as u32,
-            _pad: 0,
+            self_query: self_query as u32,
         };
         r.dispatch(
-            &QUERY,
+            kernel,
             &[],
             &p,
             &[
