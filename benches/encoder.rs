@@ -6,6 +6,9 @@
 //! freshly initialised (speed does not depend on their values); neighbour limits are fixed at a
 //! 90% calibration of such clouds.
 
+mod common;
+use common::room_cloud;
+
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
@@ -13,31 +16,8 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use aegis::data::Cloud;
 use aegis::model::kpfcnn::Kpfcnn;
 use aegis::model::{init_model, ModelConfig, Preset};
-use aegis::rng::Rng;
 use aegis::train::stage2::{pyramid_config, record_taps, Embedder};
 use aegis::Gpu;
-
-/// A 9000-point room-like cloud on a 4 cm grid: floor, two walls and a table top.
-fn cloud(seed: u64) -> Cloud {
-    let mut rng = Rng::new(seed);
-    let n = 9000;
-    let points = (0..n)
-        .map(|i| {
-            let (u, v) = (4.0 * rng.f32() - 2.0, 3.0 * rng.f32() - 1.5);
-            match i % 4 {
-                0 => [u, v, -1.0],
-                1 => [u, 1.5, v * 0.7],
-                2 => [-2.0, v, u * 0.5],
-                _ => [0.3 * u, 0.3 * v, -0.25],
-            }
-        })
-        .collect();
-    Cloud {
-        colors: Some((0..n).map(|_| [rng.f32(), rng.f32(), rng.f32()]).collect()),
-        labels: None,
-        points,
-    }
-}
 
 fn bench(c: &mut Criterion) {
     let gpu = Gpu::new().expect("a Vulkan adapter");
@@ -49,7 +29,7 @@ fn bench(c: &mut Criterion) {
     weights.meta.limits = limits;
     let encoder = Kpfcnn::new(&gpu, &cfg, &weights).unwrap();
     let pyr = pyramid_config(&cfg, limits, 0);
-    let clouds: Vec<Cloud> = (0..4).map(cloud).collect();
+    let clouds: Vec<Cloud> = (0..4).map(room_cloud).collect();
     let run = |i: usize| {
         let mut r = gpu.recorder("encoder bench");
         let taps = record_taps(&mut r, &encoder, &clouds[i % clouds.len()], &pyr).unwrap();

@@ -12,38 +12,17 @@
 //! initialised (speed does not depend on their values); neighbour limits are fixed at a 90%
 //! calibration of such clouds, as trained weights carry.
 
+mod common;
+use common::room_cloud;
+
 use std::time::Instant;
 
 use anyhow::Context;
 
 use aegis::data::Cloud;
 use aegis::model::{init_model, ModelConfig, Preset};
-use aegis::rng::Rng;
 use aegis::train::stage2::Embedder;
 use aegis::Gpu;
-
-/// A 9000-point room-like cloud on a 4 cm grid: floor, two walls and a table top (the
-/// encoder bench's clouds).
-fn cloud(seed: u64) -> Cloud {
-    let mut rng = Rng::new(seed);
-    let n = 9000;
-    let points = (0..n)
-        .map(|i| {
-            let (u, v) = (4.0 * rng.f32() - 2.0, 3.0 * rng.f32() - 1.5);
-            match i % 4 {
-                0 => [u, v, -1.0],
-                1 => [u, 1.5, v * 0.7],
-                2 => [-2.0, v, u * 0.5],
-                _ => [0.3 * u, 0.3 * v, -0.25],
-            }
-        })
-        .collect();
-    Cloud {
-        colors: Some((0..n).map(|_| [rng.f32(), rng.f32(), rng.f32()]).collect()),
-        labels: None,
-        points,
-    }
-}
 
 /// A comma-separated list of counts from the environment, or `default`.
 fn env_list(name: &str, default: &str) -> anyhow::Result<Vec<usize>> {
@@ -81,7 +60,7 @@ fn main() -> anyhow::Result<()> {
     let limits = Some([19, 36, 274, 231, 94]);
     let model = Embedder::new(&gpu, &weights, Some(Preset::Paper), limits)?;
     let largest = batches.iter().copied().max().unwrap_or(1);
-    let clouds: Vec<Cloud> = (0..largest.max(4) as u64).map(cloud).collect();
+    let clouds: Vec<Cloud> = (0..largest.max(4) as u64).map(room_cloud).collect();
     eprintln!("adapter: {adapter}; paper preset, 9000-point clouds, batches {batches:?}");
     // Warm-up: pipeline compilation and the first allocations are not throughput.
     time_batch(&gpu, &model, &clouds, 0, 1);

@@ -85,6 +85,24 @@ fn at(t: u32, part: u32, h: u32) -> u32 {
     return t * 3u * params.d + part * params.d + h * HD;
 }
 
+// Head h's channels of part (0 Q, 1 K, 2 V) of token t, times `scale`.
+fn head_row(t: u32, part: u32, h: u32, scale: f32) -> array<f32, MAX_HD> {
+    var r: array<f32, MAX_HD>;
+    for (var c = 0u; c < HD; c++) {
+        r[c] = qkv[at(t, part, h) + c] * scale;
+    }
+    return r;
+}
+
+// Head h's channels of dO for token t.
+fn dout_row(t: u32, h: u32) -> array<f32, MAX_HD> {
+    var r: array<f32, MAX_HD>;
+    for (var c = 0u; c < HD; c++) {
+        r[c] = dheads[t * params.d + h * HD + c];
+    }
+    return r;
+}
+
 // O_i = sum_j softmax_j(scale Q_i . K_j) m_ij V_j for query row i of head wid.y, and lse.
 @compute @workgroup_size(WG)
 fn attend_fused(
@@ -97,10 +115,7 @@ fn attend_fused(
     let i = wid.x * WG + li;
     // Rows past the end still load (a valid row) and shuffle with their subgroup.
     let row = min(i, n - 1u);
-    var q: array<f32, MAX_HD>;
-    for (var c = 0u; c < HD; c++) {
-        q[c] = qkv[at(row, 0u, h) + c] * params.scale;
-    }
+    let q = head_row(row, 0u, h, params.scale);
     let key = row_key(h, row);
     var acc: array<f32, MAX_HD>;
     var m = -3.0e38;
@@ -108,12 +123,8 @@ fn attend_fused(
     for (var j0 = 0u; j0 < n; j0 += LANES) {
         // This lane loads key row j0 + lane; the subgroup then has 8 keys.
         let mine = min(j0 + lane, n - 1u);
-        var k: array<f32, MAX_HD>;
-        var v: array<f32, MAX_HD>;
-        for (var c = 0u; c < HD; c++) {
-            k[c] = qkv[at(mine, 1u, h) + c];
-            v[c] = qkv[at(mine, 2u, h) + c];
-        }
+        let k = head_row(mine, 1u, h, 1.0);
+        let v = head_row(mine, 2u, h, 1.0);
         var s: array<f32, LANES>;
         var cm = m;
         for (var t = 0u; t < LANES; t++) {
@@ -159,24 +170,16 @@ fn attend_fused_dq(
     let h = wid.y;
     let i = wid.x * WG + li;
     let row = min(i, n - 1u);
-    var q: array<f32, MAX_HD>;
-    var dout: array<f32, MAX_HD>;
-    for (var c = 0u; c < HD; c++) {
-        q[c] = qkv[at(row, 0u, h) + c] * params.scale;
-        dout[c] = dheads[row * params.d + h * HD + c];
-    }
+    let q = head_row(row, 0u, h, params.scale);
+    let dout = dout_row(row, h);
     let lse_i = lse[h * n + row];
     let d_i = delta[h * n + row];
     let key = row_key(h, row);
     var dq: array<f32, MAX_HD>;
     for (var j0 = 0u; j0 < n; j0 += LANES) {
         let mine = min(j0 + lane, n - 1u);
-        var k: array<f32, MAX_HD>;
-        var v: array<f32, MAX_HD>;
-        for (var c = 0u; c < HD; c++) {
-            k[c] = qkv[at(mine, 1u, h) + c];
-            v[c] = qkv[at(mine, 2u, h) + c];
-        }
+        let k = head_row(mine, 1u, h, 1.0);
+        let v = head_row(mine, 2u, h, 1.0);
         for (var t = 0u; t < LANES; t++) {
             var kt: array<f32, MAX_HD>;
             var s = 0.0;
@@ -213,23 +216,15 @@ fn attend_fused_dkv(
     let h = wid.y;
     let j = wid.x * WG + li;
     let col = min(j, n - 1u);
-    var k: array<f32, MAX_HD>;
-    var v: array<f32, MAX_HD>;
-    for (var c = 0u; c < HD; c++) {
-        k[c] = qkv[at(col, 1u, h) + c];
-        v[c] = qkv[at(col, 2u, h) + c];
-    }
+    let k = head_row(col, 1u, h, 1.0);
+    let v = head_row(col, 2u, h, 1.0);
     var dk: array<f32, MAX_HD>;
     var dv: array<f32, MAX_HD>;
     for (var i0 = 0u; i0 < n; i0 += LANES) {
         // This lane loads query row i0 + lane with its dO, lse, D and hash key.
         let mine = min(i0 + lane, n - 1u);
-        var q: array<f32, MAX_HD>;
-        var dout: array<f32, MAX_HD>;
-        for (var c = 0u; c < HD; c++) {
-            q[c] = qkv[at(mine, 0u, h) + c];
-            dout[c] = dheads[mine * params.d + h * HD + c];
-        }
+        let q = head_row(mine, 0u, h, 1.0);
+        let dout = dout_row(mine, h);
         let lse_m = lse[h * n + mine];
         let d_m = delta[h * n + mine];
         let key_m = row_key(h, mine);
