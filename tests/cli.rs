@@ -614,3 +614,86 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("at least 3 rooms"));
     std::fs::remove_dir_all(out).unwrap();
 }
+
+/// Issue 6's fault test as a user meets it: `aegis train` killed with SIGKILL right after its
+/// first step checkpoint, then `--resume`d, ends with the same weights as a run never killed.
+#[test]
+fn a_training_run_killed_with_sigkill_resumes_to_the_same_weights() {
+    use aegis::model::Weights;
+    let data = synth("kill9", 3, 6);
+    let root = data.with_extension("runs");
+    let (whole, killed) = (root.join("whole"), root.join("killed"));
+    let args = |out: &std::path::Path| -> Vec<String> {
+        [
+            "train",
+            "--stage",
+            "1",
+            "--preset",
+            "tiny",
+            "--epochs",
+            "4",
+            "--batch",
+            "2",
+            "--max-points",
+            "300",
+            "--checkpoint-every",
+            "1",
+            "--seed",
+            "9",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let o = Command::new(env!("CARGO_BIN_EXE_aegis"))
+        .args(args(&whole))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_aegis"))
+        .args(args(&killed))
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let checkpoint = killed.join(aegis::train::CHECKPOINT_FILE);
+    let t0 = std::time::Instant::now();
+    while !checkpoint.exists() {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before its first checkpoint"
+        );
+        assert!(t0.elapsed().as_secs() < 300, "no checkpoint after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "the run finished before it could be killed"
+    );
+    child.kill().unwrap(); // SIGKILL on Unix: no destructor, no flush, no cleanup
+    child.wait().unwrap();
+    assert!(
+        !killed.join(aegis::train::MODEL_FILE).exists()
+            || Weights::load(&killed.join(aegis::train::MODEL_FILE)).is_ok(),
+        "a half-written model file was left behind"
+    );
+
+    let mut resume = args(&killed);
+    resume.push("--resume".into());
+    let o = Command::new(env!("CARGO_BIN_EXE_aegis"))
+        .args(&resume)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let a = Weights::load(&whole.join(aegis::train::MODEL_FILE)).unwrap();
+    let b = Weights::load(&killed.join(aegis::train::MODEL_FILE)).unwrap();
+    assert!(
+        a == b,
+        "the resumed run's weights differ from the uninterrupted run's"
+    );
+    std::fs::remove_dir_all(&data).unwrap();
+    std::fs::remove_dir_all(&root).unwrap();
+}
