@@ -1,7 +1,8 @@
 //! Matrix-product throughput of every kernel variant on the chosen adapter, in GFLOP/s.
 //!
 //! Run: `cargo run --release --example matmul_gflops [VARIANT...]` (pick an adapter with
-//! `AEGIS_ADAPTER`; name variants, e.g. `subgroup`, to time only those). Each shape is warmed up
+//! `AEGIS_ADAPTER`; name variants to time only those, e.g. `subgroup subgroup-scalar` to compare
+//! the subgroup kernel's vec4 and scalar loads at each shape). Each shape is warmed up
 //! once (the shader JIT happens at the first dispatch), then timed over whole submissions that
 //! each end with a wait, for at least half a second; the best submission is reported beside the
 //! mean, because other processes on a shared 2-core machine only ever make a run slower.

@@ -1,10 +1,15 @@
 // Matrix product for CPU adapters with subgroups (lavapipe): C[m, n] = op(A) op(B) (+ bias[n])
 // (+ beta * C). One invocation computes 32 rows x 4 columns of C; the 8 lanes of a subgroup share
 // the same 32 rows and cover 32 adjacent columns. Per step of 4 along k every lane loads a
-// DIFFERENT 4 rows of A (vec4 along k each) and one 4x4 block of B, then the rows of A travel
+// DIFFERENT 4 rows of A (4 k values each) and one 4x4 block of B, then the rows of A travel
 // to the other lanes by subgroupBroadcast: on llvmpipe each storage load costs one lane and one
 // component at a time, so loading distinct data and broadcasting it is what makes this fast
 // (SPEC.md section 9). No workgroup memory, no barriers.
+//
+// Two entry points: matmul_subgroup_vec4 reads both operands through array<vec4<f32>> views
+// (8 vec4 loads a step instead of 32 scalar ones, each with its own index arithmetic and
+// bounds clamp: about 1.27x faster at 1024^3, BENCHMARKS.md); matmul_subgroup reads scalars
+// and takes any shape. The host picks the vec4 one only where its alignment conditions hold.
 //
 // The host picks this kernel only when the subgroup size is exactly 8 (llvmpipe at 256 bits)
 // and subgroups are consecutive runs of 8 invocations, so that one tile is one subgroup.
@@ -39,6 +44,10 @@ override TB: u32 = 0u;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
+// The same operands seen as vec4s, for matmul_subgroup_vec4 only (an entry point uses either
+// these or the scalar views, never both at the same binding).
+@group(0) @binding(1) var<storage, read> a4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 
 // Rows r[0..4] of op(A) at the four k indices kq: column i of the result is row r[i].
 fn fetch_a(r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
@@ -80,6 +89,30 @@ fn fetch_b(cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
         vec4<f32>(b[s.z + kq.x], b[s.z + kq.y], b[s.z + kq.z], b[s.z + kq.w]),
         vec4<f32>(b[s.w + kq.x], b[s.w + kq.y], b[s.w + kq.z], b[s.w + kq.w]),
     ));
+}
+
+// fetch_a from the vec4 view: one vec4 load per row (TA = 0, needs k % 4 == 0, so kq is
+// 4 aligned in-range indices) or per k index (TA = 1, needs m % 4 == 0; r0 is the first of the
+// lane's 4 rows, a multiple of 4 clamped to m - 4).
+fn fetch_a4(r: vec4<u32>, r0: u32, kq: vec4<u32>) -> mat4x4<f32> {
+    if TA == 0u {
+        let s = r * (params.k / 4u) + vec4<u32>(kq.x / 4u);
+        return mat4x4<f32>(a4[s.x], a4[s.y], a4[s.z], a4[s.w]);
+    }
+    let s = kq * (params.m / 4u) + vec4<u32>(r0 / 4u);
+    return transpose(mat4x4<f32>(a4[s.x], a4[s.y], a4[s.z], a4[s.w]));
+}
+
+// fetch_b from the vec4 view: one vec4 load per k index (TB = 0, needs n % 4 == 0; c0 is the
+// first of the lane's 4 columns, a multiple of 4 clamped to n - 4) or per column (TB = 1,
+// needs k % 4 == 0).
+fn fetch_b4(cols: vec4<u32>, c0: u32, kq: vec4<u32>) -> mat4x4<f32> {
+    if TB == 0u {
+        let s = kq * (params.n / 4u) + vec4<u32>(c0 / 4u);
+        return mat4x4<f32>(b4[s.x], b4[s.y], b4[s.z], b4[s.w]);
+    }
+    let s = cols * (params.k / 4u) + vec4<u32>(kq.x / 4u);
+    return transpose(mat4x4<f32>(b4[s.x], b4[s.y], b4[s.z], b4[s.w]));
 }
 
 // C[row, cols] = v (+ bias) (+ beta * C), for the in-range elements only.
@@ -141,24 +174,71 @@ fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x
     (*acc)[31] += b * subgroupBroadcast(a[3], 7u);
 }
 
+// The 32 rows of one tile, through put().
+fn store(row0: u32, cols: vec4<u32>, acc: ptr<function, array<vec4<f32>, 32>>) {
+    put(row0 + 0u, cols, (*acc)[0]);
+    put(row0 + 1u, cols, (*acc)[1]);
+    put(row0 + 2u, cols, (*acc)[2]);
+    put(row0 + 3u, cols, (*acc)[3]);
+    put(row0 + 4u, cols, (*acc)[4]);
+    put(row0 + 5u, cols, (*acc)[5]);
+    put(row0 + 6u, cols, (*acc)[6]);
+    put(row0 + 7u, cols, (*acc)[7]);
+    put(row0 + 8u, cols, (*acc)[8]);
+    put(row0 + 9u, cols, (*acc)[9]);
+    put(row0 + 10u, cols, (*acc)[10]);
+    put(row0 + 11u, cols, (*acc)[11]);
+    put(row0 + 12u, cols, (*acc)[12]);
+    put(row0 + 13u, cols, (*acc)[13]);
+    put(row0 + 14u, cols, (*acc)[14]);
+    put(row0 + 15u, cols, (*acc)[15]);
+    put(row0 + 16u, cols, (*acc)[16]);
+    put(row0 + 17u, cols, (*acc)[17]);
+    put(row0 + 18u, cols, (*acc)[18]);
+    put(row0 + 19u, cols, (*acc)[19]);
+    put(row0 + 20u, cols, (*acc)[20]);
+    put(row0 + 21u, cols, (*acc)[21]);
+    put(row0 + 22u, cols, (*acc)[22]);
+    put(row0 + 23u, cols, (*acc)[23]);
+    put(row0 + 24u, cols, (*acc)[24]);
+    put(row0 + 25u, cols, (*acc)[25]);
+    put(row0 + 26u, cols, (*acc)[26]);
+    put(row0 + 27u, cols, (*acc)[27]);
+    put(row0 + 28u, cols, (*acc)[28]);
+    put(row0 + 29u, cols, (*acc)[29]);
+    put(row0 + 30u, cols, (*acc)[30]);
+    put(row0 + 31u, cols, (*acc)[31]);
+}
+
+// Where one lane works: its tile's first row, its 4 columns of C, and whether the tile is real.
+struct Place {
+    row0: u32,
+    cols: vec4<u32>,
+    live: bool,
+}
+
+fn place(gid: vec3<u32>, nwg: vec3<u32>, lane: u32) -> Place {
+    let g = gid.x + gid.y * nwg.x * WG;
+    let col_tiles = (params.n + TILE_COLS - 1u) / TILE_COLS;
+    let tiles = col_tiles * ((params.m + ROWS - 1u) / ROWS);
+    // Spare subgroups of the last workgroup redo the last tile and write nothing: no early
+    // return, so control flow stays uniform for the broadcasts.
+    let tile = min(g / LANES, tiles - 1u);
+    let row0 = (tile / col_tiles) * ROWS;
+    let cols = vec4<u32>((tile % col_tiles) * TILE_COLS + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    return Place(row0, cols, g / LANES < tiles);
+}
+
 @compute @workgroup_size(WG)
 fn matmul_subgroup(
     @builtin(global_invocation_id) gid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
-    let g = gid.x + gid.y * nwg.x * WG;
-    let col_tiles = (params.n + TILE_COLS - 1u) / TILE_COLS;
-    let tiles = col_tiles * ((params.m + ROWS - 1u) / ROWS);
-    // Spare subgroups of the last workgroup redo the last tile and write nothing: no early
-    // return, so control flow stays uniform for the broadcasts.
-    let live_tile = g / LANES < tiles;
-    let tile = min(g / LANES, tiles - 1u);
-    let row0 = (tile / col_tiles) * ROWS;
-    let cols = vec4<u32>((tile % col_tiles) * TILE_COLS + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let p = place(gid, nwg, lane);
     // Out-of-range rows and columns load the last valid one; put() drops their results.
-    let mine = min(vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(params.m - 1u));
-    let cl = min(cols, vec4<u32>(params.n - 1u));
+    let mine = min(vec4<u32>(p.row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(params.m - 1u));
+    let cl = min(p.cols, vec4<u32>(params.n - 1u));
     let q = vec4<u32>(0u, 1u, 2u, 3u);
 
     var acc: array<vec4<f32>, 32>;
@@ -179,40 +259,49 @@ fn matmul_subgroup(
         fa[3] *= live;
         accumulate(&acc, fa, fetch_b(cl, kc));
     }
-
-    if !live_tile {
-        return;
+    if p.live {
+        store(p.row0, p.cols, &acc);
     }
-    put(row0 + 0u, cols, acc[0]);
-    put(row0 + 1u, cols, acc[1]);
-    put(row0 + 2u, cols, acc[2]);
-    put(row0 + 3u, cols, acc[3]);
-    put(row0 + 4u, cols, acc[4]);
-    put(row0 + 5u, cols, acc[5]);
-    put(row0 + 6u, cols, acc[6]);
-    put(row0 + 7u, cols, acc[7]);
-    put(row0 + 8u, cols, acc[8]);
-    put(row0 + 9u, cols, acc[9]);
-    put(row0 + 10u, cols, acc[10]);
-    put(row0 + 11u, cols, acc[11]);
-    put(row0 + 12u, cols, acc[12]);
-    put(row0 + 13u, cols, acc[13]);
-    put(row0 + 14u, cols, acc[14]);
-    put(row0 + 15u, cols, acc[15]);
-    put(row0 + 16u, cols, acc[16]);
-    put(row0 + 17u, cols, acc[17]);
-    put(row0 + 18u, cols, acc[18]);
-    put(row0 + 19u, cols, acc[19]);
-    put(row0 + 20u, cols, acc[20]);
-    put(row0 + 21u, cols, acc[21]);
-    put(row0 + 22u, cols, acc[22]);
-    put(row0 + 23u, cols, acc[23]);
-    put(row0 + 24u, cols, acc[24]);
-    put(row0 + 25u, cols, acc[25]);
-    put(row0 + 26u, cols, acc[26]);
-    put(row0 + 27u, cols, acc[27]);
-    put(row0 + 28u, cols, acc[28]);
-    put(row0 + 29u, cols, acc[29]);
-    put(row0 + 30u, cols, acc[30]);
-    put(row0 + 31u, cols, acc[31]);
+}
+
+// The same product with vec4 loads, 4 times fewer load instructions. The host picks it only
+// when both operands allow it: k % 4 == 0 for an operand read along k (A with TA = 0, B with
+// TB = 1), m % 4 == 0 for A with TA = 1, n % 4 == 0 for B with TB = 0, and k > 0 (matmul.rs,
+// vec4_loads). Then no vec4 crosses a row end, and a lane's 4 rows (4 columns) read as one vec4
+// along m (n) are all in range or all past the end, so clamping their first to m - 4 (n - 4)
+// keeps the loads in bounds while put() drops the results.
+@compute @workgroup_size(WG)
+fn matmul_subgroup_vec4(
+    @builtin(global_invocation_id) gid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let p = place(gid, nwg, lane);
+    let mine = min(vec4<u32>(p.row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(params.m - 1u));
+    let r0 = min(p.row0 + lane * 4u, params.m - 4u);
+    let cl = min(p.cols, vec4<u32>(params.n - 1u));
+    let c0 = min(p.cols.x, params.n - 4u);
+    let q = vec4<u32>(0u, 1u, 2u, 3u);
+
+    var acc: array<vec4<f32>, 32>;
+    let steps = params.k / 4u;
+    for (var s = 0u; s < steps; s++) {
+        let kq = vec4<u32>(s * 4u) + q;
+        accumulate(&acc, fetch_a4(mine, r0, kq), fetch_b4(cl, c0, kq));
+    }
+    if params.k % 4u != 0u {
+        // Only with TA = 1 and TB = 0 (both read along m or n): as in matmul_subgroup.
+        let kq = vec4<u32>(steps * 4u) + q;
+        let live = vec4<f32>(kq < vec4<u32>(params.k));
+        let kc = min(kq, vec4<u32>(params.k - 1u));
+        var fa = fetch_a4(mine, r0, kc);
+        fa[0] *= live;
+        fa[1] *= live;
+        fa[2] *= live;
+        fa[3] *= live;
+        accumulate(&acc, fa, fetch_b4(cl, c0, kc));
+    }
+    if p.live {
+        store(p.row0, p.cols, &acc);
+    }
 }

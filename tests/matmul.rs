@@ -30,6 +30,21 @@ const AWKWARD: [(usize, usize, usize); 7] = [
     (129, 2, 7),
     (40, 0, 9),
 ];
+/// (m, k, n, A transposed, B transposed) that the subgroup kernel reads with vec4 loads
+/// (`matmul::vec4_loads`), with ragged 32 x 32 tiles: every size a multiple of 4, then ones
+/// where only the transposes' stored rows are (a ragged k, m or n the vec4s never cross).
+const VEC4: [(usize, usize, usize, Trans, Trans); 10] = [
+    (68, 36, 44, Trans::No, Trans::No),
+    (68, 36, 44, Trans::No, Trans::Yes),
+    (68, 36, 44, Trans::Yes, Trans::No),
+    (68, 36, 44, Trans::Yes, Trans::Yes),
+    (4, 4, 4, Trans::No, Trans::No),
+    (4, 4, 4, Trans::Yes, Trans::Yes),
+    (36, 7, 40, Trans::Yes, Trans::No),
+    (36, 1, 4, Trans::Yes, Trans::No),
+    (5, 12, 9, Trans::No, Trans::Yes),
+    (33, 260, 31, Trans::No, Trans::Yes),
+];
 
 /// One product with its inputs on the host and on the device.
 struct Case {
@@ -205,6 +220,41 @@ fn check_variant(gpu: &Gpu, variant: Variant, seed: u64) {
 #[test]
 fn subgroup_kernel_matches_the_reference() {
     check_variant(&common::gpu(), Variant::Subgroup, 10);
+}
+
+#[test]
+fn subgroup_kernel_with_scalar_loads_matches_the_reference() {
+    check_variant(&common::gpu(), Variant::SubgroupScalar, 15);
+}
+
+#[test]
+fn vec4_shapes_take_the_vec4_path_and_match_the_reference() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(16);
+    let mut cases = Vec::new();
+    for (m, k, n, ta, tb) in VEC4 {
+        assert!(
+            matmul::vec4_loads(m, k, n, ta, tb),
+            "{m}x{k}x{n} {ta:?} {tb:?}"
+        );
+        cases.push(Case::new(&mut rng, (m, k, n), (ta, tb)).with_bias(&mut rng));
+        cases.push(Case::new(&mut rng, (m, k, n), (ta, tb)).accumulating(&mut rng, 0.5));
+    }
+    // The awkward shapes keep the scalar path, but for one whose stored rows (A [33, 64],
+    // B [31, 64]) are both multiples of 4; k = 0 binds too little for a vec4.
+    for &(m, k, n) in &AWKWARD {
+        for &(ta, tb) in &TRANSPOSES {
+            let want = (m, k, n, ta, tb) == (33, 64, 31, Trans::No, Trans::Yes);
+            assert_eq!(
+                matmul::vec4_loads(m, k, n, ta, tb),
+                want,
+                "{m}x{k}x{n} {ta:?} {tb:?}"
+            );
+        }
+    }
+    for v in [Variant::Subgroup, Variant::SubgroupScalar] {
+        check(&gpu, &cases, Some(v));
+    }
 }
 
 #[test]

@@ -2,7 +2,9 @@
 //! backward on top of them; the reference is [`crate::cpu::linear`].
 //!
 //! Three kernels compute the same product, chosen per adapter (SPEC.md section 9):
-//! [`Variant::Subgroup`] for lavapipe (32x4 tiles shared by subgroup broadcast),
+//! [`Variant::Subgroup`] for lavapipe (32x4 tiles shared by subgroup broadcast, vec4 loads
+//! when the shapes allow them; [`Variant::SubgroupScalar`] is the same kernel with scalar loads
+//! only, which ragged shapes get anyway),
 //! [`Variant::Register`] for CPU adapters without subgroups, [`Variant::Tiled`] (workgroup-memory
 //! tiles) for real GPUs. All take any sizes and either operand transposed; tensors past one
 //! storage binding are processed in row chunks when `A` is not transposed.
@@ -17,8 +19,12 @@ use crate::{Error, Result};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Variant {
     /// 32 rows x 4 columns per invocation, rows of `A` shared by `subgroupBroadcast`; needs
-    /// subgroups of exactly 8 lanes (llvmpipe at 256 bits).
+    /// subgroups of exactly 8 lanes (llvmpipe at 256 bits). Loads operands as vec4s when
+    /// [`vec4_loads`] allows it, as scalars otherwise.
     Subgroup,
+    /// [`Variant::Subgroup`] with scalar loads whatever the shapes: the fallback path on its own,
+    /// for tests and benchmarks ([`Variant::best`] never picks it).
+    SubgroupScalar,
     /// 16 x 4 register tiles, no workgroup memory: CPU adapters without subgroups.
     Register,
     /// 64 x 64 workgroup-memory tiles: real GPUs.
@@ -27,12 +33,18 @@ pub enum Variant {
 
 impl Variant {
     /// Every variant, for tests and benchmarks.
-    pub const ALL: [Variant; 3] = [Variant::Subgroup, Variant::Register, Variant::Tiled];
+    pub const ALL: [Variant; 4] = [
+        Variant::Subgroup,
+        Variant::SubgroupScalar,
+        Variant::Register,
+        Variant::Tiled,
+    ];
 
     /// Short name for reports.
     pub fn name(self) -> &'static str {
         match self {
             Variant::Subgroup => "subgroup",
+            Variant::SubgroupScalar => "subgroup-scalar",
             Variant::Register => "register",
             Variant::Tiled => "tiled",
         }
@@ -41,7 +53,9 @@ impl Variant {
     /// Whether this variant can run on `gpu`.
     pub fn available(self, gpu: &Gpu) -> bool {
         match self {
-            Variant::Subgroup => gpu.caps().subgroups && gpu.caps().subgroup_size == (8, 8),
+            Variant::Subgroup | Variant::SubgroupScalar => {
+                gpu.caps().subgroups && gpu.caps().subgroup_size == (8, 8)
+            }
             Variant::Register | Variant::Tiled => true,
         }
     }
@@ -120,6 +134,12 @@ const PRODUCT_BINDINGS: &[Access] = &[
 const SUBGROUP: Kernel = Kernel {
     shader: Shader::MatmulSubgroup,
     entry: "matmul_subgroup",
+    bindings: PRODUCT_BINDINGS,
+    workgroup: 64,
+};
+const SUBGROUP_VEC4: Kernel = Kernel {
+    shader: Shader::MatmulSubgroup,
+    entry: "matmul_subgroup_vec4",
     bindings: PRODUCT_BINDINGS,
     workgroup: 64,
 };
@@ -203,6 +223,16 @@ fn dims(
         }
     }
     Ok((m, k, n))
+}
+
+/// Whether the subgroup kernel may read both operands of an `op(A) [m, k] x op(B) [k, n]`
+/// product as vec4s: each operand's rows (as stored) must hold a multiple of 4 floats, so that
+/// every vec4 is aligned and lies inside one row. Row chunks of `A` then start at multiples of
+/// 4 floats too. `k == 0` would bind fewer bytes than one vec4.
+pub fn vec4_loads(m: usize, k: usize, n: usize, ta: Trans, tb: Trans) -> bool {
+    let a_row = if ta == Trans::Yes { m } else { k };
+    let b_row = if tb == Trans::Yes { k } else { n };
+    k > 0 && a_row % 4 == 0 && b_row % 4 == 0
 }
 
 fn gcd(a: usize, b: usize) -> usize {
@@ -289,6 +319,12 @@ pub fn matmul(
             ("TA", u32::from(spec.ta == Trans::Yes)),
             ("TB", u32::from(spec.tb == Trans::Yes)),
         ];
+        let variant = match variant {
+            Variant::Subgroup if !vec4_loads(rows, k, n, spec.ta, spec.tb) => {
+                Variant::SubgroupScalar
+            }
+            v => v,
+        };
         launch(r, variant, &constants, &params, &binds, rows, n)?;
     }
     Ok(())
@@ -308,10 +344,16 @@ fn launch(
             .map_err(|_| Error::Invalid(format!("matmul: {m}x{n} needs too many invocations")))
     };
     match variant {
-        Variant::Subgroup => {
-            // One tile of 32 x 32 per subgroup of 8 invocations.
+        Variant::Subgroup | Variant::SubgroupScalar => {
+            // One tile of 32 x 32 per subgroup of 8 invocations. Subgroup arrives here only
+            // when vec4_loads holds (matmul falls back to SubgroupScalar otherwise).
+            let kernel = if variant == Variant::Subgroup {
+                &SUBGROUP_VEC4
+            } else {
+                &SUBGROUP
+            };
             let tiles = m.div_ceil(SUBGROUP_ROWS) * n.div_ceil(SUBGROUP_COLS);
-            r.dispatch(&SUBGROUP, constants, params, binds, count(tiles * 8)?)
+            r.dispatch(kernel, constants, params, binds, count(tiles * 8)?)
         }
         Variant::Register => {
             let tiles = m.div_ceil(REGISTER_ROWS) * n.div_ceil(4);
