@@ -34,6 +34,7 @@ use bytemuck::{Pod, Zeroable};
 use crate::cpu::attention as reference;
 use crate::gpu::{Access, Bind, DType, Gpu, Kernel, Recorder, Shader, Tensor};
 use crate::ops::matmul::{self, MatmulSpec, Trans, Variant};
+use crate::ops::{to_f32, to_f64};
 use crate::{Error, Result};
 
 pub use crate::cpu::attention::HEADS;
@@ -265,14 +266,6 @@ pub struct MhaWeights {
     pub out_proj_weight: Tensor,
     /// `[d]`.
     pub out_proj_bias: Tensor,
-}
-
-fn to_f32(v: &[f64]) -> Vec<f32> {
-    v.iter().map(|&x| x as f32).collect()
-}
-
-fn to_f64(v: &[f32]) -> Vec<f64> {
-    v.iter().map(|&x| f64::from(x)).collect()
 }
 
 impl MhaWeights {

@@ -18,6 +18,7 @@ use crate::cpu::netvlad::{self as reference, L2_EPS};
 use crate::gpu::{Access, DType, Gpu, Kernel, Recorder, Shader, Tensor};
 use crate::ops::elementwise;
 use crate::ops::matmul::{self, MatmulSpec, Trans, Variant};
+use crate::ops::{to_f32, to_f64};
 use crate::{Error, Result};
 
 /// Flat elements per partial sum of the FC2 product (`CHUNK` in the shader).
@@ -96,14 +97,6 @@ pub struct NetVladWeights {
     pub fc2_weight: Tensor,
     /// `FC_2.bias`, `[O]`.
     pub fc2_bias: Tensor,
-}
-
-fn to_f32(v: &[f64]) -> Vec<f32> {
-    v.iter().map(|&x| x as f32).collect()
-}
-
-fn to_f64(v: &[f32]) -> Vec<f64> {
-    v.iter().map(|&x| f64::from(x)).collect()
 }
 
 impl NetVladWeights {
