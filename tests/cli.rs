@@ -9,12 +9,24 @@ fn aegis(args: &[&str]) -> std::process::Output {
         .expect("run aegis")
 }
 
+/// `aegis args`, which must succeed (its stderr is the failure message).
+fn aegis_ok(args: &[&str]) -> std::process::Output {
+    let out = aegis(args);
+    assert!(
+        out.status.success(),
+        "aegis {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// A fresh synthetic ScanNetPR of `rooms` rooms, one scan each, in a temporary folder named
 /// after `tag` (the caller removes it).
 fn synth(tag: &str, rooms: usize, keyframes: usize) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("aegis-{tag}-{}", std::process::id()));
     let (r, k) = (rooms.to_string(), keyframes.to_string());
-    let out = aegis(&[
+    aegis_ok(&[
         "synth",
         "--out",
         dir.to_str().unwrap(),
@@ -25,11 +37,6 @@ fn synth(tag: &str, rooms: usize, keyframes: usize) -> std::path::PathBuf {
         "--keyframes-per-scan",
         &k,
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     dir
 }
 
@@ -65,16 +72,11 @@ fn doctor_passes_and_unknown_adapter_fails() {
 
 #[test]
 fn info_json_on_a_real_open3d_file() {
-    let out = aegis(&[
+    let out = aegis_ok(&[
         "info",
         &fixture("redwood_frame0_raw_open3d_ascii.ply"),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["points"], 20163);
     assert_eq!(v["has_color"], true);
@@ -109,19 +111,14 @@ fn subsample_then_pyramid_json() {
     let dir = std::env::temp_dir().join(format!("aegis-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let out_ply = dir.join("sub.ply");
-    let out = aegis(&[
+    aegis_ok(&[
         "subsample",
         &fixture("redwood_frame0_raw_open3d_ascii.ply"),
         out_ply.to_str().unwrap(),
         "--voxel",
         "0.08",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let out = aegis(&[
+    let out = aegis_ok(&[
         "pyramid",
         out_ply.to_str().unwrap(),
         "--preset",
@@ -130,11 +127,6 @@ fn subsample_then_pyramid_json() {
         "30,30,40,40,40",
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let levels = v["levels"].as_array().unwrap();
     assert_eq!(levels.len(), 5);
@@ -158,7 +150,7 @@ fn subsample_then_pyramid_json() {
 fn synth_then_calibrate_writes_limits_beside_the_data() {
     let dir = synth("cal", 3, 4);
     let d = dir.to_str().unwrap();
-    let out = aegis(&[
+    aegis_ok(&[
         "calibrate",
         "--data",
         d,
@@ -167,11 +159,6 @@ fn synth_then_calibrate_writes_limits_beside_the_data() {
         "--preset",
         "tiny",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let cal = aegis::pyramid::Calibration::load(&dir)
         .unwrap()
         .expect("calibration file");
@@ -191,12 +178,7 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
     use aegis::data::scannetpr::{ScanNetPR, Split};
     let dir = synth("eval", 5, 8);
     let d = dir.to_str().unwrap();
-    let builtin = aegis(&["eval", "--data", d, "--method", "handcrafted", "--json"]);
-    assert!(
-        builtin.status.success(),
-        "{}",
-        String::from_utf8_lossy(&builtin.stderr)
-    );
+    let builtin = aegis_ok(&["eval", "--data", d, "--method", "handcrafted", "--json"]);
     let builtin: serde_json::Value = serde_json::from_slice(&builtin.stdout).unwrap();
 
     // The same descriptors written by "another method", rows in reverse order.
@@ -215,7 +197,7 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
     let idf = dir.join("ids.txt");
     aegis::data::npy::write_npy_f32(&npy, ids.len(), aegis::eval::HANDCRAFTED_DIM, &rows).unwrap();
     aegis::data::npy::write_ids(&idf, &ids).unwrap();
-    let out = aegis(&[
+    let out = aegis_ok(&[
         "eval",
         "--data",
         d,
@@ -225,11 +207,6 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
         idf.to_str().unwrap(),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let from_file: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(builtin, from_file);
     assert!(from_file["queries"].as_u64().unwrap() > 0);
@@ -266,13 +243,8 @@ fn eval_with_weights_runs_the_whole_model() {
     let dir = synth("evalw", 3, 4);
     let d = dir.to_str().unwrap();
     let w = dir.join("w.safetensors");
-    let out = aegis(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let out = aegis(&[
+    aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    let out = aegis_ok(&[
         "eval",
         "--data",
         d,
@@ -280,11 +252,6 @@ fn eval_with_weights_runs_the_whole_model() {
         w.to_str().unwrap(),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["queries"].as_u64().unwrap() > 0);
     for k in ["1", "2", "3"] {
@@ -488,16 +455,14 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
         // needs them.
         a.extend_from_slice(&["--out", npy.to_str().unwrap(), "--limits", "20,30,60,60,30"]);
         a.extend_from_slice(extra);
-        let o = aegis(&a);
+        let o = aegis_ok(&a);
         let bytes = |p: &std::path::Path| std::fs::read(p).unwrap_or_default();
         (o, bytes(&npy), bytes(&npy.with_extension("ids.txt")))
     };
-    let (o, one, ids) = run("b1.npy", &files, &["--batch", "1"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, one, ids) = run("b1.npy", &files, &["--batch", "1"]);
     assert_eq!(String::from_utf8_lossy(&ids).lines().count(), 5);
     // Batches of 3 and 2: the same file, byte for byte.
-    let (o, three, ids3) = run("b3.npy", &files, &["--batch", "3"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, three, ids3) = run("b3.npy", &files, &["--batch", "3"]);
     assert_eq!(ids3, ids);
     assert!(
         one == three,
@@ -508,7 +473,6 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
     mixed.insert(1, fixture("broken_truncated_binary.ply"));
     mixed.insert(4, fixture("broken_zero_points.ply"));
     let (o, kept, ids_kept) = run("mixed.npy", &mixed, &["--batch", "3", "--keep-going"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("broken_truncated_binary.ply"), "{err}");
     assert!(err.contains("broken_zero_points.ply"), "{err}");
@@ -518,8 +482,7 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
         "a bad file changed its batch-mates' descriptors"
     );
     // Sharded and batched: the rows of a shard are the rows of the whole run.
-    let (o, part, part_ids) = run("s1.npy", &files, &["--batch", "2", "--shard", "1/2"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, part, part_ids) = run("s1.npy", &files, &["--batch", "2", "--shard", "1/2"]);
     let ([rows, d], v) = aegis::data::npy::read_npy_f32(&dir.join("s1.npy")).unwrap();
     let ([_, _], all) = aegis::data::npy::read_npy_f32(&dir.join("b1.npy")).unwrap();
     let all_ids: Vec<String> = String::from_utf8_lossy(&ids)
