@@ -434,6 +434,13 @@ impl Plan {
                 )))
             }
             Some(k) => k,
+            // One fused dispatch covers at most max_workgroups_per_dim x 64 tokens; past that
+            // (millions of tokens) the blocked kernel streams query blocks instead.
+            None if n.div_ceil(FUSED.workgroup as usize)
+                > gpu.caps().max_workgroups_per_dim as usize =>
+            {
+                AttnKernel::Blocked
+            }
             None => AttnKernel::pick(gpu, hd),
         };
         Ok(Plan {
