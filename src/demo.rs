@@ -147,6 +147,8 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     stage1::run(gpu, &s1)?;
     let stage1_model = cfg.out.join("stage1").join("model.safetensors");
 
+    // Both heads sit on the same frozen encoder: its taps are computed once for the two runs.
+    let mut taps = None;
     let mut runs = Vec::new();
     for (attention, dir) in [(true, "aegis"), (false, "aegis-no-attention")] {
         say(cfg, &format!("stage 2: place recognition head ({dir})"));
@@ -160,7 +162,7 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
         s2.max_tuples = Some(cfg.stage2_tuples);
         s2.lr = cfg.stage2_lr;
         s2.progress = cfg.progress;
-        runs.push(stage2::run(gpu, &s2)?.model);
+        runs.push(stage2::run_sharing_taps(gpu, &s2, &mut taps)?.model);
     }
 
     // The untrained model: fresh weights of the whole network, with the stage-1 run's limits

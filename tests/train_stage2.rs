@@ -2,7 +2,7 @@
 //! small synthetic ScanNetPR a run writes its folder (one log line per epoch, a loadable model
 //! with the encoder and the trained head), describes clouds through `Embedder`
 //! deterministically, and resumes from its checkpoint to the same weights as an uninterrupted
-//! run; and on tuples of a synthetic set with a trained encoder, the head's loss falls without
+//! run (and so does a run on taps handed on from an earlier run); and on tuples of a synthetic set with a trained encoder, the head's loss falls without
 //! its descriptors collapsing.
 
 mod common;
@@ -14,7 +14,7 @@ use aegis::model::{head_keys, init_model, model_keys, ModelConfig, Preset, Weigh
 use aegis::model::{init_weights, DeviceParams};
 use aegis::ops::optim::AdamConfig;
 use aegis::rng::Rng;
-use aegis::train::stage2::{run, train_step, Embedder, Stage2Options, TUPLE};
+use aegis::train::stage2::{run, run_sharing_taps, train_step, Embedder, Stage2Options, TUPLE};
 use aegis::train::LOG_FILE;
 use std::path::{Path, PathBuf};
 
@@ -127,6 +127,23 @@ fn stage2_writes_its_run_describes_and_resumes() {
             a.get(&k.name).unwrap().data,
             b.get(&k.name).unwrap().data,
             "{}: resumed run differs",
+            k.name
+        );
+    }
+
+    // Taps handed on from an earlier run on the same encoder train to the same weights.
+    let mut taps = None;
+    run_sharing_taps(&gpu, &short(&dir.join("first"), 1), &mut taps).unwrap();
+    let filled = taps.as_ref().map_or(0, |t| t.filled());
+    assert!(filled > 0, "the first run left no taps");
+    let shared = run_sharing_taps(&gpu, &short(&dir.join("shared"), 2), &mut taps).unwrap();
+    assert!(taps.as_ref().unwrap().filled() >= filled);
+    let c = Weights::load(&shared.model).unwrap();
+    for k in head_keys(&cfg) {
+        assert_eq!(
+            a.get(&k.name).unwrap().data,
+            c.get(&k.name).unwrap().data,
+            "{}: the run on shared taps differs",
             k.name
         );
     }

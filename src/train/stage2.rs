@@ -351,6 +351,55 @@ impl TapCache {
     }
 }
 
+/// The tap caches of a run's train and val splits and what made them (data, encoder file and
+/// pyramid). Runs on the same stage-1 encoder and pyramid can hand them on
+/// ([`run_sharing_taps`]): the demo trains two heads and runs the encoder once per cloud.
+#[derive(Debug)]
+pub struct SplitTaps {
+    key: TapKey,
+    train: TapCache,
+    val: TapCache,
+}
+
+/// What the taps of a run depend on.
+#[derive(Clone, Debug, PartialEq)]
+struct TapKey {
+    data: PathBuf,
+    init: PathBuf,
+    spec: crate::pyramid::PyramidSpec,
+    limits: Limits,
+    max_points: Option<usize>,
+    seed: u64,
+}
+
+impl TapKey {
+    fn of(opts: &Stage2Options, pyramid: &PyramidConfig) -> TapKey {
+        TapKey {
+            data: opts.data.clone(),
+            init: opts.init.clone(),
+            spec: pyramid.spec.clone(),
+            limits: pyramid.limits,
+            max_points: pyramid.max_points,
+            seed: pyramid.seed,
+        }
+    }
+}
+
+impl SplitTaps {
+    fn new(key: TapKey, train: &SceneSet, val: &SceneSet) -> SplitTaps {
+        SplitTaps {
+            key,
+            train: TapCache::new(train, 0),
+            val: TapCache::new(val, 1),
+        }
+    }
+
+    /// Clouds whose taps are cached, train and val together.
+    pub fn filled(&self) -> usize {
+        self.train.filled() + self.val.filled()
+    }
+}
+
 /// The whole model for inference (encoder in inference mode, head without dropout): cloud in,
 /// descriptor out. `aegis extract` uses it.
 #[derive(Debug)]
@@ -617,8 +666,7 @@ struct Trainer<'g> {
     params: DeviceParams,
     pyramid: PyramidConfig,
     val: SceneSet,
-    train_taps: TapCache,
-    val_taps: TapCache,
+    taps: SplitTaps,
     seed: u64,
 }
 
@@ -634,7 +682,7 @@ impl<'g> Trainer<'g> {
         let gpu = self.gpu;
         let mut uploads = Vec::with_capacity(TUPLE);
         for &f in tuple {
-            let taps = self.train_taps.get(gpu, &self.encoder, &self.pyramid, f)?;
+            let taps = self.taps.train.get(gpu, &self.encoder, &self.pyramid, f)?;
             uploads.push(taps.upload(gpu)?);
         }
         let seeds: [u32; TUPLE] = std::array::from_fn(|slot| dropout_seed(self.seed, step, slot));
@@ -660,7 +708,8 @@ impl<'g> Trainer<'g> {
             let mut uploads = Vec::with_capacity(rows);
             for i in start..start + rows {
                 uploads.push(
-                    self.val_taps
+                    self.taps
+                        .val
                         .get(gpu, &self.encoder, &self.pyramid, i)?
                         .upload(gpu)?,
                 );
@@ -891,6 +940,17 @@ fn run_config(opts: &Stage2Options) -> Result<ModelConfig> {
 
 /// Trains the head (SPEC.md 5) and writes the run folder; see the module docs.
 pub fn run(gpu: &Gpu, opts: &Stage2Options) -> Result<Stage2Report> {
+    run_sharing_taps(gpu, opts, &mut None)
+}
+
+/// [`run`], taking the tap caches from `taps` when an earlier run on the same data, encoder
+/// file and pyramid left them there (else starting empty ones), and leaving this run's caches
+/// in `taps` for the next.
+pub fn run_sharing_taps(
+    gpu: &Gpu,
+    opts: &Stage2Options,
+    taps: &mut Option<SplitTaps>,
+) -> Result<Stage2Report> {
     let run = RunDir::create(&opts.out)?;
     let cfg = run_config(opts)?;
     let init = Weights::load(&opts.init)?;
@@ -900,14 +960,18 @@ pub fn run(gpu: &Gpu, opts: &Stage2Options) -> Result<Stage2Report> {
     let sampler = TupleSampler::new(&train, opts.other_negative)?;
     let head = Head::new(&cfg)?;
     let pyramid = pyramid_config(&cfg, resolve_limits(opts, &init)?, opts.seed);
+    let key = TapKey::of(opts, &pyramid);
+    let split_taps = match taps.take() {
+        Some(t) if t.key == key => t,
+        _ => SplitTaps::new(key, &train, &val),
+    };
     let mut trainer = Trainer {
         gpu,
         encoder: Kpfcnn::new(gpu, &cfg, &init)?,
         params: DeviceParams::upload(gpu, &initial_head(&init, &cfg, opts.seed), &head.keys())?,
         head,
         pyramid,
-        train_taps: TapCache::new(&train, 0),
-        val_taps: TapCache::new(&val, 1),
+        taps: split_taps,
         val,
         cfg,
         seed: opts.seed,
@@ -959,6 +1023,7 @@ pub fn run(gpu: &Gpu, opts: &Stage2Options) -> Result<Stage2Report> {
     if !run.model_path().exists() {
         trainer.model_weights(&init)?.save(&run.model_path())?;
     }
+    *taps = Some(trainer.taps);
     Ok(Stage2Report {
         epochs: log,
         model: run.model_path(),
