@@ -11,7 +11,10 @@
 //!   4.5 m): visibility is exact, with no point-splatting holes.
 //! - Keyframes are made as ScanNetPR's were: camera poses every 0.15 m along a trajectory through
 //!   the free floor, the visible points (with depth noise growing with range, colour noise,
-//!   grazing-angle dropout and missing blobs), cropped to a 2 m sphere around their centroid,
+//!   grazing-angle dropout and missing blobs), coloured through the camera's auto exposure and
+//!   white balance (each frame's brightness pulled towards a target, so a surface's colour
+//!   changes with what else is in view, as in ScanNet's RGB frames, and a raw colour histogram
+//!   is no longer a near-exact place signature), cropped to a 2 m sphere around their centroid,
 //!   grid-subsampled at 0.04 m; a frame is kept when its world centroid or the camera moved more
 //!   than 0.7 m since the last keyframe.
 //! - Rooms are split about 60/20/20 into train/val/test (each split gets at least one room when
@@ -822,14 +825,45 @@ fn render(room: &Room, cam: &Camera, exposure: f32, rng: &mut Rng) -> Cloud {
             let hit = [0, 1, 2].map(|a| cam.pos[a] + dw[a] * t);
             let sigma = 0.0015 + 0.0019 * (t - 0.4).max(0.0).powi(2);
             let tn = t + sigma * rng.normal() as f32;
-            let col = shade(boxes[bi], hit, axis)
-                .map(|c| (c * exposure + 0.015 * rng.normal() as f32).clamp(0.0, 1.0));
             cloud.points.push(dc.map(|x| x * tn));
-            cloud.colors.as_mut().unwrap().push(col);
+            cloud
+                .colors
+                .as_mut()
+                .unwrap()
+                .push(shade(boxes[bi], hit, axis));
             cloud.labels.as_mut().unwrap().push(boxes[bi].label);
         }
     }
+    let gain = camera_gain(cloud.colors.as_deref().unwrap_or(&[]), exposure, rng);
+    for c in cloud.colors.as_mut().into_iter().flatten() {
+        for a in 0..3 {
+            c[a] = (c[a] * gain[a] + 0.015 * rng.normal() as f32).clamp(0.0, 1.0);
+        }
+    }
     cloud
+}
+
+/// Mean luminance auto exposure drives every frame towards.
+const AE_TARGET: f32 = 0.45;
+/// How far auto exposure corrects a frame's brightness (1: fully, 0: not at all).
+const AE_STRENGTH: f32 = 0.8;
+
+/// The per-channel gain of one frame, as an RGB-D camera's auto exposure and auto white balance
+/// set it: the frame's brightness pulled towards a target (a frame facing a dark sofa comes out
+/// brighter than one facing a white wall, so one surface's colour changes from frame to frame),
+/// the scan's exposure, and a small white-balance drift per frame.
+fn camera_gain(colors: &[[f32; 3]], exposure: f32, rng: &mut Rng) -> [f32; 3] {
+    let n = colors.len().max(1) as f32;
+    let luma = colors
+        .iter()
+        .map(|c| 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2])
+        .sum::<f32>()
+        / n;
+    let auto = (AE_TARGET / luma.max(0.05))
+        .powf(AE_STRENGTH)
+        .clamp(0.6, 1.8);
+    let balance = [0, 1, 2].map(|_| 1.0 + 0.04 * rng.normal() as f32);
+    balance.map(|b| b * auto * exposure)
 }
 
 /// Crop to the 2 m sphere around the centroid, then the 0.04 m grid (what ScanNetPR stores).
@@ -1179,4 +1213,26 @@ pub fn generate_with_progress(
         )?;
     }
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_exposure_brightens_dark_frames_and_dims_bright_ones() {
+        let mut rng = Rng::new(3);
+        let dark = camera_gain(&[[0.1; 3]; 50], 1.0, &mut rng);
+        let bright = camera_gain(&[[0.9; 3]; 50], 1.0, &mut rng);
+        let neutral = camera_gain(&[[AE_TARGET; 3]; 50], 1.1, &mut rng);
+        assert!(dark.iter().all(|&g| g > 1.4), "{dark:?}");
+        assert!(bright.iter().all(|&g| g < 0.75), "{bright:?}");
+        // At the target only the scan's exposure and the white balance remain.
+        assert!(
+            neutral.iter().all(|&g| (g - 1.1).abs() < 0.2),
+            "{neutral:?}"
+        );
+        // White balance differs per channel.
+        assert!(dark[0] != dark[1] || dark[1] != dark[2]);
+    }
 }
