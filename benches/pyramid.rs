@@ -103,7 +103,7 @@ fn bench(c: &mut Criterion) {
         g.throughput(Throughput::Elements(n as u64));
         // The default kernel choice, and the portable kernel where the default is another.
         let fits = (n * 40 * 4) as u64 <= gpu.caps().max_storage_binding;
-        let default = Variant::for_search(&gpu, fits, 40);
+        let default = Variant::for_search(&gpu, fits);
         for v in Variant::ALL
             .into_iter()
             .filter(|&v| v == default || v == Variant::Portable)

@@ -1,201 +1,112 @@
-// Radius neighbours between stacked clouds: for each query point, the support points of the
-// same cloud with |s - q| < r (strict), sorted nearest first (ties by index), truncated to
-// `limit`, padded with the shadow index (= number of support points).
-//
-// The supports are first binned into cells of side r with voxel.wgsl's kernels and sorted by
-// (cloud, cell key); `cells_*` are the resulting runs. One invocation per query visits the 27
-// cells around it as 9 rows of three consecutive cells, each one contiguous range of sorted
-// supports, found by two loads from a dense per-cloud cell table when the host bounded the grid
-// (cell_table), else by one binary search over the runs; the work is O(neighbours), not O(N).
+// Radius neighbours, the portable kernel (after neighbors_common.wgsl): one invocation per
+// query visits the 27 cells around it as 9 rows of three consecutive cells, each one
+// contiguous range of sorted supports, found by two loads from a dense per-cloud cell table
+// when the host bounded the grid (cell_table), else by one binary search over the runs; the
+// work is O(neighbours), not O(N). Also the helpers of the search (supports in cell order,
+// the cell table, per-cloud run ranges) and the inversion of neighbour matrices.
 
-const WG: u32 = 64u;
-const SHADOW_DIST: f32 = 3.0e38;
-// Rows up to this width are kept in private memory while searching, written out once.
-const PRIVATE_ROW: u32 = 64u;
-
-struct Params {
-    q_cap: u32,
-    // Row width of the output matrix (0: count only).
-    limit: u32,
-    radius2: f32,
-    inv_r: f32,
-    // This dispatch handles queries [q_base, q_base + q_len); out_index and out_dist are bound
-    // from row q_base on, so matrices larger than one binding are written in chunks.
-    q_base: u32,
-    q_len: u32,
-    // Entries per cloud of cell_table (0: no table, binary search).
-    table_stride: u32,
-    _pad1: u32,
+// One query of the portable search: its index, its cloud, its point, its cloud's grid size,
+// its cell, and its cloud's runs (first run, end run, end point).
+struct Query {
+    i: u32,
+    c: u32,
+    q: vec3<f32>,
+    n: vec3<i32>,
+    cell: vec3<i32>,
+    runs: vec3<u32>,
 }
 
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> q_count: array<u32>;
-@group(0) @binding(2) var<storage, read> q_points: array<f32>;
-@group(0) @binding(3) var<storage, read> q_cloud: array<u32>;
-@group(0) @binding(4) var<storage, read> s_count: array<u32>;
-@group(0) @binding(5) var<storage, read> s_points: array<f32>;
-// The supports' cell grid per cloud (voxel.wgsl grid_setup layout, 8 words per cloud).
-@group(0) @binding(6) var<storage, read> s_grid: array<u32>;
-// Support indices sorted by (cloud, cell); runs of equal cells: start, key lo, key hi; count.
-@group(0) @binding(7) var<storage, read> s_order: array<u32>;
-@group(0) @binding(8) var<storage, read> cells_start: array<u32>;
-@group(0) @binding(9) var<storage, read> cells_lo: array<u32>;
-// Support coordinates in sorted (cell) order, so candidates need no index load.
-@group(0) @binding(10) var<storage, read> s_sorted: array<f32>;
-// Per cloud: its first run, one past its last, and one past its last sorted point (runs are
-// grouped by cloud).
-@group(0) @binding(11) var<storage, read> cloud_runs: array<u32>;
-@group(0) @binding(12) var<storage, read_write> out_index: array<u32>;
-@group(0) @binding(13) var<storage, read_write> out_dist: array<f32>;
-// Per query: neighbours within r before truncation.
-@group(0) @binding(14) var<storage, read_write> out_count: array<u32>;
-// Per cloud and cell key (table_stride keys per cloud): the first run whose key is >= it.
-@group(0) @binding(15) var<storage, read> cell_first: array<u32>;
-
-// First run in [a, b) whose cell key is >= key (the runs of one cloud, sorted by key).
-fn lower_bound(a0: u32, b0: u32, key: u32) -> u32 {
-    var a = a0;
-    var b = b0;
-    for (var step = 0u; step < 33u && a < b; step++) {
-        let m = (a + b) / 2u;
-        if cells_lo[m] < key {
-            a = m + 1u;
-        } else {
-            b = m;
-        }
-    }
-    return a;
+fn query_of(i: u32) -> Query {
+    var k: Query;
+    k.i = i;
+    k.c = q_cloud[i];
+    let g = 8u * k.c;
+    k.q = vec3<f32>(q_points[3u * i], q_points[3u * i + 1u], q_points[3u * i + 2u]);
+    k.n = vec3<i32>(i32(s_grid[g + 3u]), i32(s_grid[g + 4u]), i32(s_grid[g + 5u]));
+    let origin = vec3<f32>(bitcast<f32>(s_grid[g]), bitcast<f32>(s_grid[g + 1u]), bitcast<f32>(s_grid[g + 2u]));
+    k.cell = vec3<i32>(floor((k.q - origin) * p.inv_r));
+    k.runs = vec3<u32>(cloud_runs[3u * k.c], cloud_runs[3u * k.c + 1u], cloud_runs[3u * k.c + 2u]);
+    return k;
 }
 
-// Rows wider than this (and up to PRIVATE_ROW) are filled by distance buckets instead of one
-// insertion sort: pass 1 counts the neighbours per bucket of d^2 (and keeps the first UNSORTED
-// of them), a prefix sum gives each bucket its slice of the row, and each neighbour is then
-// insertion-sorted only within its bucket's slice. On lavapipe every dynamically indexed
-// private access is done lane by lane, so the long shifts of a plain insertion sort dominated
-// the search; a bucket holds a few neighbours. Narrow rows keep the plain sort, and a row of
-// one (upsampling: the nearest support) is two registers.
-const SMALL_ROW: u32 = 8u;
-const BUCKETS: u32 = 64u;
-// Neighbours kept from pass 1; a query with more visits its candidates a second time.
-const UNSORTED: u32 = 64u;
-
-// The bucket of a squared distance d2 < r^2: monotone in d2, so bucket order is distance order
-// and equal distances share a bucket.
-fn bucket_of(d2: f32, scale: f32) -> u32 {
-    return min(u32(d2 * scale), BUCKETS - 1u);
+// The sorted supports of row (dy, dz) of the query's 3x3x3 block of cells: the three cells
+// x-1..x+1 have consecutive keys, so they are one range (empty outside the grid).
+fn block_row(k: Query, dy: i32, dz: i32) -> vec2<u32> {
+    let vy = k.cell.y + dy;
+    let vz = k.cell.z + dz;
+    let x0 = max(k.cell.x - 1, 0);
+    let x1 = min(k.cell.x + 1, k.n.x - 1);
+    if vy < 0 || vz < 0 || vy >= k.n.y || vz >= k.n.z || x0 > x1 {
+        return vec2<u32>(0u, 0u);
+    }
+    let row = u32(k.n.x) * (u32(vy) + u32(k.n.y) * u32(vz));
+    return row_range(k.c, row + u32(x0), row + u32(x1), k.runs.x, k.runs.y, k.runs.z);
 }
 
-// Insert (d2, s) into bucket b's slice [start[b], start[b] + its size) of the row, kept sorted
-// by (distance, index) and cut at `limit`; fill[b] counts the slice's entries so far.
-fn place(
-    rd: ptr<function, array<f32, PRIVATE_ROW>>,
-    ri: ptr<function, array<u32, PRIVATE_ROW>>,
-    start: ptr<function, array<u32, BUCKETS>>,
-    fill: ptr<function, array<u32, BUCKETS>>,
-    limit: u32,
-    b: u32,
-    d2: f32,
-    s: u32,
-) {
-    let st = (*start)[b];
-    if st >= limit {
-        return;
-    }
-    let filled = (*fill)[b];
-    var pos = st + filled;
-    if pos >= limit {
-        // The slice reaches the limit and is full: replace its worst entry, if worse than this.
-        let wd = (*rd)[limit - 1u];
-        if d2 > wd || (d2 == wd && s > (*ri)[limit - 1u]) {
-            return;
+// Rows of at most one (counts; the nearest support, for upsampling): registers only. The
+// private row of the wider searches is not declared here, because zeroing it (3 KiB per
+// invocation) costs llvmpipe about as much as this whole search's row work.
+fn search_nearest(k: Query, base: u32, shadow: u32) {
+    var found = 0u;
+    var best_d = 0.0;
+    var best_i = shadow;
+    for (var dz = -1; dz <= 1 && k.n.x > 0; dz++) {
+        for (var dy = -1; dy <= 1; dy++) {
+            let range = block_row(k, dy, dz);
+            for (var t = range.x; t < range.y; t++) {
+                let cand = s_sorted[t];
+                let d = bitcast<vec3<f32>>(cand.xyz) - k.q;
+                let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
+                if d2 < p.radius2 {
+                    if found == 0u || d2 < best_d || (d2 == best_d && cand.w < best_i) {
+                        best_d = d2;
+                        best_i = cand.w;
+                    }
+                    found += 1u;
+                }
+            }
         }
-        pos = limit - 1u;
-    } else {
-        (*fill)[b] = filled + 1u;
     }
-    for (var k = 0u; k < PRIVATE_ROW && pos > st; k++) {
-        let pd = (*rd)[pos - 1u];
-        let pi = (*ri)[pos - 1u];
-        if pd < d2 || (pd == d2 && pi < s) {
-            break;
-        }
-        (*rd)[pos] = pd;
-        (*ri)[pos] = pi;
-        pos -= 1u;
+    if p.limit == 1u {
+        out_index[base] = best_i;
     }
-    (*rd)[pos] = d2;
-    (*ri)[pos] = s;
+    out_count[k.i] = found;
 }
 
-// The sorted support positions [a, b) of the cells first..last of one row of a cloud's grid
-// (consecutive keys, so consecutive runs and points): from the dense table when there is one
-// (two loads), else by a binary search over the cloud's runs [run_a, run_b).
-fn row_range(c: u32, first: u32, last: u32, run_a: u32, run_b: u32, points_end: u32) -> vec2<u32> {
-    let stride = p.table_stride;
-    if stride > 0u {
-        let base = c * (stride + 1u);
-        return vec2<u32>(cell_first[base + min(first, stride)], cell_first[base + min(last + 1u, stride)]);
-    }
-    let run0 = lower_bound(run_a, run_b, first);
-    var run = run0;
-    for (var step = 0u; step < 3u && run < run_b; step++) {
-        if cells_lo[run] > last {
-            break;
-        }
-        run += 1u;
-    }
-    let a = select(points_end, cells_start[run0], run0 < run_b);
-    let b = select(points_end, cells_start[run], run < run_b);
-    return vec2<u32>(a, b);
-}
-
-// Insert (d2, s) into a row kept sorted by (distance, index) with `kept` entries, at most
-// `limit` (the unbucketed rows: narrow private ones, and wide ones in out_dist/out_index).
-fn insert_private(rd: ptr<function, array<f32, PRIVATE_ROW>>, ri: ptr<function, array<u32, PRIVATE_ROW>>, kept: u32, limit: u32, d2: f32, s: u32) -> u32 {
-    if kept == limit {
-        let wd = (*rd)[kept - 1u];
-        if d2 > wd || (d2 == wd && s > (*ri)[kept - 1u]) {
-            return kept;
+// Rows of two or more: the private row (see Row), or rows wider than PRIVATE_ROW sorted in
+// place in out_dist/out_index.
+fn search_rows(k: Query, base: u32, shadow: u32) {
+    let bucketed = p.limit > SMALL_ROW && p.limit <= PRIVATE_ROW;
+    let scale = f32(BUCKETS) / p.radius2;
+    var st: Row;
+    if p.limit > PRIVATE_ROW {
+        for (var j = 0u; j < p.limit; j++) {
+            out_index[base + j] = shadow;
+            out_dist[base + j] = SHADOW_DIST;
         }
     }
-    var pos = min(kept, limit - 1u);
-    for (var k = 0u; k < PRIVATE_ROW && pos > 0u; k++) {
-        let pd = (*rd)[pos - 1u];
-        let pi = (*ri)[pos - 1u];
-        if pd < d2 || (pd == d2 && pi < s) {
-            break;
+    // Visit 0 counts (and fills unbucketed rows); visit 1 (bucketed rows with more than
+    // UNSORTED neighbours only) takes the same candidates again and places them.
+    var visits = select(0u, 1u, k.n.x > 0);
+    for (var visit = 0u; visit < visits; visit++) {
+        for (var dz = -1; dz <= 1; dz++) {
+            for (var dy = -1; dy <= 1; dy++) {
+                let range = block_row(k, dy, dz);
+                for (var t = range.x; t < range.y; t++) {
+                    let cand = s_sorted[t];
+                    let d = bitcast<vec3<f32>>(cand.xyz) - k.q;
+                    let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
+                    if d2 < p.radius2 {
+                        accept(&st, visit, base, scale, d2, cand.w);
+                    }
+                }
+            }
         }
-        (*rd)[pos] = pd;
-        (*ri)[pos] = pi;
-        pos -= 1u;
-    }
-    (*rd)[pos] = d2;
-    (*ri)[pos] = s;
-    return min(kept + 1u, limit);
-}
-
-fn insert_global(base: u32, kept: u32, limit: u32, d2: f32, s: u32) -> u32 {
-    if kept == limit {
-        let wd = out_dist[base + kept - 1u];
-        let wi = out_index[base + kept - 1u];
-        if d2 > wd || (d2 == wd && s > wi) {
-            return kept;
+        if visit == 0u && bucketed && close_buckets(&st, scale) {
+            visits = 2u;
         }
     }
-    var pos = min(kept, limit - 1u);
-    for (var k = 0u; k < limit && pos > 0u; k++) {
-        let pd = out_dist[base + pos - 1u];
-        let pi = out_index[base + pos - 1u];
-        if pd < d2 || (pd == d2 && pi < s) {
-            break;
-        }
-        out_dist[base + pos] = pd;
-        out_index[base + pos] = pi;
-        pos -= 1u;
-    }
-    out_dist[base + pos] = d2;
-    out_index[base + pos] = s;
-    return min(kept + 1u, limit);
+    write_row(&st, k.i, base, shadow);
 }
 
 // One invocation per query point.
@@ -206,119 +117,12 @@ fn radius_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     if local >= p.q_len || i >= min(q_count[0], p.q_cap) {
         return;
     }
-    let shadow = s_count[0];
-    let base = local * p.limit;
-    let private_row = p.limit <= PRIVATE_ROW;
-    let bucketed = private_row && p.limit > SMALL_ROW;
-    let scale = f32(BUCKETS) / p.radius2;
-    var row_d: array<f32, PRIVATE_ROW>;
-    var row_i: array<u32, PRIVATE_ROW>;
-    // Bucketed rows: per bucket its neighbour count (pass 1), then its fill; its first slot;
-    // the first UNSORTED neighbours as found.
-    var hist: array<u32, BUCKETS>;
-    var bstart: array<u32, BUCKETS>;
-    var un_d: array<f32, UNSORTED>;
-    var un_i: array<u32, UNSORTED>;
-    if !private_row {
-        for (var j = 0u; j < p.limit; j++) {
-            out_index[base + j] = shadow;
-            out_dist[base + j] = SHADOW_DIST;
-        }
+    let k = query_of(i);
+    if p.limit <= 1u {
+        search_nearest(k, local * p.limit, s_count[0]);
+    } else {
+        search_rows(k, local * p.limit, s_count[0]);
     }
-    let c = q_cloud[i];
-    let g = 8u * c;
-    let q = vec3<f32>(q_points[3u * i], q_points[3u * i + 1u], q_points[3u * i + 2u]);
-    let nx = i32(s_grid[g + 3u]);
-    let ny = i32(s_grid[g + 4u]);
-    let nz = i32(s_grid[g + 5u]);
-    let origin = vec3<f32>(bitcast<f32>(s_grid[g]), bitcast<f32>(s_grid[g + 1u]), bitcast<f32>(s_grid[g + 2u]));
-    let cell = vec3<i32>(floor((q - origin) * p.inv_r));
-    var found = 0u;
-    var kept = 0u;
-    var best_d = 0.0;
-    var best_i = 0u;
-    let run_a = cloud_runs[3u * c];
-    let run_b = cloud_runs[3u * c + 1u];
-    let points_end = cloud_runs[3u * c + 2u];
-    // Pass 1 counts (and fills unbucketed rows); pass 2 (bucketed rows with more than UNSORTED
-    // neighbours only) visits the same candidates again in the same order and places them.
-    var visits = select(0u, 1u, nx > 0);
-    for (var visit = 0u; visit < visits; visit++) {
-        for (var dz = -1; dz <= 1; dz++) {
-            for (var dy = -1; dy <= 1; dy++) {
-                let vy = cell.y + dy;
-                let vz = cell.z + dz;
-                // The three cells x-1..x+1 of a row have consecutive keys.
-                let x0 = max(cell.x - 1, 0);
-                let x1 = min(cell.x + 1, nx - 1);
-                if vy < 0 || vz < 0 || vy >= ny || vz >= nz || x0 > x1 {
-                    continue;
-                }
-                let row = u32(nx) * (u32(vy) + u32(ny) * u32(vz));
-                let range = row_range(c, row + u32(x0), row + u32(x1), run_a, run_b, points_end);
-                for (var t = range.x; t < range.y; t++) {
-                    let d = vec3<f32>(s_sorted[3u * t], s_sorted[3u * t + 1u], s_sorted[3u * t + 2u]) - q;
-                    let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
-                    if d2 >= p.radius2 {
-                        continue;
-                    }
-                    if visit == 1u {
-                        place(&row_d, &row_i, &bstart, &hist, p.limit, bucket_of(d2, scale), d2, s_order[t]);
-                        continue;
-                    }
-                    found += 1u;
-                    if p.limit == 0u {
-                        continue;
-                    }
-                    let s = s_order[t];
-                    if bucketed {
-                        hist[bucket_of(d2, scale)] += 1u;
-                        if found <= UNSORTED {
-                            un_d[found - 1u] = d2;
-                            un_i[found - 1u] = s;
-                        }
-                    } else if p.limit == 1u {
-                        // The nearest support (upsampling): two registers, no row.
-                        if kept == 0u || d2 < best_d || (d2 == best_d && s < best_i) {
-                            best_d = d2;
-                            best_i = s;
-                            kept = 1u;
-                        }
-                    } else if private_row {
-                        kept = insert_private(&row_d, &row_i, kept, p.limit, d2, s);
-                    } else {
-                        kept = insert_global(base, kept, p.limit, d2, s);
-                    }
-                }
-            }
-        }
-        if visit == 0u && bucketed {
-            // Each bucket's first slot (exclusive prefix sum); hist becomes the fill count.
-            var total = 0u;
-            for (var b = 0u; b < BUCKETS; b++) {
-                bstart[b] = total;
-                total += hist[b];
-                hist[b] = 0u;
-            }
-            kept = min(found, p.limit);
-            if found > UNSORTED {
-                visits = 2u;
-            } else {
-                for (var j = 0u; j < found; j++) {
-                    let d2 = un_d[j];
-                    place(&row_d, &row_i, &bstart, &hist, p.limit, bucket_of(d2, scale), d2, un_i[j]);
-                }
-            }
-        }
-    }
-    if p.limit == 1u {
-        out_index[base] = select(shadow, best_i, kept > 0u);
-    } else if private_row {
-        for (var j = 0u; j < p.limit; j++) {
-            out_index[base + j] = select(shadow, row_i[min(j, PRIVATE_ROW - 1u)], j < kept);
-        }
-    }
-    out_count[i] = found;
 }
 
 // Inverted neighbour lists, for deterministic scatter-style backward passes: the flat positions
@@ -434,9 +238,9 @@ struct PrepParams {
 @group(0) @binding(1) var<storage, read> pr_count: array<u32>;
 @group(0) @binding(2) var<storage, read> pr_order: array<u32>;
 @group(0) @binding(3) var<storage, read> pr_points: array<f32>;
-@group(0) @binding(4) var<storage, read_write> pr_sorted: array<f32>;
+@group(0) @binding(4) var<storage, read_write> pr_sorted: array<vec4<u32>>;
 
-// One invocation per sorted support: its coordinates copied into cell order.
+// One invocation per sorted support: its coordinates (bits) and index, in cell order.
 @compute @workgroup_size(WG)
 fn sort_points(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let t = gid.x + gid.y * nwg.x * WG;
@@ -444,9 +248,8 @@ fn sort_points(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
         return;
     }
     let s = pr_order[t];
-    pr_sorted[3u * t] = pr_points[3u * s];
-    pr_sorted[3u * t + 1u] = pr_points[3u * s + 1u];
-    pr_sorted[3u * t + 2u] = pr_points[3u * s + 2u];
+    let xyz = vec3<f32>(pr_points[3u * s], pr_points[3u * s + 1u], pr_points[3u * s + 2u]);
+    pr_sorted[t] = vec4<u32>(bitcast<vec3<u32>>(xyz), s);
 }
 
 @group(0) @binding(0) var<uniform> cp: PrepParams;

@@ -1,10 +1,11 @@
-// Radius neighbours for CPU adapters with subgroups of 8 (lavapipe): the same search and the
-// same results as neighbors.wgsl's radius_query (strict d < r, nearest first, ties by index,
-// truncated to `limit`, shadow-padded), with candidates shared across the 8 lanes of a
-// subgroup. On llvmpipe every storage load costs one lane at a time even when all lanes read
-// the same address, so lanes that are neighbouring queries walk the union of their cells
-// together: each lane loads a DIFFERENT candidate (coordinates and index) and subgroupBroadcast
-// hands it to all eight, which test it against their own query. Self searches (queries are
+// Radius neighbours for CPU adapters with subgroups of 8 (lavapipe), after
+// neighbors_common.wgsl: the same search and the same results as neighbors.wgsl's
+// radius_query (strict d < r, nearest first, ties by index, truncated to `limit`,
+// shadow-padded), with candidates shared across the 8 lanes of a subgroup. On llvmpipe every
+// storage load costs one lane at a time even when all lanes read the same address, so lanes
+// that are neighbouring queries walk the union of their cells together: each lane loads a
+// DIFFERENT candidate (coordinates and index, one vec4) and subgroupBroadcast hands it to all
+// eight, which test it against their own query. Self searches (queries are
 // the supports) take the queries in the supports' cell order, so the lanes of a subgroup are
 // queries of the same or adjacent cells. No workgroup memory, no barriers.
 //
@@ -20,13 +21,7 @@
 // a chunk of eight candidates in registers (constant indices), and the subgroup then takes as
 // many insertion steps as the busiest lane has hits, not one per candidate anybody hit.
 
-const WG: u32 = 64u;
 const LANES: u32 = 8u;
-const SHADOW_DIST: f32 = 3.0e38;
-const PRIVATE_ROW: u32 = 64u;
-const SMALL_ROW: u32 = 8u;
-const BUCKETS: u32 = 64u;
-const UNSORTED: u32 = 64u;
 // Lanes join the lowest pending lane's cluster when their cell is within this many cells of
 // its cell on every axis (and in its cloud): clusters walk the union of their members' cells.
 const WIN_X: i32 = 5;
@@ -34,179 +29,6 @@ const WIN_Y: i32 = 3;
 const WIN_Z: i32 = 3;
 // An x cell no lane is near: marks a missing candidate (past the end of a row's range).
 const NO_CELL: i32 = -1000000;
-
-struct Params {
-    q_cap: u32,
-    limit: u32,
-    radius2: f32,
-    inv_r: f32,
-    q_base: u32,
-    q_len: u32,
-    table_stride: u32,
-    // 1: the queries are the supports, taken in their cell order (s_order, s_sorted).
-    self_query: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> q_count: array<u32>;
-@group(0) @binding(2) var<storage, read> q_points: array<f32>;
-@group(0) @binding(3) var<storage, read> q_cloud: array<u32>;
-@group(0) @binding(4) var<storage, read> s_count: array<u32>;
-@group(0) @binding(5) var<storage, read> s_points: array<f32>;
-@group(0) @binding(6) var<storage, read> s_grid: array<u32>;
-@group(0) @binding(7) var<storage, read> s_order: array<u32>;
-@group(0) @binding(8) var<storage, read> cells_start: array<u32>;
-@group(0) @binding(9) var<storage, read> cells_lo: array<u32>;
-@group(0) @binding(10) var<storage, read> s_sorted: array<f32>;
-@group(0) @binding(11) var<storage, read> cloud_runs: array<u32>;
-@group(0) @binding(12) var<storage, read_write> out_index: array<u32>;
-@group(0) @binding(13) var<storage, read_write> out_dist: array<f32>;
-@group(0) @binding(14) var<storage, read_write> out_count: array<u32>;
-@group(0) @binding(15) var<storage, read> cell_first: array<u32>;
-
-// One lane's query and its row under construction (see radius_query in neighbors.wgsl for the
-// row modes: count only, nearest only, plain insertion, distance buckets, global rows).
-struct Row {
-    d: array<f32, PRIVATE_ROW>,
-    i: array<u32, PRIVATE_ROW>,
-    hist: array<u32, BUCKETS>,
-    bstart: array<u32, BUCKETS>,
-    un_d: array<f32, UNSORTED>,
-    un_i: array<u32, UNSORTED>,
-    found: u32,
-    kept: u32,
-    best_d: f32,
-    best_i: u32,
-}
-
-fn lower_bound(a0: u32, b0: u32, key: u32) -> u32 {
-    var a = a0;
-    var b = b0;
-    for (var step = 0u; step < 33u && a < b; step++) {
-        let m = (a + b) / 2u;
-        if cells_lo[m] < key {
-            a = m + 1u;
-        } else {
-            b = m;
-        }
-    }
-    return a;
-}
-
-fn bucket_of(d2: f32, scale: f32) -> u32 {
-    return min(u32(d2 * scale), BUCKETS - 1u);
-}
-
-// As neighbors.wgsl's place: (d2, s) into bucket b's slice of the row.
-fn place(st: ptr<function, Row>, limit: u32, b: u32, d2: f32, s: u32) {
-    let start = (*st).bstart[b];
-    if start >= limit {
-        return;
-    }
-    let filled = (*st).hist[b];
-    var pos = start + filled;
-    if pos >= limit {
-        let wd = (*st).d[limit - 1u];
-        if d2 > wd || (d2 == wd && s > (*st).i[limit - 1u]) {
-            return;
-        }
-        pos = limit - 1u;
-    } else {
-        (*st).hist[b] = filled + 1u;
-    }
-    for (var k = 0u; k < PRIVATE_ROW && pos > start; k++) {
-        let pd = (*st).d[pos - 1u];
-        let pi = (*st).i[pos - 1u];
-        if pd < d2 || (pd == d2 && pi < s) {
-            break;
-        }
-        (*st).d[pos] = pd;
-        (*st).i[pos] = pi;
-        pos -= 1u;
-    }
-    (*st).d[pos] = d2;
-    (*st).i[pos] = s;
-}
-
-fn insert_private(st: ptr<function, Row>, limit: u32, d2: f32, s: u32) {
-    let kept = (*st).kept;
-    if kept == limit {
-        let wd = (*st).d[kept - 1u];
-        if d2 > wd || (d2 == wd && s > (*st).i[kept - 1u]) {
-            return;
-        }
-    }
-    var pos = min(kept, limit - 1u);
-    for (var k = 0u; k < PRIVATE_ROW && pos > 0u; k++) {
-        let pd = (*st).d[pos - 1u];
-        let pi = (*st).i[pos - 1u];
-        if pd < d2 || (pd == d2 && pi < s) {
-            break;
-        }
-        (*st).d[pos] = pd;
-        (*st).i[pos] = pi;
-        pos -= 1u;
-    }
-    (*st).d[pos] = d2;
-    (*st).i[pos] = s;
-    (*st).kept = min(kept + 1u, limit);
-}
-
-fn insert_global(st: ptr<function, Row>, base: u32, limit: u32, d2: f32, s: u32) {
-    let kept = (*st).kept;
-    if kept == limit {
-        let wd = out_dist[base + kept - 1u];
-        let wi = out_index[base + kept - 1u];
-        if d2 > wd || (d2 == wd && s > wi) {
-            return;
-        }
-    }
-    var pos = min(kept, limit - 1u);
-    for (var k = 0u; k < limit && pos > 0u; k++) {
-        let pd = out_dist[base + pos - 1u];
-        let pi = out_index[base + pos - 1u];
-        if pd < d2 || (pd == d2 && pi < s) {
-            break;
-        }
-        out_dist[base + pos] = pd;
-        out_index[base + pos] = pi;
-        pos -= 1u;
-    }
-    out_dist[base + pos] = d2;
-    out_index[base + pos] = s;
-    (*st).kept = min(kept + 1u, limit);
-}
-
-// One neighbour (d2 < r^2) of this lane's query, in visit `visit` (see radius_query).
-fn accept(st: ptr<function, Row>, visit: u32, base: u32, scale: f32, d2: f32, s: u32) {
-    let limit = p.limit;
-    if visit == 1u {
-        place(st, limit, bucket_of(d2, scale), d2, s);
-        return;
-    }
-    (*st).found += 1u;
-    let found = (*st).found;
-    if limit == 0u {
-        return;
-    }
-    if limit > SMALL_ROW && limit <= PRIVATE_ROW {
-        (*st).hist[bucket_of(d2, scale)] += 1u;
-        if found <= UNSORTED {
-            (*st).un_d[found - 1u] = d2;
-            (*st).un_i[found - 1u] = s;
-        }
-    } else if limit == 1u {
-        if (*st).kept == 0u || d2 < (*st).best_d || (d2 == (*st).best_d && s < (*st).best_i) {
-            (*st).best_d = d2;
-            (*st).best_i = s;
-            (*st).kept = 1u;
-        }
-    } else if limit <= PRIVATE_ROW {
-        insert_private(st, limit, d2, s);
-    } else {
-        insert_global(st, base, limit, d2, s);
-    }
-}
 
 // The squared distance of a broadcast candidate (xyz, x cell in w as bits) to this lane's
 // query when the lane wants it: its row is one of the query's (`want`), its x cell within one
@@ -266,26 +88,6 @@ fn pop(qu: ptr<function, Queue>) {
     (*qu).i[6] = (*qu).i[7];
 }
 
-// The sorted support positions [a, b) of cells first..last of one row of cloud c's grid.
-fn row_range(c: u32, first: u32, last: u32, run_a: u32, run_b: u32, points_end: u32) -> vec2<u32> {
-    let stride = p.table_stride;
-    if stride > 0u {
-        let base = c * (stride + 1u);
-        return vec2<u32>(cell_first[base + min(first, stride)], cell_first[base + min(last + 1u, stride)]);
-    }
-    let run0 = lower_bound(run_a, run_b, first);
-    var run = run0;
-    for (var step = 0u; step < 64u && run < run_b; step++) {
-        if cells_lo[run] > last {
-            break;
-        }
-        run += 1u;
-    }
-    let a = select(points_end, cells_start[run0], run0 < run_b);
-    let b = select(points_end, cells_start[run], run < run_b);
-    return vec2<u32>(a, b);
-}
-
 // The subgroup-uniform description of one cluster: its cloud's grid and the cells to walk.
 struct Cluster {
     cloud: u32,
@@ -316,10 +118,11 @@ fn walk(st: ptr<function, Row>, k: Cluster, visit: u32, member: bool, lane: u32,
                 let t = t0 + lane;
                 let ok = t < range.y;
                 let tc = min(t, max(sn, 1u) - 1u);
-                let sx = s_sorted[3u * tc];
+                let cand = s_sorted[tc];
+                let sx = bitcast<f32>(cand.x);
                 let cand_cell = i32(min(u32(max(floor((sx - k.origin_x) * p.inv_r), 0.0)), u32(k.n.x) - 1u));
-                let mine = vec4<f32>(sx, s_sorted[3u * tc + 1u], s_sorted[3u * tc + 2u], bitcast<f32>(select(NO_CELL, cand_cell, ok)));
-                let s = s_order[tc];
+                let mine = vec4<f32>(sx, bitcast<f32>(cand.y), bitcast<f32>(cand.z), bitcast<f32>(select(NO_CELL, cand_cell, ok)));
+                let s = cand.w;
                 var qu: Queue;
                 push(&qu, offer(want, q, cell.x, subgroupBroadcast(mine, 0u)), subgroupBroadcast(s, 0u));
                 push(&qu, offer(want, q, cell.x, subgroupBroadcast(mine, 1u)), subgroupBroadcast(s, 1u));
@@ -359,8 +162,9 @@ fn radius_query_subgroup(
     var i = pc;
     var q: vec3<f32>;
     if p.self_query == 1u {
-        i = s_order[pc];
-        q = vec3<f32>(s_sorted[3u * pc], s_sorted[3u * pc + 1u], s_sorted[3u * pc + 2u]);
+        let me = s_sorted[pc];
+        i = me.w;
+        q = bitcast<vec3<f32>>(me.xyz);
     } else {
         q = vec3<f32>(q_points[3u * pc], q_points[3u * pc + 1u], q_points[3u * pc + 2u]);
     }
@@ -409,21 +213,7 @@ fn radius_query_subgroup(
         walk(&st, k, 0u, member, lane, q, cell, base, scale);
         var again = false;
         if member && bucketed {
-            var total = 0u;
-            for (var b = 0u; b < BUCKETS; b++) {
-                st.bstart[b] = total;
-                total += st.hist[b];
-                st.hist[b] = 0u;
-            }
-            st.kept = min(st.found, p.limit);
-            if st.found > UNSORTED {
-                again = true;
-            } else {
-                for (var j = 0u; j < st.found; j++) {
-                    let d2 = st.un_d[j];
-                    place(&st, p.limit, bucket_of(d2, scale), d2, st.un_i[j]);
-                }
-            }
+            again = close_buckets(&st, scale);
         }
         if subgroupAny(again) {
             walk(&st, k, 1u, again, lane, q, cell, base, scale);
@@ -433,12 +223,5 @@ fn radius_query_subgroup(
     if !live {
         return;
     }
-    if p.limit == 1u {
-        out_index[base] = select(shadow, st.best_i, st.kept > 0u);
-    } else if private_row {
-        for (var j = 0u; j < p.limit; j++) {
-            out_index[base + j] = select(shadow, st.i[min(j, PRIVATE_ROW - 1u)], j < st.kept);
-        }
-    }
-    out_count[i] = st.found;
+    write_row(&st, i, base, shadow);
 }

@@ -87,10 +87,10 @@ fn default_variant_follows_the_adapter() {
     };
     if std::env::var("AEGIS_NEIGHBORS").is_err() {
         assert_eq!(Variant::best(&gpu), want);
-        // Pool searches (other queries, wide rows) keep the portable kernel.
-        assert_eq!(Variant::for_search(&gpu, true, 12), want);
-        assert_eq!(Variant::for_search(&gpu, false, 1), want);
-        assert_eq!(Variant::for_search(&gpu, false, 12), Variant::Portable);
+        // Self searches in cell order take the default; searches of other queries (pools,
+        // upsampling) keep the portable kernel.
+        assert_eq!(Variant::for_search(&gpu, true), want);
+        assert_eq!(Variant::for_search(&gpu, false), Variant::Portable);
         // Without optional features there are no subgroups: the portable kernel, and asking
         // for the subgroup one is an error, not a wrong answer.
         let plain = common::gpu_plain();
@@ -120,14 +120,18 @@ fn self_neighbors_match_cpu() {
     }
 }
 
-/// Dense neighbourhoods (about 340 neighbours, more than the device keeps from its first pass),
-/// so rows are filled by a second visit of the candidates; limits below and above the width
-/// that switches the device from one insertion sort to distance buckets.
+/// Dense neighbourhoods (up to about 340 neighbours inside the cube, fewer near its faces):
+/// queries with more than the device keeps from its first pass (256, UNSORTED in
+/// shaders/neighbors_common.wgsl) fill their rows by a second visit of the candidates, the
+/// others from the kept list; limits below and above the width that switches the device from
+/// one insertion sort to distance buckets.
 #[test]
 fn crowded_neighbourhoods_match_cpu() {
     let gpu = common::gpu();
     let mut rng = Rng::new(27);
     let p = cloud(&mut rng, &[3000], 1.0);
+    let counts = radius_neighbors(&p, &[3000], &p, &[3000], 0.3, 0).count;
+    assert!(counts.iter().any(|&c| c > 256) && counts.iter().any(|&c| c <= 256));
     for &limit in &[1usize, 8, 9, 40, 64] {
         check(&gpu, &p, &[3000], &p, &[3000], 0.3, limit);
     }
@@ -161,8 +165,9 @@ fn queries_from_another_level() {
     let coarse = cloud(&mut rng, &[90, 40], 0.8);
     check(&gpu, &coarse, &[90, 40], &fine, &[1500, 700], 0.2, 25);
     check(&gpu, &fine, &[1500, 700], &coarse, &[90, 40], 0.4, 1);
-    // A cloud with no supports: every row is shadow.
+    // A cloud with no supports: every row is shadow (wide rows and the nearest-only search).
     check(&gpu, &coarse, &[90, 40], &fine[..1500], &[1500, 0], 0.3, 5);
+    check(&gpu, &coarse, &[90, 40], &fine[..1500], &[1500, 0], 0.3, 1);
 }
 
 #[test]
@@ -171,6 +176,8 @@ fn duplicates_tie_by_index() {
     let mut p = vec![[0.5f32, 0.5, 0.5]; 50];
     p.extend((0..50).map(|i| [0.5 + 0.001 * i as f32, 0.5, 0.5]));
     check(&gpu, &p, &[100], &p, &[100], 0.03, 60);
+    // The nearest-only search breaks the same ties.
+    check(&gpu, &p, &[100], &p, &[100], 0.03, 1);
 }
 
 #[test]

@@ -1,6 +1,7 @@
-//! Every WGSL file in shaders/ parses and validates with naga, without a GPU, and the shader
-//! table lists exactly the files that exist. Files that need no optional feature validate with
-//! no optional capability, which proves the fallback paths build everywhere.
+//! Every WGSL file in shaders/ parses and validates with naga, without a GPU (a shared prelude
+//! as part of the shaders that start with it), and the shader table lists exactly the files
+//! that exist. Files that need no optional feature validate with no optional capability,
+//! which proves the fallback paths build everywhere.
 
 use std::collections::BTreeSet;
 
@@ -46,10 +47,18 @@ fn the_table_lists_every_file_in_shaders() {
         .map(|e| e.unwrap().file_name().into_string().unwrap())
         .filter(|n| n.ends_with(".wgsl"))
         .collect();
-    let listed: BTreeSet<String> = Shader::ALL.iter().map(|s| s.file().to_string()).collect();
+    // A shader's files: its shared prelude, if any, then its own file.
+    let files = |s: Shader| s.prelude().into_iter().chain([s.file()]);
+    let listed: BTreeSet<String> = Shader::ALL
+        .iter()
+        .flat_map(|&s| files(s))
+        .map(String::from)
+        .collect();
     assert_eq!(on_disk, listed);
     for &s in Shader::ALL {
-        let disk = std::fs::read_to_string(format!("{dir}/{}", s.file())).unwrap();
+        let disk: String = files(s)
+            .map(|f| std::fs::read_to_string(format!("{dir}/{f}")).unwrap())
+            .collect();
         assert_eq!(
             disk,
             s.source(),

@@ -1,5 +1,6 @@
-//! The table of WGSL sources. Every file in `shaders/` is listed here exactly once, so that
-//! the naga validation test and the pipeline cache see the same set.
+//! The table of WGSL sources. Every file in `shaders/` is listed here (as a shader, exactly
+//! once, or as the prelude in front of the shaders that share it), so that the naga validation
+//! test and the pipeline cache see the same set.
 
 /// One WGSL source file of `shaders/`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -48,9 +49,10 @@ pub enum Shader {
     Quadruplet,
 }
 
-/// One row of the shader table: the variant, its file, its source and what it needs.
+/// One row of the shader table: the variant, its file (optionally `after` a shared prelude
+/// file whose text comes first: WGSL has no includes), its source and what it needs.
 macro_rules! shader_table {
-    ($($v:ident => $file:literal, $needs:expr;)*) => {
+    ($($v:ident => $file:literal $(after $prelude:literal)?, $needs:expr;)*) => {
         impl Shader {
             /// Every shader, for validation.
             pub const ALL: &'static [Shader] = &[$(Shader::$v),*];
@@ -60,9 +62,18 @@ macro_rules! shader_table {
                 match self { $(Shader::$v => $file),* }
             }
 
-            /// The WGSL source.
+            /// The WGSL source: the prelude's text, if any, then the file's.
             pub fn source(self) -> &'static str {
-                match self { $(Shader::$v => include_str!(concat!("../../shaders/", $file))),* }
+                match self { $(Shader::$v => concat!(
+                    $(include_str!(concat!("../../shaders/", $prelude)),)?
+                    include_str!(concat!("../../shaders/", $file))
+                )),* }
+            }
+
+            /// The shared file under `shaders/` whose text [`Shader::source`] puts before
+            /// [`Shader::file`]'s, if any.
+            pub fn prelude(self) -> Option<&'static str> {
+                match self { $(Shader::$v => None $(.or(Some($prelude)))?),* }
             }
 
             /// Optional device features the source needs to compile at all. Kernels that use
@@ -95,8 +106,8 @@ shader_table! {
     Optim => "optim.wgsl", PLAIN;
     Scan => "scan.wgsl", PLAIN;
     Voxel => "voxel.wgsl", PLAIN;
-    Neighbors => "neighbors.wgsl", PLAIN;
-    NeighborsSubgroup => "neighbors_subgroup.wgsl", Needs { subgroups: true, ..PLAIN };
+    Neighbors => "neighbors.wgsl" after "neighbors_common.wgsl", PLAIN;
+    NeighborsSubgroup => "neighbors_subgroup.wgsl" after "neighbors_common.wgsl", Needs { subgroups: true, ..PLAIN };
     Kpconv => "kpconv.wgsl", PLAIN;
     Attention => "attention.wgsl", PLAIN;
     AttentionFused => "attention_fused.wgsl", Needs { subgroups: true, ..PLAIN };

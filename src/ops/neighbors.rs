@@ -1,6 +1,7 @@
-//! Radius neighbours on the device (`shaders/neighbors.wgsl`): for each query, the supports of
-//! its cloud with `d < r`, nearest first (ties by index), truncated to a limit and padded with
-//! the shadow index. The CPU reference is [`crate::cpu::neighbors`].
+//! Radius neighbours on the device (`shaders/neighbors.wgsl`, after the bindings and row
+//! building it shares with the subgroup kernel in `shaders/neighbors_common.wgsl`): for each
+//! query, the supports of its cloud with `d < r`, nearest first (ties by index), truncated to
+//! a limit and padded with the shadow index. The CPU reference is [`crate::cpu::neighbors`].
 //!
 //! Two kernels give the same rows bit for bit (SPEC.md section 9): [`Variant::Subgroup`] for CPU
 //! adapters with subgroups of 8 (the lanes of a subgroup are neighbouring queries and share
@@ -33,13 +34,13 @@ const W: Access = Access::ReadWrite;
 const QUERY: Kernel = Kernel {
     shader: Shader::Neighbors,
     entry: "radius_query",
-    bindings: &[U, R, R, R, R, R, R, R, R, R, R, R, W, W, W, R],
+    bindings: &[U, R, R, R, R, R, R, R, R, R, W, W, W, R],
     workgroup: 64,
 };
 const QUERY_SUBGROUP: Kernel = Kernel {
     shader: Shader::NeighborsSubgroup,
     entry: "radius_query_subgroup",
-    bindings: &[U, R, R, R, R, R, R, R, R, R, R, R, W, W, W, R],
+    bindings: &[U, R, R, R, R, R, R, R, R, R, W, W, W, R],
     workgroup: 64,
 };
 
@@ -95,17 +96,17 @@ impl Variant {
     /// The variant [`search_grid`] uses for one search (unless forced). The subgroup kernel
     /// pays where the lanes of a subgroup are neighbouring queries: `cell_order` self searches
     /// (the queries are the supports and the matrix fits one binding, so they are taken in the
-    /// supports' cell order) and rows of one (upsampling: queries in voxel order, as the
-    /// pyramid's levels are, in cells of twice the radius). Otherwise the queries come in
-    /// their own order: pool searches (coarse queries, a finer level's cells) spread a subgroup
-    /// over many cells and were slower with it on llvmpipe, and queries in random order were
-    /// about 3x slower (BENCHMARKS.md), so they keep the portable kernel.
-    pub fn for_search(gpu: &Gpu, cell_order: bool, limit: usize) -> Variant {
+    /// supports' cell order). Otherwise the queries come in their own order and the portable
+    /// kernel was faster on llvmpipe (BENCHMARKS.md): pool searches (coarse queries, a finer
+    /// level's cells) spread a subgroup over many cells, upsampling (rows of one: nothing to
+    /// sort, so the shared loads are most of what the subgroup kernel saves, and one load per
+    /// candidate left little to save) and queries in random order (about 3x slower).
+    pub fn for_search(gpu: &Gpu, cell_order: bool) -> Variant {
         if let Some(v) = Variant::forced(gpu) {
             return v;
         }
         match Variant::best(gpu) {
-            Variant::Subgroup if cell_order || limit <= 1 => Variant::Subgroup,
+            Variant::Subgroup if cell_order => Variant::Subgroup,
             _ => Variant::Portable,
         }
     }
@@ -192,7 +193,7 @@ fn rows(t: &Tensor, c: Chunk, limit: usize) -> Bind<'_> {
 #[derive(Clone, Debug)]
 pub struct SupportGrid {
     cells: Cells,
-    /// `[3 * cap]` support coordinates in cell order.
+    /// `[4 * cap]` u32 per support in cell order: the bits of x, y, z and its index.
     sorted: Tensor,
     /// `[3 * clouds]` first run, end run, end point per cloud.
     cloud_runs: Tensor,
@@ -255,7 +256,7 @@ pub fn support_grid(r: &mut Recorder<'_>, supports: &Points, radius: f32) -> Res
         clouds: supports.clouds as u32,
         _pad: [0; 2],
     };
-    let sorted = gpu.zeros(&[3 * supports.cap.max(1)], DType::F32)?;
+    let sorted = gpu.zeros(&[4 * supports.cap.max(1)], DType::U32)?;
     r.dispatch(
         &SORT_POINTS,
         &[],
@@ -303,7 +304,7 @@ pub fn radius_search(
     limit: usize,
 ) -> Result<Neighbors> {
     let ordered = cell_order(r.gpu(), queries, supports, limit);
-    let variant = Variant::for_search(r.gpu(), ordered, limit);
+    let variant = Variant::for_search(r.gpu(), ordered);
     radius_search_with(r, queries, supports, radius, limit, variant)
 }
 
@@ -330,7 +331,7 @@ pub fn search_grid(
     limit: usize,
 ) -> Result<Neighbors> {
     let ordered = cell_order(r.gpu(), queries, supports, limit);
-    let variant = Variant::for_search(r.gpu(), ordered, limit);
+    let variant = Variant::for_search(r.gpu(), ordered);
     search_grid_with(r, queries, supports, grid, limit, variant)
 }
 
@@ -414,9 +415,7 @@ pub fn search_grid_with(
                 queries.xyz.bind(),
                 queries.cloud.bind(),
                 supports.count.bind(),
-                supports.xyz.bind(),
                 cells.grid.bind(),
-                cells.order.bind(),
                 cells.start.bind(),
                 cells.key.bind(),
                 sorted.bind(),
