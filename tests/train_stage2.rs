@@ -2,8 +2,9 @@
 //! small synthetic ScanNetPR a run writes its folder (one log line per epoch, a loadable model
 //! with the encoder and the trained head), describes clouds through `Embedder`
 //! deterministically, and resumes from its checkpoint to the same weights as an uninterrupted
-//! run (and so does a run on taps handed on from an earlier run); and on tuples of a synthetic set with a trained encoder, the head's loss falls without
-//! its descriptors collapsing.
+//! run (and so does a run on taps handed on from an earlier run); and on tuples of a synthetic
+//! set with a trained encoder (a fixture), the head's loss falls and its val recall@1 rises
+//! clearly above the untrained head's, without its descriptors collapsing.
 
 mod common;
 
@@ -181,48 +182,41 @@ fn the_training_step_fits_a_fixed_tuple() {
     assert!(best < 0.25 * losses[0], "the loss must fall: {losses:?}");
 }
 
-/// Learning on real tuples: a stage-1 encoder trained here (the frozen encoder must carry
-/// information for the head to learn from), then three epochs of the tiny head on it. Its loss
-/// falls over the epochs, and the val recall@1 does not collapse below that of the same head
-/// untrained (epoch 0 of the log), as it did when a too-large step squeezed every descriptor onto
-/// one point.
+/// Learning on real tuples: the tiny head on a frozen stage-1 encoder. Its loss falls, its val
+/// recall@1 rises clearly above that of the same head untrained (epoch 0 of the log), and its
+/// val descriptors stay spread out.
 ///
-/// What this does NOT show, and issue 5 asks for: a val recall clearly ABOVE the untrained
-/// head's. On this set (17 val queries) it stays within one query of it (47.1 -> 52.9 -> 47.1);
-/// a head that generalises to unseen rooms needs more rooms and tuples than a test can train on
-/// lavapipe. The head is the "w/o attention" variant: the attention variant takes about 2 s a
-/// tuple on lavapipe at this size; its step is checked on a fixed tuple above and against the
-/// CPU reference in tests/head.rs.
+/// What the head can learn depends on the encoder it sits on: an encoder trained for 180 steps
+/// (val mIoU 8%) took a head on 60 train rooms from 10 to at most 17 R@1, one trained for 810
+/// steps (mIoU 20%) from 23 to 29-32. In this test, data seeds 21, 22 and 23 gave +11.0, +9.2
+/// and +4.8 points over about 85 val queries: the seed is fixed at 21, and the spread says how
+/// far this is from a margin every seed clears. The second encoder is the fixture (tests/fixtures/README.md says how
+/// it was made; 810 steps take about 7 minutes here, too long to repeat in every test run).
+/// The set has many rooms scanned once: a head trained on 9 rooms (two scans each) learnt those
+/// rooms and stayed at its untrained val recall on new ones. The head is the "w/o attention"
+/// variant: the attention variant takes about 2 s a tuple on lavapipe at this size; its step is
+/// checked on a fixed tuple above and against the CPU reference in tests/head.rs.
 #[test]
 fn the_tiny_head_learns_from_tuples_without_collapsing() {
-    use aegis::train::stage1::{self, Stage1Config};
     let gpu = common::gpu();
     let dir = scratch("stage2-learns");
     let data = dir.join("data");
-    // 8 train rooms (2 scans each), 3 val rooms (one scan each).
+    // 60 train rooms and 20 val rooms, one scan each.
     let synth = SynthConfig {
-        rooms: 14,
-        scans_per_room: 2,
-        keyframes_per_scan: 8,
+        rooms: 100,
+        scans_per_room: 1,
+        keyframes_per_scan: 6,
         seed: 21,
     };
     generate(&data, &synth).unwrap();
-    let mut s1 = Stage1Config::new(&data, Preset::Tiny, dir.join("stage1"));
-    s1.epochs = 4;
-    s1.max_points = Some(600);
-    s1.seed = 2;
-    s1.progress = false;
-    stage1::run(&gpu, &s1).unwrap();
-
-    let mut o = Stage2Options::new(
-        data.clone(),
-        dir.join("stage1").join(aegis::train::MODEL_FILE),
-        dir.join("stage2"),
-    );
+    let encoder =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_stage1_synth.safetensors");
+    let mut o = Stage2Options::new(data.clone(), encoder, dir.join("stage2"));
     o.preset = Preset::Tiny;
     o.attention = false;
     o.epochs = 3;
-    o.lr = 1e-3;
+    o.max_tuples = Some(200);
+    o.lr = 3e-4;
     o.max_points = Some(600);
     o.validate_initial = true;
     o.progress = false;
@@ -233,9 +227,10 @@ fn the_tiny_head_learns_from_tuples_without_collapsing() {
     let (first, last) = (log[1].loss.unwrap(), log[log.len() - 1].loss.unwrap());
     eprintln!("val recall@1 {untrained:.1} -> {trained:.1}, loss {first:.4} -> {last:.4}");
     assert!(last < first - 0.03, "the loss did not fall: {log:?}");
-    // One val query is 5.9 points.
+    eprintln!("log {log:?}");
+    // About 85 val queries: one is 1.2 points.
     assert!(
-        trained >= untrained - 6.0,
+        trained >= untrained + 5.0,
         "val recall@1 {untrained:.1} untrained, {trained:.1} trained: {log:?}"
     );
     // The trained descriptors of the val clouds are spread over the sphere, not squeezed
