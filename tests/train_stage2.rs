@@ -188,10 +188,11 @@ fn the_training_step_fits_a_fixed_tuple() {
 ///
 /// What the head can learn depends on the encoder it sits on: an encoder trained for 180 steps
 /// (val mIoU 8%) took a head on 60 train rooms from 10 to at most 17 R@1, one trained for 810
-/// steps (mIoU 20%) from 23 to 29-32. In this test, data seeds 21, 22 and 23 gave +11.0, +9.2
-/// and +4.8 points over about 85 val queries: the seed is fixed at 21, and the spread says how
-/// far this is from a margin every seed clears. The second encoder is the fixture (tests/fixtures/README.md says how
-/// it was made; 810 steps take about 7 minutes here, too long to repeat in every test run).
+/// steps (mIoU 20%) from 23 to 29-32. The second is the fixture (tests/fixtures/README.md says
+/// how it was made; 810 steps take about 7 minutes here, too long to repeat in every test run).
+/// In this test, data seeds 21, 22 and 23 gave +11.0, +9.2 and +4.8 points over about 85 val
+/// queries: the seed is fixed at 21, and the spread says how far this is from a margin every
+/// seed clears.
 /// The set has many rooms scanned once: a head trained on 9 rooms (two scans each) learnt those
 /// rooms and stayed at its untrained val recall on new ones. The head is the "w/o attention"
 /// variant: the attention variant takes about 2 s a tuple on lavapipe at this size; its step is
