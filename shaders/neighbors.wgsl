@@ -2,16 +2,19 @@
 // query visits the 27 cells around it as 9 rows of three consecutive cells, each one
 // contiguous range of sorted supports, found by two loads from a dense per-cloud cell table
 // when the host bounded the grid (cell_table), else by one binary search over the runs; the
-// work is O(neighbours), not O(N). Also the helpers of the search (supports in cell order,
+// work is O(neighbours), not O(N). nearest_query is the nearest-only search of upsampling,
+// which skips the cells that cannot hold a nearer support. Also the helpers of the search (supports in cell order,
 // the cell table, per-cloud run ranges) and the inversion of neighbour matrices.
 
 // One query of the portable search: its index, its cloud, its point, its cloud's grid size,
-// its cell, and its cloud's runs (first run, end run, end point).
+// its position in cell units from the grid's origin and its cell, and its cloud's runs (first
+// run, end run, end point).
 struct Query {
     i: u32,
     c: u32,
     q: vec3<f32>,
     n: vec3<i32>,
+    u: vec3<f32>,
     cell: vec3<i32>,
     runs: vec3<u32>,
 }
@@ -24,7 +27,10 @@ fn query_of(i: u32) -> Query {
     k.q = vec3<f32>(q_points[3u * i], q_points[3u * i + 1u], q_points[3u * i + 2u]);
     k.n = vec3<i32>(i32(s_grid[g + 3u]), i32(s_grid[g + 4u]), i32(s_grid[g + 5u]));
     let origin = vec3<f32>(bitcast<f32>(s_grid[g]), bitcast<f32>(s_grid[g + 1u]), bitcast<f32>(s_grid[g + 2u]));
-    k.cell = vec3<i32>(floor((k.q - origin) * p.inv_r));
+    // The same expression as the binning's (voxel.wgsl), so the query's cell is the one its
+    // own point would have.
+    k.u = (k.q - origin) * p.inv_r;
+    k.cell = vec3<i32>(floor(k.u));
     k.runs = vec3<u32>(cloud_runs[3u * k.c], cloud_runs[3u * k.c + 1u], cloud_runs[3u * k.c + 2u]);
     return k;
 }
@@ -32,10 +38,16 @@ fn query_of(i: u32) -> Query {
 // The sorted supports of row (dy, dz) of the query's 3x3x3 block of cells: the three cells
 // x-1..x+1 have consecutive keys, so they are one range (empty outside the grid).
 fn block_row(k: Query, dy: i32, dz: i32) -> vec2<u32> {
+    return row_cells(k, dy, dz, k.cell.x - 1, k.cell.x + 1);
+}
+
+// The sorted supports of the cells xa..xb (clamped to the grid) of row (dy, dz) of the
+// query's block: one range (empty outside the grid).
+fn row_cells(k: Query, dy: i32, dz: i32, xa: i32, xb: i32) -> vec2<u32> {
     let vy = k.cell.y + dy;
     let vz = k.cell.z + dz;
-    let x0 = max(k.cell.x - 1, 0);
-    let x1 = min(k.cell.x + 1, k.n.x - 1);
+    let x0 = max(xa, 0);
+    let x1 = min(xb, k.n.x - 1);
     if vy < 0 || vz < 0 || vy >= k.n.y || vz >= k.n.z || x0 > x1 {
         return vec2<u32>(0u, 0u);
     }
@@ -107,6 +119,89 @@ fn search_rows(k: Query, base: u32, shadow: u32) {
         }
     }
     write_row(&st, k.i, base, shadow);
+}
+
+// The nearest support found so far: squared distance and index.
+struct Best {
+    d: f32,
+    i: u32,
+}
+
+// The nearest of `b` and the sorted supports [range.x, range.y) (ties by index).
+fn nearer(range: vec2<u32>, q: vec3<f32>, b: Best) -> Best {
+    var best = b;
+    for (var t = range.x; t < range.y; t++) {
+        let cand = s_sorted[t];
+        let d = bitcast<vec3<f32>>(cand.xyz) - q;
+        let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
+        if d2 < best.d || (d2 == best.d && cand.w < best.i) {
+            best = Best(d2, cand.w);
+        }
+    }
+    return best;
+}
+
+// A cell is skipped only when its box is farther than the best distance by more than
+// rounding: the query's position in the cell loses NEAR_SLACK cells (plus a share of its
+// distance from the origin, in cells) towards each face, and squared distances compare with a
+// relative margin. Exactness only needs the bound to be a lower bound; its slack costs
+// nothing measurable.
+const NEAR_SLACK: f32 = 1.0e-3;
+const NEAR_REL: f32 = 1.0e-5;
+
+// Squared gap from the query to the cells at offset o (-1, 0, 1) on one axis.
+fn axis_gap2(lo2: f32, hi2: f32, o: i32) -> f32 {
+    return select(select(0.0, hi2, o > 0), lo2, o < 0);
+}
+
+// Nearest-only search (upsampling): the nearest support with d2 < r^2 (ties by index) or the
+// shadow, and a count of 1 or 0. Counting every support within r (search_nearest) walks all
+// 27 cells; here the query's own row of three cells comes first (one range), and any other
+// row, or outer x cell of it, whose box is farther than the best support so far is never
+// walked: at levels 0-1 a cell is 2.5 coarse grid steps, so most queries walk one or two rows.
+// (The own cell alone first, then its x neighbours when needed, was slower on llvmpipe: the
+// eight lanes of a SIMD group pay for every range any of them walks; BENCHMARKS.md.) The
+// radius may be below the grid's cell side (1 / inv_r): the 27 cells still hold every support
+// within r.
+fn search_nearest_only(k: Query, base: u32, shadow: u32) {
+    var best = Best(p.radius2, 0u);
+    if k.n.x > 0 {
+        let side = 1.0 / p.inv_r;
+        let f = k.u - floor(k.u);
+        let far = max(abs(k.u.x), max(abs(k.u.y), abs(k.u.z)));
+        let slack = NEAR_SLACK + NEAR_REL * far;
+        let lo = max(f - slack, vec3<f32>(0.0)) * side;
+        let hi = max(1.0 - f - slack, vec3<f32>(0.0)) * side;
+        let lo2 = lo * lo;
+        let hi2 = hi * hi;
+        best = nearer(block_row(k, 0, 0), k.q, best);
+        for (var dz = -1; dz <= 1; dz++) {
+            for (var dy = -1; dy <= 1; dy++) {
+                let gyz = axis_gap2(lo2.y, hi2.y, dy) + axis_gap2(lo2.z, hi2.z, dz);
+                let reach = best.d * (1.0 + NEAR_REL);
+                if (dy == 0 && dz == 0) || gyz > reach {
+                    continue;
+                }
+                let xa = k.cell.x - select(0, 1, gyz + lo2.x <= reach);
+                let xb = k.cell.x + select(0, 1, gyz + hi2.x <= reach);
+                best = nearer(row_cells(k, dy, dz, xa, xb), k.q, best);
+            }
+        }
+    }
+    let found = best.d < p.radius2;
+    out_index[base] = select(shadow, best.i, found);
+    out_count[k.i] = select(0u, 1u, found);
+}
+
+// One invocation per query point: the nearest-only search (rows of one, counts 0 or 1).
+@compute @workgroup_size(WG)
+fn nearest_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let local = gid.x + gid.y * nwg.x * WG;
+    let i = p.q_base + local;
+    if local >= p.q_len || i >= min(q_count[0], p.q_cap) {
+        return;
+    }
+    search_nearest_only(query_of(i), local, s_count[0]);
 }
 
 // One invocation per query point.

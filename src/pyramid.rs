@@ -40,7 +40,7 @@ pub struct HostNeighbors {
     pub stride: usize,
     /// Support indices.
     pub index: Vec<u32>,
-    /// Neighbours per query before truncation.
+    /// Neighbours per query before truncation (0 or 1 for nearest-only upsampling).
     pub count: Vec<u32>,
     /// Matrix width per cloud.
     pub width: Vec<usize>,
@@ -58,7 +58,9 @@ pub struct HostLevel {
     /// Pool neighbours: for each point of the next level, points of this level (not on the last).
     pub pools: Option<HostNeighbors>,
     /// Upsampling: for each point of this level, the nearest point of the next level within
-    /// twice the pool radius, or the shadow index (stride 1; not on the last level).
+    /// twice the pool radius, or the shadow index (stride 1; not on the last level). Its
+    /// `count` is 1 where a row has a neighbour and 0 for a shadow row (a nearest-only search
+    /// does not count the others).
     pub upsamples: Option<HostNeighbors>,
 }
 

@@ -2,12 +2,16 @@
 //! index), truncation, shadow padding, counts before truncation; batches never cross clouds.
 //! Every case runs with each search kernel the device offers (subgroup and portable), with and
 //! without the host-known extent, and self searches also with the queries being the supports'
-//! own tensors (the subgroup kernel then takes the queries in cell order).
+//! own tensors (the subgroup kernel then takes the queries in cell order). The nearest-only
+//! search of upsampling (rows of one, counts 0 or 1) against its own reference, also on grids
+//! coarser than its radius and on lattices full of exact ties across cell faces.
 
 mod common;
 
-use aegis::cpu::neighbors::radius_neighbors;
-use aegis::ops::neighbors::{radius_search, radius_search_with, Variant};
+use aegis::cpu::neighbors::{nearest_neighbors, radius_neighbors};
+use aegis::ops::neighbors::{
+    nearest_grid, radius_search, radius_search_with, support_grid, Variant,
+};
 use aegis::ops::voxel::{check_grids, Points};
 use aegis::rng::Rng;
 use aegis::Gpu;
@@ -218,4 +222,95 @@ fn inverted_lists_group_positions_by_support() {
         let shadows = index.iter().filter(|&&i| i as usize >= ns).count();
         assert_eq!(start[ns] as usize, index.len() - shadows);
     }
+}
+
+/// The nearest-only search on the device against [`nearest_neighbors`], exactly, with the
+/// supports binned at `grid_r` >= `r`, with and without the host-known extent. The reference
+/// itself is the first column of the radius search, with counts cut to 0/1.
+fn check_nearest(
+    gpu: &Gpu,
+    q: &[[f32; 3]],
+    ql: &[usize],
+    s: &[[f32; 3]],
+    sl: &[usize],
+    r: f32,
+    grid_r: f32,
+) {
+    let want = nearest_neighbors(q, ql, s, sl, r);
+    let full = radius_neighbors(q, ql, s, sl, r, 1);
+    assert_eq!(want.index, full.index, "reference: nearest first");
+    let cut: Vec<u32> = full.count.iter().map(|&c| c.min(1)).collect();
+    assert_eq!(want.count, cut, "reference: counts 0 or 1");
+    for known in [true, false] {
+        let mut qp = Points::upload(gpu, q, ql).unwrap();
+        let mut sp = Points::upload(gpu, s, sl).unwrap();
+        if !known {
+            qp.extent = None;
+            sp.extent = None;
+        }
+        let mut rec = gpu.recorder("nearest test");
+        let grid = support_grid(&mut rec, &sp, grid_r).unwrap();
+        let nb = nearest_grid(&mut rec, &qp, &sp, &grid, r).unwrap();
+        rec.submit().unwrap();
+        check_grids(gpu, &nb.grid, grid_r).unwrap();
+        let what = format!("r {r}, grid {grid_r}, extent known: {known}");
+        assert_eq!(nb.width, 1);
+        let count: Vec<u32> = gpu.read(&nb.count).unwrap();
+        assert_eq!(&count[..q.len()], want.count.as_slice(), "counts ({what})");
+        let index: Vec<u32> = gpu.read(&nb.index).unwrap();
+        assert_eq!(&index[..q.len()], want.index.as_slice(), "indices ({what})");
+    }
+}
+
+#[test]
+fn nearest_only_matches_cpu() {
+    // Upsample-style: fine queries (also outside the coarse box), coarse supports, a batch of
+    // two, awkward sizes, and a cloud without supports.
+    let gpu = common::gpu();
+    let mut rng = Rng::new(28);
+    let (fl, cl) = ([1500, 7, 700], [90, 1, 40]);
+    let fine = cloud(&mut rng, &fl, 1.0);
+    let coarse = cloud(&mut rng, &cl, 0.8);
+    for (r, grid_r) in [(0.2, 0.2), (0.4, 0.4), (0.15, 0.55)] {
+        check_nearest(&gpu, &fine, &fl, &coarse, &cl, r, grid_r);
+    }
+    check_nearest(&gpu, &fine, &fl, &coarse[..91], &[90, 1, 0], 0.3, 0.3);
+    // Self search: every query finds itself.
+    check_nearest(&gpu, &coarse, &cl, &coarse, &cl, 0.1, 0.1);
+}
+
+/// Queries and supports on lattices of binary fractions: distances are exact, so many
+/// supports tie at the nearest distance, in different cells (the skipped cells must not
+/// hide a tie with a smaller index); support indices in random order; duplicates.
+#[test]
+fn nearest_only_ties_across_cells() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(29);
+    let mut supports: Vec<[f32; 3]> = Vec::new();
+    for x in 0..12 {
+        for y in 0..12 {
+            for z in 0..3 {
+                supports.push([x as f32 * 0.125, y as f32 * 0.125, z as f32 * 0.125]);
+            }
+        }
+    }
+    supports.extend_from_within(..40);
+    rng.shuffle(&mut supports);
+    // Steps of half the supports' spacing, a little past the lattice on every side.
+    let mut step = |n: usize| rng.below(n) as f32 * 0.0625 - 0.0625;
+    let queries: Vec<[f32; 3]> = (0..700).map(|_| [step(26), step(26), step(8)]).collect();
+    let (nq, ns) = (queries.len(), supports.len());
+    for (r, grid_r) in [(0.25, 0.25), (0.3, 0.3), (0.125, 0.5), (0.0625, 0.25)] {
+        check_nearest(&gpu, &queries, &[nq], &supports, &[ns], r, grid_r);
+    }
+}
+
+#[test]
+fn nearest_only_radius_above_the_grid_is_an_error() {
+    let gpu = common::gpu();
+    let pts = Points::upload(&gpu, &[[0.0; 3]], &[1]).unwrap();
+    let mut rec = gpu.recorder("nearest radius");
+    let grid = support_grid(&mut rec, &pts, 0.1).unwrap();
+    let err = nearest_grid(&mut rec, &pts, &pts, &grid, 0.2).unwrap_err();
+    assert!(err.to_string().contains("cell side"), "{err}");
 }

@@ -1,6 +1,6 @@
 //! The whole input pyramid on the CPU: the reference of [`crate::ops::pyramid`].
 
-use crate::cpu::neighbors::radius_neighbors;
+use crate::cpu::neighbors::{nearest_neighbors, radius_neighbors};
 use crate::cpu::voxel::grid_subsample_batch;
 use crate::pyramid::{widths, HostLevel, HostNeighbors, HostPyramid, PyramidSpec, LEVELS};
 
@@ -49,7 +49,7 @@ pub fn with_points(
         let (pools, upsamples) = if l + 1 < LEVELS {
             let (c, clen) = &pts[l + 1];
             let pool = radius_neighbors(c, clen, p, len, spec.radius[l], limits[l]);
-            let up = radius_neighbors(p, len, c, clen, 2.0 * spec.radius[l], 1);
+            let up = nearest_neighbors(p, len, c, clen, 2.0 * spec.radius[l]);
             (Some(host(pool, clen)), Some(host(up, len)))
         } else {
             (None, None)

@@ -7,6 +7,10 @@
 //! adapters with subgroups of 8 (the lanes of a subgroup are neighbouring queries and share
 //! every candidate they load by `subgroupBroadcast`), [`Variant::Portable`] (one invocation per
 //! query, on its own) for GPUs and devices without subgroups.
+//!
+//! [`nearest_grid`] is the nearest-only search of upsampling (the portable file's
+//! `nearest_query`): rows of one whose count is only 0 or 1, so it skips every cell farther than
+//! the best support found so far (the reference is [`crate::cpu::neighbors::nearest_neighbors`]).
 
 use crate::gpu::{Access, Bind, Chunk, DType, Gpu, Kernel, Recorder, Shader, Tensor};
 use crate::ops::voxel::{bin, cells_bound, Cells, Points};
@@ -34,6 +38,12 @@ const W: Access = Access::ReadWrite;
 const QUERY: Kernel = Kernel {
     shader: Shader::Neighbors,
     entry: "radius_query",
+    bindings: &[U, R, R, R, R, R, R, R, R, R, W, W, W, R],
+    workgroup: 64,
+};
+const NEAREST: Kernel = Kernel {
+    shader: Shader::Neighbors,
+    entry: "nearest_query",
     bindings: &[U, R, R, R, R, R, R, R, R, R, W, W, W, R],
     workgroup: 64,
 };
@@ -100,7 +110,8 @@ impl Variant {
     /// kernel was faster on llvmpipe (BENCHMARKS.md): pool searches (coarse queries, a finer
     /// level's cells) spread a subgroup over many cells, upsampling (rows of one: nothing to
     /// sort, so the shared loads are most of what the subgroup kernel saves, and one load per
-    /// candidate left little to save) and queries in random order (about 3x slower).
+    /// candidate left little to save; the pyramid's upsampling now uses [`nearest_grid`]) and
+    /// queries in random order (about 3x slower).
     pub fn for_search(gpu: &Gpu, cell_order: bool) -> Variant {
         if let Some(v) = Variant::forced(gpu) {
             return v;
@@ -351,14 +362,93 @@ pub fn search_grid_with(
             r.gpu().adapter().name
         )));
     }
+    check_clouds(queries, supports, grid)?;
+    let kernel = match variant {
+        Variant::Subgroup => &QUERY_SUBGROUP,
+        Variant::Portable => &QUERY,
+    };
+    let search = Search {
+        kernel,
+        limit,
+        radius: grid.radius,
+        self_query: variant == Variant::Subgroup && same_points(queries, supports),
+    };
+    dispatch_search(r, queries, supports, grid, &search)
+}
+
+/// Record a nearest-only search (upsampling) of `queries` among `supports` already binned into
+/// `grid`: per query the nearest support of its cloud with `d < radius` (ties by index) or the
+/// shadow, as a matrix of width 1; `count` is 1 for a row with a neighbour, else 0 (the other
+/// supports within the radius are not counted, so cells that cannot hold a nearer support are
+/// skipped). `radius` may be below the grid's (its 27 cells still hold every candidate).
+pub fn nearest_grid(
+    r: &mut Recorder<'_>,
+    queries: &Points,
+    supports: &Points,
+    grid: &SupportGrid,
+    radius: f32,
+) -> Result<Neighbors> {
+    if !(radius > 0.0 && radius <= grid.radius) {
+        return Err(Error::Invalid(format!(
+            "nearest search: radius {radius} must be positive and at most the grid's cell side {}",
+            grid.radius
+        )));
+    }
+    check_clouds(queries, supports, grid)?;
+    let search = Search {
+        kernel: &NEAREST,
+        limit: 1,
+        radius,
+        self_query: false,
+    };
+    dispatch_search(r, queries, supports, grid, &search)
+}
+
+/// [`nearest_grid`] with the supports binned at `radius` first.
+pub fn nearest_search(
+    r: &mut Recorder<'_>,
+    queries: &Points,
+    supports: &Points,
+    radius: f32,
+) -> Result<Neighbors> {
+    let grid = support_grid(r, supports, radius)?;
+    nearest_grid(r, queries, supports, &grid, radius)
+}
+
+/// Queries and supports come in the same clouds, and the grid is the supports'.
+fn check_clouds(queries: &Points, supports: &Points, grid: &SupportGrid) -> Result<()> {
     if queries.clouds != supports.clouds || grid.clouds != supports.clouds {
         return Err(Error::Invalid(format!(
             "radius search: {} query clouds but {} support clouds",
             queries.clouds, supports.clouds
         )));
     }
+    Ok(())
+}
+
+/// One search's kernel and parameters (the rest comes from the points and the grid).
+struct Search {
+    kernel: &'static Kernel,
+    /// Row width (0: count only).
+    limit: usize,
+    /// Search radius (at most the grid's cell side).
+    radius: f32,
+    /// A self search of the subgroup kernel: it takes the queries in the supports' cell order
+    /// when the matrix is one chunk.
+    self_query: bool,
+}
+
+/// Record `search` over `grid`: the output tensors, then one dispatch per chunk of rows that
+/// fits a storage binding.
+fn dispatch_search(
+    r: &mut Recorder<'_>,
+    queries: &Points,
+    supports: &Points,
+    grid: &SupportGrid,
+    search: &Search,
+) -> Result<Neighbors> {
     let gpu = r.gpu();
-    let radius = grid.radius;
+    let limit = search.limit;
     let (cells, sorted, cloud_runs) = (&grid.cells, &grid.sorted, &grid.cloud_runs);
     let q_cap = queries.cap.max(1);
     let index = gpu.zeros(&[(q_cap * limit).max(1)], DType::U32)?;
@@ -372,42 +462,23 @@ pub fn search_grid_with(
             (&no_table, 0)
         }
     };
-    // Rows per dispatch: the whole matrix, or as many rows as one storage binding holds.
-    let chunks = if limit == 0 {
-        vec![Chunk {
-            start: 0,
-            len: queries.cap,
-        }]
-    } else {
-        gpu.chunks(queries.cap * limit, limit, 4)?
-            .into_iter()
-            .map(|c| Chunk {
-                start: c.start / limit,
-                len: c.len / limit,
-            })
-            .collect()
-    };
+    let chunks = row_chunks(gpu, queries.cap, limit)?;
     // The subgroup kernel takes self-search queries in the supports' cell order, so that a
     // subgroup's lanes are neighbouring queries; rows then land anywhere, so one chunk only.
-    let self_query =
-        variant == Variant::Subgroup && chunks.len() == 1 && same_points(queries, supports);
-    let kernel = match variant {
-        Variant::Subgroup => &QUERY_SUBGROUP,
-        Variant::Portable => &QUERY,
-    };
+    let self_query = search.self_query && chunks.len() == 1;
     for c in chunks {
         let p = Params {
             q_cap: queries.cap as u32,
             limit: limit as u32,
-            radius2: radius * radius,
-            inv_r: 1.0 / radius,
+            radius2: search.radius * search.radius,
+            inv_r: 1.0 / grid.radius,
             q_base: c.start as u32,
             q_len: c.len as u32,
             table_stride: table_stride as u32,
             self_query: self_query as u32,
         };
         r.dispatch(
-            kernel,
+            search.kernel,
             &[],
             &p,
             &[
@@ -434,6 +505,24 @@ pub fn search_grid_with(
         count,
         grid: cells.grid.clone(),
     })
+}
+
+/// Rows per dispatch: the whole matrix, or as many rows as one storage binding holds.
+fn row_chunks(gpu: &Gpu, rows: usize, limit: usize) -> Result<Vec<Chunk>> {
+    if limit == 0 {
+        return Ok(vec![Chunk {
+            start: 0,
+            len: rows,
+        }]);
+    }
+    Ok(gpu
+        .chunks(rows * limit, limit, 4)?
+        .into_iter()
+        .map(|c| Chunk {
+            start: c.start / limit,
+            len: c.len / limit,
+        })
+        .collect())
 }
 
 #[repr(C)]

@@ -4,7 +4,7 @@
 
 use crate::data::Cloud;
 use crate::gpu::{Gpu, Tensor};
-use crate::ops::neighbors::{radius_search, search_grid, support_grid, Neighbors};
+use crate::ops::neighbors::{nearest_grid, nearest_search, search_grid, support_grid, Neighbors};
 use crate::ops::voxel::{check_grids, grid_subsample, Points};
 use crate::pyramid::{widths, HostLevel, HostNeighbors, HostPyramid, Limits, PyramidSpec, LEVELS};
 use crate::rng::Rng;
@@ -31,7 +31,7 @@ pub struct DeviceLevel {
     pub neighbors: Neighbors,
     /// Pool neighbours to the next level.
     pub pools: Option<Neighbors>,
-    /// Nearest next-level point (stride 1).
+    /// Nearest next-level point (stride 1; counts 0 or 1: a nearest-only search).
     pub upsamples: Option<Neighbors>,
 }
 
@@ -166,7 +166,9 @@ fn record(
     }
     // Conv and pool neighbours of a level search its supports at the same radius: bin them
     // once. Upsampling l+1 -> l searches level l+1 within 2 r_l, which is r_{l+1} where the
-    // radius factor stays (levels 0 -> 1 of the paper's spec): that grid is reused too.
+    // radius factor stays (levels 0 -> 1 of the paper's spec): that grid is reused too. The
+    // other levels bin at 2 r_l: the next level's grid (cells of 6 dl) also holds the answer,
+    // but its larger cells made the nearest-only search 2x slower at level 1 (BENCHMARKS.md).
     let bins = (0..LEVELS)
         .map(|l| support_grid(&mut r, &points[l], spec.radius[l]))
         .collect::<Result<Vec<_>>>()?;
@@ -177,9 +179,9 @@ fn record(
             let pool = search_grid(&mut r, &points[l + 1], &points[l], &bins[l], limits[l])?;
             let up_radius = 2.0 * spec.radius[l];
             let up = if up_radius == spec.radius[l + 1] {
-                search_grid(&mut r, &points[l], &points[l + 1], &bins[l + 1], 1)?
+                nearest_grid(&mut r, &points[l], &points[l + 1], &bins[l + 1], up_radius)?
             } else {
-                let up = radius_search(&mut r, &points[l], &points[l + 1], up_radius, 1)?;
+                let up = nearest_search(&mut r, &points[l], &points[l + 1], up_radius)?;
                 grids.push((up.grid.clone(), up_radius));
                 up
             };
