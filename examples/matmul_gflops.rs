@@ -15,7 +15,7 @@ use aegis::rng::Rng;
 use aegis::{Gpu, Tensor};
 
 /// (m, k, n, A transposed, B transposed).
-const SHAPES: [(usize, usize, usize, Trans, Trans); 7] = [
+const SHAPES: [(usize, usize, usize, Trans, Trans); 12] = [
     (1024, 1024, 1024, Trans::No, Trans::No),
     (1024, 1024, 1024, Trans::No, Trans::Yes),
     (1024, 1024, 1024, Trans::Yes, Trans::No),
@@ -24,6 +24,14 @@ const SHAPES: [(usize, usize, usize, Trans, Trans); 7] = [
     // nn.Linear forward (x W^T) and its weight gradient (dy^T x) at the paper's width.
     (3300, 1024, 1024, Trans::No, Trans::Yes),
     (1024, 3300, 1024, Trans::Yes, Trans::No),
+    // The tiny preset's transformer layer at the demo's cap (484 tokens, width 128, heads of
+    // 32): one head's scores Q K^T, weights times V, dK = dS^T Q, then the in-projection and
+    // its weight gradient.
+    (484, 32, 484, Trans::No, Trans::Yes),
+    (484, 484, 32, Trans::No, Trans::No),
+    (484, 484, 32, Trans::Yes, Trans::No),
+    (484, 128, 384, Trans::No, Trans::Yes),
+    (384, 484, 128, Trans::Yes, Trans::No),
 ];
 
 fn random(gpu: &Gpu, rng: &mut Rng, shape: [usize; 2]) -> anyhow::Result<Tensor> {

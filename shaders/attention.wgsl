@@ -1,16 +1,17 @@
 // Multi-head self-attention, the parts that are not matrix products (those go through
-// ops::matmul): head slicing, the row softmax of one block of queries with its logsumexp and
-// the dropout mask, the backward's D_i = rowsum(dO_i * O_i), and the backward's element-wise
-// step from recomputed scores to dS. The host walks over blocks of queries so that no
-// tokens x tokens x heads matrix ever exists; a block's scores are [rows, N] for one head.
+// ops::matmul, batched over the heads on strided views of the packed projection): the row
+// softmax of one block of queries with its logsumexp and the dropout mask, the backward's
+// D_i = rowsum(dO_i * O_i), and the backward's element-wise step from recomputed scores to dS.
+// The host walks over blocks of queries so that no tokens x tokens x heads matrix ever exists;
+// a block's scores are [heads, rows, N], head after head.
 //
 // Dropout on the attention weights uses a counter-based hash of (seed, head, query i, key j),
 // so the backward regenerates the forward's mask without storing it (the host has a bit-exact
 // twin, ops::attention::AttnDropout::mask). Grids past 65,535 workgroups arrive 2-D.
 
 struct Params {
-    // copy_columns: rows, width, src_stride, src_offset, dst_stride, dst_offset
-    // softmax_rows / softmax_bwd: rows of the block, keys N, first query row0, head
+    // softmax_rows / softmax_bwd: rows of the block, keys N, first query row0, heads, row
+    // stride of the score block (N rounded up to whole vec4s)
     // delta_rows: tokens N, model width d, head width hd, heads
     u0: u32,
     u1: u32,
@@ -62,33 +63,21 @@ fn drop_scale(h: u32, i: u32, j: u32) -> f32 {
     return select(0.0, params.keep_scale, u >= params.threshold);
 }
 
-// One invocation copies one element of a strided 2-D slice:
-// dst[dst_offset + r * dst_stride + c] = src[src_offset + r * src_stride + c], c < width.
-// This cuts heads and query blocks out of the packed [N, 3d] projection and puts results back.
-@compute @workgroup_size(WG)
-fn copy_columns(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let t = linear_id(gid, nwg);
-    let width = params.u1;
-    if t >= params.u0 * width {
-        return;
-    }
-    let r = t / width;
-    let c = t % width;
-    dst[params.u5 + r * params.u4 + c] = src[params.u3 + r * params.u2 + c];
-}
-
-// One invocation turns one score row of the block (raw Q_i . K_j, [rows, N] in dst) into
-// attention weights times the dropout mask, and stores the row's logsumexp of the scaled scores
-// in out[head * N + row0 + i]. Two passes: an online max and sum, then the write.
+// One invocation turns one score row of the block (raw Q_i . K_j; row t = h * rows + i of the
+// [heads * rows, N] block in dst, rows u4 apart) into attention weights times the dropout mask, and stores the
+// row's logsumexp of the scaled scores in out[h * N + row0 + i]. Two passes: an online max and
+// sum, then the write.
 @compute @workgroup_size(WG)
 fn softmax_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear_id(gid, nwg);
+    let t = linear_id(gid, nwg);
     let rows = params.u0;
     let n = params.u1;
-    if i >= rows {
+    if t >= rows * params.u3 {
         return;
     }
-    let base = i * n;
+    let h = t / rows;
+    let i = t % rows;
+    let base = t * params.u4;
     var m = -3.0e38;
     var l = 0.0;
     for (var j = 0u; j < n; j++) {
@@ -101,7 +90,6 @@ fn softmax_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
         }
     }
     let q = params.u2 + i;
-    let h = params.u3;
     let inv = 1.0 / l;
     for (var j = 0u; j < n; j++) {
         let p = exp(dst[base + j] * params.scale - m) * inv;
@@ -131,26 +119,27 @@ fn delta_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     dst[t] = acc;
 }
 
-// One invocation per query row i of a block: with the recomputed raw scores s in dst and
-// dA' = dO_i . V_j in out, both [rows, N], logsumexp in src and D in aux (both [heads, N]), for
-// every key j:
+// One invocation per (head h, query row i) of a block, row t = h * rows + i: with the
+// recomputed raw scores s in dst and dA' = dO_i . V_j in out, both [heads * rows, N] with rows
+// u4 apart, logsumexp
+// in src and D in aux (both [heads, N]), for every key j:
 //   p = exp(s scale - lse_i), m = dropout scale,
 //   dst <- p m                       (the weights the forward applied, for dV = (P m)^T dO),
 //   out <- scale p (m dA' - D_i)     (dS of the raw scores, for dQ = dS K and dK = dS^T Q).
 // A row per invocation loads lse_i and D_i once and needs no index division per element.
 @compute @workgroup_size(WG)
 fn softmax_bwd(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear_id(gid, nwg);
+    let t = linear_id(gid, nwg);
     let rows = params.u0;
     let n = params.u1;
-    if i >= rows {
+    if t >= rows * params.u3 {
         return;
     }
-    let h = params.u3;
-    let q = params.u2 + i;
+    let h = t / rows;
+    let q = params.u2 + t % rows;
     let lse = src[h * n + q];
     let delta = aux[h * n + q];
-    let base = i * n;
+    let base = t * params.u4;
     for (var j = 0u; j < n; j++) {
         let p = exp(dst[base + j] * params.scale - lse);
         let m = drop_scale(h, q, j);

@@ -1,5 +1,8 @@
 // Portable matrix products (no optional feature): C[m, n] = op(A) op(B) (+ bias[n]) (+ beta * C).
 // TA = 1 means A is stored [k, m]; TB = 1 means B is stored [n, k]; everything is row-major.
+// Every operand is a strided view (row stride, first element), and one dispatch may compute a
+// batch of equally shaped products at fixed distances (the attention heads); a dense product is
+// the batch of one with strides k or m, n or k, and n.
 //
 // - matmul_tiled: the classic GPU kernel. A workgroup of 256 computes a 64 x 64 block of C
 //   through workgroup-memory tiles of 64 x 16; one invocation computes 4 x 4 outputs strided
@@ -18,9 +21,24 @@ struct Params {
     flags: u32,
     // C = product + beta * C when beta != 0 (C is not read otherwise, so poison never leaks)
     beta: f32,
+    // products in the batch (matmul_tiled: workgroup z; matmul_register: after the tiles)
+    batch: u32,
     _pad0: u32,
     _pad1: u32,
+    // Row strides of A, B and C as stored (k or m for A, n or k for B, n for C when dense).
+    lda: u32,
+    ldb: u32,
+    ldc: u32,
     _pad2: u32,
+    // First element of product 0 in A, B and C, and the distance to the next product's.
+    a_off: u32,
+    b_off: u32,
+    c_off: u32,
+    _pad3: u32,
+    a_batch: u32,
+    b_batch: u32,
+    c_batch: u32,
+    _pad4: u32,
 }
 
 override TA: u32 = 0u;
@@ -32,31 +50,40 @@ override TB: u32 = 0u;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 
-// op(A)[row, kk], zero outside the matrix.
-fn a_at(row: u32, kk: u32) -> f32 {
+// First elements of product p in A, B and C.
+fn bases(p: u32) -> vec3<u32> {
+    return vec3<u32>(
+        params.a_off + p * params.a_batch,
+        params.b_off + p * params.b_batch,
+        params.c_off + p * params.c_batch,
+    );
+}
+
+// op(A)[row, kk] of the product at `base`, zero outside the matrix.
+fn a_at(base: u32, row: u32, kk: u32) -> f32 {
     if row >= params.m || kk >= params.k {
         return 0.0;
     }
     if TA == 0u {
-        return a[row * params.k + kk];
+        return a[base + row * params.lda + kk];
     }
-    return a[kk * params.m + row];
+    return a[base + kk * params.lda + row];
 }
 
-// op(B)[kk, col], zero outside the matrix.
-fn b_at(kk: u32, col: u32) -> f32 {
+// op(B)[kk, col] of the product at `base`, zero outside the matrix.
+fn b_at(base: u32, kk: u32, col: u32) -> f32 {
     if kk >= params.k || col >= params.n {
         return 0.0;
     }
     if TB == 0u {
-        return b[kk * params.n + col];
+        return b[base + kk * params.ldb + col];
     }
-    return b[col * params.k + kk];
+    return b[base + col * params.ldb + kk];
 }
 
-// C[row, col] = v (+ bias) (+ beta * C), for an in-range element.
-fn store(row: u32, col: u32, v: f32) {
-    let i = row * params.n + col;
+// C[row, col] = v (+ bias) (+ beta * C) in the product at `base`, for an in-range element.
+fn store(base: u32, row: u32, col: u32, v: f32) {
+    let i = base + row * params.ldc + col;
     var y = v;
     if (params.flags & 1u) != 0u {
         y += bias[col];
@@ -68,13 +95,13 @@ fn store(row: u32, col: u32, v: f32) {
 }
 
 // The four columns cols of one row, the in-range ones only.
-fn put(row: u32, cols: vec4<u32>, v: vec4<f32>) {
+fn put(base: u32, row: u32, cols: vec4<u32>, v: vec4<f32>) {
     if row >= params.m {
         return;
     }
     for (var j = 0u; j < 4u; j++) {
         if cols[j] < params.n {
-            store(row, cols[j], v[j]);
+            store(base, row, cols[j], v[j]);
         }
     }
 }
@@ -88,7 +115,7 @@ var<workgroup> as_: array<f32, 1024>;
 var<workgroup> bs: array<f32, 1024>;
 
 // One invocation: C[row0 + ty + 16 i, col0 + tx + 16 j] for i, j in 0..4, where the workgroup
-// (wid.x, wid.y) owns the 64 x 64 block at (64 wid.y, 64 wid.x).
+// (wid.x, wid.y, wid.z) owns the 64 x 64 block at (64 wid.y, 64 wid.x) of product wid.z.
 @compute @workgroup_size(TILED_WG)
 fn matmul_tiled(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -96,6 +123,7 @@ fn matmul_tiled(
 ) {
     let row0 = wid.y * TILE;
     let col0 = wid.x * TILE;
+    let base = bases(wid.z);
     let tx = t % 16u;
     let ty = t / 16u;
     var acc: array<vec4<f32>, 4>;
@@ -112,14 +140,14 @@ fn matmul_tiled(
                 ar = e % TILE;
                 ak = e / TILE;
             }
-            as_[ak * TILE + ar] = a_at(row0 + ar, k0 + ak);
+            as_[ak * TILE + ar] = a_at(base.x, row0 + ar, k0 + ak);
             var bc = e % TILE;
             var bk = e / TILE;
             if TB != 0u {
                 bc = e / TK;
                 bk = e % TK;
             }
-            bs[bk * TILE + bc] = b_at(k0 + bk, col0 + bc);
+            bs[bk * TILE + bc] = b_at(base.y, k0 + bk, col0 + bc);
         }
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {
@@ -141,7 +169,7 @@ fn matmul_tiled(
             for (var j = 0u; j < 4u; j++) {
                 let col = col0 + tx + 16u * j;
                 if col < params.n {
-                    store(row, col, acc[i][j]);
+                    store(base.z, row, col, acc[i][j]);
                 }
             }
         }
@@ -151,10 +179,11 @@ fn matmul_tiled(
 const REG_WG: u32 = 64u;
 const REG_ROWS: u32 = 16u;
 
-// Rows r[0..4] of op(A) at the four k indices kq (unguarded): column i is row r[i].
-fn fetch_a(r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
+// Rows r[0..4] of op(A) at the four k indices kq (unguarded) of the product at `base`:
+// column i is row r[i].
+fn fetch_a(base: u32, r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
     if TA == 0u {
-        let s = r * params.k;
+        let s = vec4<u32>(base) + r * params.lda;
         return mat4x4<f32>(
             vec4<f32>(a[s.x + kq.x], a[s.x + kq.y], a[s.x + kq.z], a[s.x + kq.w]),
             vec4<f32>(a[s.y + kq.x], a[s.y + kq.y], a[s.y + kq.z], a[s.y + kq.w]),
@@ -162,7 +191,7 @@ fn fetch_a(r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
             vec4<f32>(a[s.w + kq.x], a[s.w + kq.y], a[s.w + kq.z], a[s.w + kq.w]),
         );
     }
-    let s = kq * params.m;
+    let s = vec4<u32>(base) + kq * params.lda;
     return transpose(mat4x4<f32>(
         vec4<f32>(a[s.x + r.x], a[s.x + r.y], a[s.x + r.z], a[s.x + r.w]),
         vec4<f32>(a[s.y + r.x], a[s.y + r.y], a[s.y + r.z], a[s.y + r.w]),
@@ -171,10 +200,11 @@ fn fetch_a(r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
     ));
 }
 
-// Columns cols[0..4] of op(B) at the four k indices kq (unguarded): column q is row kq[q].
-fn fetch_b(cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
+// Columns cols[0..4] of op(B) at the four k indices kq (unguarded) of the product at `base`:
+// column q is row kq[q].
+fn fetch_b(base: u32, cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
     if TB == 0u {
-        let s = kq * params.n;
+        let s = vec4<u32>(base) + kq * params.ldb;
         return mat4x4<f32>(
             vec4<f32>(b[s.x + cols.x], b[s.x + cols.y], b[s.x + cols.z], b[s.x + cols.w]),
             vec4<f32>(b[s.y + cols.x], b[s.y + cols.y], b[s.y + cols.z], b[s.y + cols.w]),
@@ -182,7 +212,7 @@ fn fetch_b(cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
             vec4<f32>(b[s.w + cols.x], b[s.w + cols.y], b[s.w + cols.z], b[s.w + cols.w]),
         );
     }
-    let s = cols * params.k;
+    let s = vec4<u32>(base) + cols * params.ldb;
     return transpose(mat4x4<f32>(
         vec4<f32>(b[s.x + kq.x], b[s.x + kq.y], b[s.x + kq.z], b[s.x + kq.w]),
         vec4<f32>(b[s.y + kq.x], b[s.y + kq.y], b[s.y + kq.z], b[s.y + kq.w]),
@@ -218,7 +248,8 @@ fn accumulate(
     (*acc)[15] += b * a3[3];
 }
 
-// One invocation: C[row0 .. row0 + 16, col0 .. col0 + 4]; invocations run along columns first.
+// One invocation: C[row0 .. row0 + 16, col0 .. col0 + 4] of one product; invocations run along
+// columns first, then rows, then the products of the batch.
 @compute @workgroup_size(REG_WG)
 fn matmul_register(
     @builtin(global_invocation_id) gid: vec3<u32>,
@@ -226,11 +257,14 @@ fn matmul_register(
 ) {
     let g = gid.x + gid.y * nwg.x * REG_WG;
     let col_tiles = (params.n + 3u) / 4u;
-    if g >= col_tiles * ((params.m + REG_ROWS - 1u) / REG_ROWS) {
+    let tiles = col_tiles * ((params.m + REG_ROWS - 1u) / REG_ROWS);
+    if g >= tiles * params.batch {
         return;
     }
-    let row0 = (g / col_tiles) * REG_ROWS;
-    let cols = vec4<u32>((g % col_tiles) * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let base = bases(g / tiles);
+    let tile = g % tiles;
+    let row0 = (tile / col_tiles) * REG_ROWS;
+    let cols = vec4<u32>((tile % col_tiles) * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
     // Out-of-range rows and columns load the last valid one; put() drops their results.
     let last = vec4<u32>(params.m - 1u);
     let q = vec4<u32>(0u, 1u, 2u, 3u);
@@ -244,37 +278,37 @@ fn matmul_register(
     let steps = params.k / 4u;
     for (var s = 0u; s < steps; s++) {
         let kq = vec4<u32>(s * 4u) + q;
-        accumulate(&acc, fetch_a(r0, kq), fetch_a(r1, kq), fetch_a(r2, kq), fetch_a(r3, kq), fetch_b(cl, kq));
+        accumulate(&acc, fetch_a(base.x, r0, kq), fetch_a(base.x, r1, kq), fetch_a(base.x, r2, kq), fetch_a(base.x, r3, kq), fetch_b(base.y, cl, kq));
     }
     if params.k % 4u != 0u {
         // Last partial step: clamp the k indices and zero the B rows past k.
         let kq = vec4<u32>(steps * 4u) + q;
         let live = vec4<f32>(kq < vec4<u32>(params.k));
-        var fb = fetch_b(cl, min(kq, vec4<u32>(params.k - 1u)));
+        var fb = fetch_b(base.y, cl, min(kq, vec4<u32>(params.k - 1u)));
         fb[0] *= live.x;
         fb[1] *= live.y;
         fb[2] *= live.z;
         fb[3] *= live.w;
         let kc = min(kq, vec4<u32>(params.k - 1u));
-        accumulate(&acc, fetch_a(r0, kc), fetch_a(r1, kc), fetch_a(r2, kc), fetch_a(r3, kc), fb);
+        accumulate(&acc, fetch_a(base.x, r0, kc), fetch_a(base.x, r1, kc), fetch_a(base.x, r2, kc), fetch_a(base.x, r3, kc), fb);
     }
 
-    put(row0 + 0u, cols, acc[0]);
-    put(row0 + 1u, cols, acc[1]);
-    put(row0 + 2u, cols, acc[2]);
-    put(row0 + 3u, cols, acc[3]);
-    put(row0 + 4u, cols, acc[4]);
-    put(row0 + 5u, cols, acc[5]);
-    put(row0 + 6u, cols, acc[6]);
-    put(row0 + 7u, cols, acc[7]);
-    put(row0 + 8u, cols, acc[8]);
-    put(row0 + 9u, cols, acc[9]);
-    put(row0 + 10u, cols, acc[10]);
-    put(row0 + 11u, cols, acc[11]);
-    put(row0 + 12u, cols, acc[12]);
-    put(row0 + 13u, cols, acc[13]);
-    put(row0 + 14u, cols, acc[14]);
-    put(row0 + 15u, cols, acc[15]);
+    put(base.z, row0 + 0u, cols, acc[0]);
+    put(base.z, row0 + 1u, cols, acc[1]);
+    put(base.z, row0 + 2u, cols, acc[2]);
+    put(base.z, row0 + 3u, cols, acc[3]);
+    put(base.z, row0 + 4u, cols, acc[4]);
+    put(base.z, row0 + 5u, cols, acc[5]);
+    put(base.z, row0 + 6u, cols, acc[6]);
+    put(base.z, row0 + 7u, cols, acc[7]);
+    put(base.z, row0 + 8u, cols, acc[8]);
+    put(base.z, row0 + 9u, cols, acc[9]);
+    put(base.z, row0 + 10u, cols, acc[10]);
+    put(base.z, row0 + 11u, cols, acc[11]);
+    put(base.z, row0 + 12u, cols, acc[12]);
+    put(base.z, row0 + 13u, cols, acc[13]);
+    put(base.z, row0 + 14u, cols, acc[14]);
+    put(base.z, row0 + 15u, cols, acc[15]);
 }
 
 struct SumParams {

@@ -6,15 +6,20 @@
 // component at a time, so loading distinct data and broadcasting it is what makes this fast
 // (SPEC.md section 9). No workgroup memory, no barriers.
 //
-// Two entry points: matmul_subgroup_vec4 reads both operands through array<vec4<f32>> views
+// Three entry points: matmul_subgroup_vec4 reads both operands through array<vec4<f32>> views
 // (8 vec4 loads a step instead of 32 scalar ones, each with its own index arithmetic and
-// bounds clamp: about 1.27x faster at 1024^3, BENCHMARKS.md); matmul_subgroup reads scalars
-// and takes any shape. The host picks the vec4 one only where its alignment conditions hold.
+// bounds clamp: about 1.27x faster at 1024^3, BENCHMARKS.md); matmul_subgroup_vec4_store also
+// writes C (and reads bias and the old C) as vec4s, 32 stores per lane and tile instead of 128,
+// which matters where k is short (a head's scores have k = 32: 64 vec4 loads against 128
+// scalar stores per lane); matmul_subgroup reads scalars and takes any shape. The host picks a
+// vec4 one only where its alignment conditions hold.
 //
 // The host picks this kernel only when the subgroup size is exactly 8 (llvmpipe at 256 bits)
 // and subgroups are consecutive runs of 8 invocations, so that one tile is one subgroup.
-// TA = 1 means A is stored [k, m]; TB = 1 means B is stored [n, k]. Grids past 65,535
-// workgroups arrive as 2-D and are linearised.
+// TA = 1 means A is stored [k, m]; TB = 1 means B is stored [n, k]. Every operand is a strided
+// view (row stride, first element) and one dispatch may compute a batch of equally shaped
+// products at fixed distances (the attention heads); dense products are the batch of one with
+// strides k or m, n or k, and n. Grids past 65,535 workgroups arrive as 2-D and are linearised.
 
 struct Params {
     m: u32,
@@ -24,9 +29,24 @@ struct Params {
     flags: u32,
     // C = product + beta * C when beta != 0 (C is not read otherwise, so poison never leaks)
     beta: f32,
+    // products in the batch: tile t of product b is linear tile b * tiles + t
+    batch: u32,
     _pad0: u32,
     _pad1: u32,
+    // Row strides of A, B and C as stored (k or m for A, n or k for B, n for C when dense).
+    lda: u32,
+    ldb: u32,
+    ldc: u32,
     _pad2: u32,
+    // First element of product 0 in A, B and C, and the distance to the next product's.
+    a_off: u32,
+    b_off: u32,
+    c_off: u32,
+    _pad3: u32,
+    a_batch: u32,
+    b_batch: u32,
+    c_batch: u32,
+    _pad4: u32,
 }
 
 const WG: u32 = 64u;
@@ -48,11 +68,15 @@ override TB: u32 = 0u;
 // these or the scalar views, never both at the same binding).
 @group(0) @binding(1) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
+// And C and the bias, for matmul_subgroup_vec4_store only.
+@group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> c4: array<vec4<f32>>;
 
-// Rows r[0..4] of op(A) at the four k indices kq: column i of the result is row r[i].
-fn fetch_a(r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
+// Rows r[0..4] of op(A) at the four k indices kq, from product base `base`: column i of the
+// result is row r[i].
+fn fetch_a(base: u32, r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
     if TA == 0u {
-        let s = r * params.k;
+        let s = vec4<u32>(base) + r * params.lda;
         return mat4x4<f32>(
             vec4<f32>(a[s.x + kq.x], a[s.x + kq.y], a[s.x + kq.z], a[s.x + kq.w]),
             vec4<f32>(a[s.y + kq.x], a[s.y + kq.y], a[s.y + kq.z], a[s.y + kq.w]),
@@ -61,7 +85,7 @@ fn fetch_a(r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
         );
     }
     // Stored [k, m]: each load runs along m, then the 4x4 block is transposed in registers.
-    let s = kq * params.m;
+    let s = vec4<u32>(base) + kq * params.lda;
     return transpose(mat4x4<f32>(
         vec4<f32>(a[s.x + r.x], a[s.x + r.y], a[s.x + r.z], a[s.x + r.w]),
         vec4<f32>(a[s.y + r.x], a[s.y + r.y], a[s.y + r.z], a[s.y + r.w]),
@@ -70,10 +94,11 @@ fn fetch_a(r: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
     ));
 }
 
-// Columns cols[0..4] of op(B) at the four k indices kq: column q of the result is row kq[q].
-fn fetch_b(cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
+// Columns cols[0..4] of op(B) at the four k indices kq, from product base `base`: column q of
+// the result is row kq[q].
+fn fetch_b(base: u32, cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
     if TB == 0u {
-        let s = kq * params.n;
+        let s = vec4<u32>(base) + kq * params.ldb;
         return mat4x4<f32>(
             vec4<f32>(b[s.x + cols.x], b[s.x + cols.y], b[s.x + cols.z], b[s.x + cols.w]),
             vec4<f32>(b[s.y + cols.x], b[s.y + cols.y], b[s.y + cols.z], b[s.y + cols.w]),
@@ -82,7 +107,7 @@ fn fetch_b(cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
         );
     }
     // Stored [n, k]: each load runs along k, then the block is transposed in registers.
-    let s = cols * params.k;
+    let s = vec4<u32>(base) + cols * params.ldb;
     return transpose(mat4x4<f32>(
         vec4<f32>(b[s.x + kq.x], b[s.x + kq.y], b[s.x + kq.z], b[s.x + kq.w]),
         vec4<f32>(b[s.y + kq.x], b[s.y + kq.y], b[s.y + kq.z], b[s.y + kq.w]),
@@ -91,39 +116,39 @@ fn fetch_b(cols: vec4<u32>, kq: vec4<u32>) -> mat4x4<f32> {
     ));
 }
 
-// fetch_a from the vec4 view: one vec4 load per row (TA = 0, needs k % 4 == 0, so kq is
-// 4 aligned in-range indices) or per k index (TA = 1, needs m % 4 == 0; r0 is the first of the
-// lane's 4 rows, a multiple of 4 clamped to m - 4).
-fn fetch_a4(r: vec4<u32>, r0: u32, kq: vec4<u32>) -> mat4x4<f32> {
+// fetch_a from the vec4 view, with base4 = base / 4: one vec4 load per row (TA = 0: the vec4
+// at kq.x, a multiple of 4) or per k index (TA = 1: r0 is the first of the lane's 4 rows, a
+// multiple of 4 clamped to the last whole vec4). See product4 for what the host checks.
+fn fetch_a4(base4: u32, r: vec4<u32>, r0: u32, kq: vec4<u32>) -> mat4x4<f32> {
     if TA == 0u {
-        let s = r * (params.k / 4u) + vec4<u32>(kq.x / 4u);
+        let s = r * (params.lda / 4u) + vec4<u32>(base4 + kq.x / 4u);
         return mat4x4<f32>(a4[s.x], a4[s.y], a4[s.z], a4[s.w]);
     }
-    let s = kq * (params.m / 4u) + vec4<u32>(r0 / 4u);
+    let s = kq * (params.lda / 4u) + vec4<u32>(base4 + r0 / 4u);
     return transpose(mat4x4<f32>(a4[s.x], a4[s.y], a4[s.z], a4[s.w]));
 }
 
-// fetch_b from the vec4 view: one vec4 load per k index (TB = 0, needs n % 4 == 0; c0 is the
-// first of the lane's 4 columns, a multiple of 4 clamped to n - 4) or per column (TB = 1,
-// needs k % 4 == 0).
-fn fetch_b4(cols: vec4<u32>, c0: u32, kq: vec4<u32>) -> mat4x4<f32> {
+// fetch_b from the vec4 view, with base4 = base / 4: one vec4 load per k index (TB = 0: c0 is
+// the first of the lane's 4 columns, a multiple of 4 clamped to the last whole vec4) or per
+// column (TB = 1: the vec4 at kq.x).
+fn fetch_b4(base4: u32, cols: vec4<u32>, c0: u32, kq: vec4<u32>) -> mat4x4<f32> {
     if TB == 0u {
-        let s = kq * (params.n / 4u) + vec4<u32>(c0 / 4u);
+        let s = kq * (params.ldb / 4u) + vec4<u32>(base4 + c0 / 4u);
         return mat4x4<f32>(b4[s.x], b4[s.y], b4[s.z], b4[s.w]);
     }
-    let s = cols * (params.k / 4u) + vec4<u32>(kq.x / 4u);
+    let s = cols * (params.ldb / 4u) + vec4<u32>(base4 + kq.x / 4u);
     return transpose(mat4x4<f32>(b4[s.x], b4[s.y], b4[s.z], b4[s.w]));
 }
 
-// C[row, cols] = v (+ bias) (+ beta * C), for the in-range elements only.
-fn put(row: u32, cols: vec4<u32>, v: vec4<f32>) {
+// C[row, cols] = v (+ bias) (+ beta * C) in the product at `base`, in-range elements only.
+fn put(base: u32, row: u32, cols: vec4<u32>, v: vec4<f32>) {
     if row >= params.m {
         return;
     }
     for (var j = 0u; j < 4u; j++) {
         let col = cols[j];
         if col < params.n {
-            let i = row * params.n + col;
+            let i = base + row * params.ldc + col;
             var y = v[j];
             if (params.flags & 1u) != 0u {
                 y += bias[col];
@@ -175,43 +200,111 @@ fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x
 }
 
 // The 32 rows of one tile, through put().
-fn store(row0: u32, cols: vec4<u32>, acc: ptr<function, array<vec4<f32>, 32>>) {
-    put(row0 + 0u, cols, (*acc)[0]);
-    put(row0 + 1u, cols, (*acc)[1]);
-    put(row0 + 2u, cols, (*acc)[2]);
-    put(row0 + 3u, cols, (*acc)[3]);
-    put(row0 + 4u, cols, (*acc)[4]);
-    put(row0 + 5u, cols, (*acc)[5]);
-    put(row0 + 6u, cols, (*acc)[6]);
-    put(row0 + 7u, cols, (*acc)[7]);
-    put(row0 + 8u, cols, (*acc)[8]);
-    put(row0 + 9u, cols, (*acc)[9]);
-    put(row0 + 10u, cols, (*acc)[10]);
-    put(row0 + 11u, cols, (*acc)[11]);
-    put(row0 + 12u, cols, (*acc)[12]);
-    put(row0 + 13u, cols, (*acc)[13]);
-    put(row0 + 14u, cols, (*acc)[14]);
-    put(row0 + 15u, cols, (*acc)[15]);
-    put(row0 + 16u, cols, (*acc)[16]);
-    put(row0 + 17u, cols, (*acc)[17]);
-    put(row0 + 18u, cols, (*acc)[18]);
-    put(row0 + 19u, cols, (*acc)[19]);
-    put(row0 + 20u, cols, (*acc)[20]);
-    put(row0 + 21u, cols, (*acc)[21]);
-    put(row0 + 22u, cols, (*acc)[22]);
-    put(row0 + 23u, cols, (*acc)[23]);
-    put(row0 + 24u, cols, (*acc)[24]);
-    put(row0 + 25u, cols, (*acc)[25]);
-    put(row0 + 26u, cols, (*acc)[26]);
-    put(row0 + 27u, cols, (*acc)[27]);
-    put(row0 + 28u, cols, (*acc)[28]);
-    put(row0 + 29u, cols, (*acc)[29]);
-    put(row0 + 30u, cols, (*acc)[30]);
-    put(row0 + 31u, cols, (*acc)[31]);
+fn store(base: u32, row0: u32, cols: vec4<u32>, acc: ptr<function, array<vec4<f32>, 32>>) {
+    put(base, row0 + 0u, cols, (*acc)[0]);
+    put(base, row0 + 1u, cols, (*acc)[1]);
+    put(base, row0 + 2u, cols, (*acc)[2]);
+    put(base, row0 + 3u, cols, (*acc)[3]);
+    put(base, row0 + 4u, cols, (*acc)[4]);
+    put(base, row0 + 5u, cols, (*acc)[5]);
+    put(base, row0 + 6u, cols, (*acc)[6]);
+    put(base, row0 + 7u, cols, (*acc)[7]);
+    put(base, row0 + 8u, cols, (*acc)[8]);
+    put(base, row0 + 9u, cols, (*acc)[9]);
+    put(base, row0 + 10u, cols, (*acc)[10]);
+    put(base, row0 + 11u, cols, (*acc)[11]);
+    put(base, row0 + 12u, cols, (*acc)[12]);
+    put(base, row0 + 13u, cols, (*acc)[13]);
+    put(base, row0 + 14u, cols, (*acc)[14]);
+    put(base, row0 + 15u, cols, (*acc)[15]);
+    put(base, row0 + 16u, cols, (*acc)[16]);
+    put(base, row0 + 17u, cols, (*acc)[17]);
+    put(base, row0 + 18u, cols, (*acc)[18]);
+    put(base, row0 + 19u, cols, (*acc)[19]);
+    put(base, row0 + 20u, cols, (*acc)[20]);
+    put(base, row0 + 21u, cols, (*acc)[21]);
+    put(base, row0 + 22u, cols, (*acc)[22]);
+    put(base, row0 + 23u, cols, (*acc)[23]);
+    put(base, row0 + 24u, cols, (*acc)[24]);
+    put(base, row0 + 25u, cols, (*acc)[25]);
+    put(base, row0 + 26u, cols, (*acc)[26]);
+    put(base, row0 + 27u, cols, (*acc)[27]);
+    put(base, row0 + 28u, cols, (*acc)[28]);
+    put(base, row0 + 29u, cols, (*acc)[29]);
+    put(base, row0 + 30u, cols, (*acc)[30]);
+    put(base, row0 + 31u, cols, (*acc)[31]);
 }
 
-// Where one lane works: its tile's first row, its 4 columns of C, and whether the tile is real.
+// C[row, cols] = v (+ bias) (+ beta * C) as one vec4 in the product at `base`: the host
+// guarantees the row stride, base and batch stride are multiples of 4, so a lane's 4 columns
+// start on a vec4. Where n is not a multiple of 4, the lane whose vec4 crosses n writes the
+// old values back past n (the row's padding, inside the binding, which no other product of a
+// valid batch can own: the host checks it is bound; without a bias, as bias4 would be short).
+fn put4(base: u32, row: u32, cols: vec4<u32>, v: vec4<f32>) {
+    if row >= params.m || cols.x >= params.n {
+        return;
+    }
+    let i = (base + row * params.ldc + cols.x) / 4u;
+    var y = v;
+    if (params.flags & 1u) != 0u {
+        y += bias4[cols.x / 4u];
+    }
+    if cols.w < params.n {
+        if params.beta != 0.0 {
+            y += params.beta * c4[i];
+        }
+        c4[i] = y;
+        return;
+    }
+    let old = c4[i];
+    if params.beta != 0.0 {
+        y += params.beta * old;
+    }
+    c4[i] = select(old, y, cols < vec4<u32>(params.n));
+}
+
+// The 32 rows of one tile, through put4().
+fn store4(base: u32, row0: u32, cols: vec4<u32>, acc: ptr<function, array<vec4<f32>, 32>>) {
+    put4(base, row0 + 0u, cols, (*acc)[0]);
+    put4(base, row0 + 1u, cols, (*acc)[1]);
+    put4(base, row0 + 2u, cols, (*acc)[2]);
+    put4(base, row0 + 3u, cols, (*acc)[3]);
+    put4(base, row0 + 4u, cols, (*acc)[4]);
+    put4(base, row0 + 5u, cols, (*acc)[5]);
+    put4(base, row0 + 6u, cols, (*acc)[6]);
+    put4(base, row0 + 7u, cols, (*acc)[7]);
+    put4(base, row0 + 8u, cols, (*acc)[8]);
+    put4(base, row0 + 9u, cols, (*acc)[9]);
+    put4(base, row0 + 10u, cols, (*acc)[10]);
+    put4(base, row0 + 11u, cols, (*acc)[11]);
+    put4(base, row0 + 12u, cols, (*acc)[12]);
+    put4(base, row0 + 13u, cols, (*acc)[13]);
+    put4(base, row0 + 14u, cols, (*acc)[14]);
+    put4(base, row0 + 15u, cols, (*acc)[15]);
+    put4(base, row0 + 16u, cols, (*acc)[16]);
+    put4(base, row0 + 17u, cols, (*acc)[17]);
+    put4(base, row0 + 18u, cols, (*acc)[18]);
+    put4(base, row0 + 19u, cols, (*acc)[19]);
+    put4(base, row0 + 20u, cols, (*acc)[20]);
+    put4(base, row0 + 21u, cols, (*acc)[21]);
+    put4(base, row0 + 22u, cols, (*acc)[22]);
+    put4(base, row0 + 23u, cols, (*acc)[23]);
+    put4(base, row0 + 24u, cols, (*acc)[24]);
+    put4(base, row0 + 25u, cols, (*acc)[25]);
+    put4(base, row0 + 26u, cols, (*acc)[26]);
+    put4(base, row0 + 27u, cols, (*acc)[27]);
+    put4(base, row0 + 28u, cols, (*acc)[28]);
+    put4(base, row0 + 29u, cols, (*acc)[29]);
+    put4(base, row0 + 30u, cols, (*acc)[30]);
+    put4(base, row0 + 31u, cols, (*acc)[31]);
+}
+
+// Where one lane works: its product's first elements in A, B and C, its tile's first row, its
+// 4 columns of C, and whether the tile is real.
 struct Place {
+    a_base: u32,
+    b_base: u32,
+    c_base: u32,
     row0: u32,
     cols: vec4<u32>,
     live: bool,
@@ -223,10 +316,19 @@ fn place(gid: vec3<u32>, nwg: vec3<u32>, lane: u32) -> Place {
     let tiles = col_tiles * ((params.m + ROWS - 1u) / ROWS);
     // Spare subgroups of the last workgroup redo the last tile and write nothing: no early
     // return, so control flow stays uniform for the broadcasts.
-    let tile = min(g / LANES, tiles - 1u);
+    let t_all = min(g / LANES, tiles * params.batch - 1u);
+    let p = t_all / tiles;
+    let tile = t_all % tiles;
     let row0 = (tile / col_tiles) * ROWS;
     let cols = vec4<u32>((tile % col_tiles) * TILE_COLS + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
-    return Place(row0, cols, g / LANES < tiles);
+    return Place(
+        params.a_off + p * params.a_batch,
+        params.b_off + p * params.b_batch,
+        params.c_off + p * params.c_batch,
+        row0,
+        cols,
+        g / LANES < tiles * params.batch,
+    );
 }
 
 @compute @workgroup_size(WG)
@@ -245,31 +347,69 @@ fn matmul_subgroup(
     let steps = params.k / 4u;
     for (var s = 0u; s < steps; s++) {
         let kq = vec4<u32>(s * 4u) + q;
-        accumulate(&acc, fetch_a(mine, kq), fetch_b(cl, kq));
+        accumulate(&acc, fetch_a(p.a_base, mine, kq), fetch_b(p.b_base, cl, kq));
     }
     if params.k % 4u != 0u {
         // Last partial step: clamp the k indices and zero the rows of A past k.
         let kq = vec4<u32>(steps * 4u) + q;
         let live = vec4<f32>(kq < vec4<u32>(params.k));
         let kc = min(kq, vec4<u32>(params.k - 1u));
-        var fa = fetch_a(mine, kc);
+        var fa = fetch_a(p.a_base, mine, kc);
         fa[0] *= live;
         fa[1] *= live;
         fa[2] *= live;
         fa[3] *= live;
-        accumulate(&acc, fa, fetch_b(cl, kc));
+        accumulate(&acc, fa, fetch_b(p.b_base, cl, kc));
     }
     if p.live {
-        store(p.row0, p.cols, &acc);
+        store(p.c_base, p.row0, p.cols, &acc);
     }
 }
 
-// The same product with vec4 loads, 4 times fewer load instructions. The host picks it only
-// when both operands allow it: k % 4 == 0 for an operand read along k (A with TA = 0, B with
-// TB = 1), m % 4 == 0 for A with TA = 1, n % 4 == 0 for B with TB = 0, and k > 0 (matmul.rs,
-// vec4_loads). Then no vec4 crosses a row end, and a lane's 4 rows (4 columns) read as one vec4
-// along m (n) are all in range or all past the end, so clamping their first to m - 4 (n - 4)
-// keeps the loads in bounds while put() drops the results.
+// One lane's accumulators of matmul_subgroup's product, with vec4 loads: 4 times fewer load
+// instructions. The host picks the entry points that call it only when both operands allow it
+// (matmul.rs, Geometry::vec4): k > 0, offsets, row strides and batch strides that are multiples
+// of 4, and for each operand either a contiguous length (k for A with TA = 0 and B with TB = 1,
+// m for A with TA = 1, n for B with TB = 0) that is a multiple of 4 or a bound padding up to the
+// next multiple of 4 after every row. Then every vec4 starts on a multiple of 4 and ends inside
+// its row or its padding; a lane's 4 rows (4 columns) read as one vec4 along m (n) are clamped
+// to the last whole vec4, and what they bring from past m (n) only reaches results that
+// put() / put4() drop, while padding past k is zeroed before it is used.
+fn product4(p: Place, lane: u32) -> array<vec4<f32>, 32> {
+    let mine = min(vec4<u32>(p.row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(params.m - 1u));
+    // The last whole vec4 of a row along m (n); past m (n) it reads the row's padding.
+    let r0 = min(p.row0 + lane * 4u, ((params.m + 3u) & ~3u) - 4u);
+    let cl = min(p.cols, vec4<u32>(params.n - 1u));
+    let c0 = min(p.cols.x, ((params.n + 3u) & ~3u) - 4u);
+    let q = vec4<u32>(0u, 1u, 2u, 3u);
+    let a4_base = p.a_base / 4u;
+    let b4_base = p.b_base / 4u;
+
+    var acc: array<vec4<f32>, 32>;
+    let steps = params.k / 4u;
+    for (var s = 0u; s < steps; s++) {
+        let kq = vec4<u32>(s * 4u) + q;
+        accumulate(&acc, fetch_a4(a4_base, mine, r0, kq), fetch_b4(b4_base, cl, c0, kq));
+    }
+    if params.k % 4u != 0u {
+        // Last partial step: clamped k indices where an operand is read across k (its rows are
+        // k), the row's padding past k where it is read along k (kc.x / 4 is that vec4), and
+        // both blocks zeroed past k by select, so padding garbage (even NaN) never enters.
+        let kq = vec4<u32>(steps * 4u) + q;
+        let live = kq < vec4<u32>(params.k);
+        let kc = min(kq, vec4<u32>(params.k - 1u));
+        var fa = fetch_a4(a4_base, mine, r0, kc);
+        var fb = fetch_b4(b4_base, cl, c0, kc);
+        let zero = vec4<f32>(0.0);
+        for (var j = 0u; j < 4u; j++) {
+            fa[j] = select(zero, fa[j], live);
+            fb[j] = select(zero, fb[j], live[j]);
+        }
+        accumulate(&acc, fa, fb);
+    }
+    return acc;
+}
+
 @compute @workgroup_size(WG)
 fn matmul_subgroup_vec4(
     @builtin(global_invocation_id) gid: vec3<u32>,
@@ -277,31 +417,23 @@ fn matmul_subgroup_vec4(
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
     let p = place(gid, nwg, lane);
-    let mine = min(vec4<u32>(p.row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(params.m - 1u));
-    let r0 = min(p.row0 + lane * 4u, params.m - 4u);
-    let cl = min(p.cols, vec4<u32>(params.n - 1u));
-    let c0 = min(p.cols.x, params.n - 4u);
-    let q = vec4<u32>(0u, 1u, 2u, 3u);
-
-    var acc: array<vec4<f32>, 32>;
-    let steps = params.k / 4u;
-    for (var s = 0u; s < steps; s++) {
-        let kq = vec4<u32>(s * 4u) + q;
-        accumulate(&acc, fetch_a4(mine, r0, kq), fetch_b4(cl, c0, kq));
-    }
-    if params.k % 4u != 0u {
-        // Only with TA = 1 and TB = 0 (both read along m or n): as in matmul_subgroup.
-        let kq = vec4<u32>(steps * 4u) + q;
-        let live = vec4<f32>(kq < vec4<u32>(params.k));
-        let kc = min(kq, vec4<u32>(params.k - 1u));
-        var fa = fetch_a4(mine, r0, kc);
-        fa[0] *= live;
-        fa[1] *= live;
-        fa[2] *= live;
-        fa[3] *= live;
-        accumulate(&acc, fa, fetch_b4(cl, c0, kc));
-    }
+    var acc = product4(p, lane);
     if p.live {
-        store(p.row0, p.cols, &acc);
+        store(p.c_base, p.row0, p.cols, &acc);
+    }
+}
+
+// matmul_subgroup_vec4 with vec4 stores (put4): the host also needs n, the row stride, first
+// element and batch stride of C, and the bound lengths of C and the bias, in whole vec4s.
+@compute @workgroup_size(WG)
+fn matmul_subgroup_vec4_store(
+    @builtin(global_invocation_id) gid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let p = place(gid, nwg, lane);
+    var acc = product4(p, lane);
+    if p.live {
+        store4(p.c_base, p.row0, p.cols, &acc);
     }
 }

@@ -438,13 +438,15 @@ fn linear_forward_and_backward_match_the_reference() {
 fn column_sums_are_exact_block_sums_at_any_row_count() {
     let gpu = common::gpu();
     let mut rng = Rng::new(70);
-    // 0 rows, one block, exactly one block, two passes with a ragged last block.
+    // 0 rows, one pass (up to 1024 rows), just past it (two passes, ragged last block), and
+    // many blocks.
     for &(rows, cols) in &[
         (0usize, 3usize),
         (1, 1),
         (7, 65),
         (256, 5),
         (1000, 33),
+        (1025, 3),
         (10_000, 2),
     ] {
         let x = common::uniform(&mut rng, rows * cols, -1.0, 1.0);
@@ -481,4 +483,355 @@ fn column_sums_are_exact_block_sums_at_any_row_count() {
             &what,
         );
     }
+}
+
+/// One operand of a batched product: stored `rows x cols` at `offset`, rows `stride` apart,
+/// product `p` another `p * batch_stride` on.
+#[derive(Clone, Copy, Debug)]
+struct Layout {
+    rows: usize,
+    cols: usize,
+    stride: usize,
+    offset: usize,
+    batch_stride: usize,
+}
+
+impl Layout {
+    /// The `batch` matrices side by side (as attention heads in a packed projection): each
+    /// row holds every product's columns, then `pad` unused ones.
+    fn interleaved(rows: usize, cols: usize, batch: usize, pad: usize, offset: usize) -> Layout {
+        Layout {
+            rows,
+            cols,
+            stride: batch * cols + pad,
+            offset,
+            batch_stride: cols,
+        }
+    }
+
+    /// The matrices one after the other, rows `cols + pad` apart, `gap` elements between them.
+    fn stacked(rows: usize, cols: usize, pad: usize, gap: usize, offset: usize) -> Layout {
+        let stride = cols + pad;
+        Layout {
+            rows,
+            cols,
+            stride,
+            offset,
+            batch_stride: rows * stride + gap,
+        }
+    }
+
+    /// Elements a tensor needs for `batch` products, and a few spare ones after them up to a
+    /// whole number of vec4s (the vec4 kernel binds whole vec4s only).
+    fn extent(&self, batch: usize) -> usize {
+        let end = self.offset
+            + (batch - 1) * self.batch_stride
+            + (self.rows - 1) * self.stride
+            + self.cols;
+        (end + 3).next_multiple_of(4)
+    }
+
+    fn at(&self, p: usize, i: usize, j: usize) -> usize {
+        self.offset + p * self.batch_stride + i * self.stride + j
+    }
+
+    fn gather(&self, data: &[f32], p: usize) -> Vec<f64> {
+        (0..self.rows)
+            .flat_map(|i| (0..self.cols).map(move |j| (i, j)))
+            .map(|(i, j)| f64::from(data[self.at(p, i, j)]))
+            .collect()
+    }
+
+    fn view<'a>(&self, t: &'a Tensor) -> matmul::View<'a> {
+        matmul::View::strided(t, self.rows, self.cols, self.stride, self.offset)
+            .batched(self.batch_stride)
+    }
+}
+
+/// How the products of a batch lie in their tensors.
+#[derive(Clone, Copy, Debug)]
+enum Arrange {
+    /// Side by side in each row, as attention heads in the packed projection.
+    SideBySide,
+    /// One after the other.
+    Stacked,
+    /// One after the other, rows padded to a multiple of 4 floats.
+    Padded,
+}
+
+/// A batch of products on strided views, with its host data.
+struct BatchCase {
+    batch: usize,
+    ta: Trans,
+    tb: Trans,
+    layouts: [Layout; 3],
+    data: [Vec<f32>; 3],
+    bias: Option<Vec<f32>>,
+    beta: f32,
+}
+
+impl BatchCase {
+    /// `(m, k, n)` products laid out as `arrange` says, with `pad` spare columns per row
+    /// (side by side, stacked) and every operand starting `offset` elements in.
+    fn new(
+        rng: &mut Rng,
+        (batch, m, k, n): (usize, usize, usize, usize),
+        (ta, tb): (Trans, Trans),
+        (arrange, pad, offset): (Arrange, usize, usize),
+    ) -> BatchCase {
+        let a = if ta == Trans::Yes { (k, m) } else { (m, k) };
+        let b = if tb == Trans::Yes { (n, k) } else { (k, n) };
+        let lay = |(rows, cols): (usize, usize)| match arrange {
+            Arrange::SideBySide => Layout::interleaved(rows, cols, batch, pad, offset),
+            Arrange::Stacked => Layout::stacked(rows, cols, pad, 2 * pad + 1, offset),
+            // Rows padded to whole vec4s, products a vec4 apart: ragged sizes, vec4 strides.
+            Arrange::Padded => {
+                let stride = cols.next_multiple_of(4);
+                Layout::stacked(rows, cols, stride - cols, 4, offset)
+            }
+        };
+        let layouts = [lay(a), lay(b), lay((m, n))];
+        let data = layouts.map(|l| common::uniform(rng, l.extent(batch), -1.0, 1.0));
+        BatchCase {
+            batch,
+            ta,
+            tb,
+            layouts,
+            data,
+            bias: None,
+            beta: 0.0,
+        }
+    }
+
+    /// Every element of C after the products: beta C + bias + op(A_p) op(B_p) inside the
+    /// views, C's old value elsewhere.
+    fn expected(&self) -> Vec<f32> {
+        let [la, lb, lc] = self.layouts;
+        let mut out = self.data[2].clone();
+        let dims = MatDims::new(
+            lc.rows,
+            if self.ta == Trans::Yes {
+                la.rows
+            } else {
+                la.cols
+            },
+            lc.cols,
+        );
+        for p in 0..self.batch {
+            let mut c: Vec<f64> = lc
+                .gather(&self.data[2], p)
+                .iter()
+                .map(|&x| f64::from(self.beta) * x)
+                .collect();
+            if let Some(bias) = &self.bias {
+                for row in c.chunks_exact_mut(lc.cols) {
+                    for (y, &b) in row.iter_mut().zip(bias) {
+                        *y += f64::from(b);
+                    }
+                }
+            }
+            let (a, b) = (la.gather(&self.data[0], p), lb.gather(&self.data[1], p));
+            reference::matmul_acc(&mut c, &a, self.ta, &b, self.tb, dims);
+            for i in 0..lc.rows {
+                for j in 0..lc.cols {
+                    out[lc.at(p, i, j)] = c[i * lc.cols + j] as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn label(&self, v: Option<Variant>) -> String {
+        format!(
+            "{} batch {} ta={:?} tb={:?} bias={} beta={} {:?}",
+            v.map_or("auto", Variant::name),
+            self.batch,
+            self.ta,
+            self.tb,
+            self.bias.is_some(),
+            self.beta,
+            self.layouts
+        )
+    }
+}
+
+/// Record every batched case into one submission, then compare all of C (the elements outside
+/// the views must keep their values: they are random, so an element written by mistake, or
+/// one left unwritten inside a view, fails).
+fn check_batched(gpu: &Gpu, cases: &[BatchCase], variant: Option<Variant>) {
+    let mut r = gpu.recorder("batched matmul test");
+    let mut outputs = Vec::new();
+    for case in cases {
+        let [a, b, c] = [0, 1, 2].map(|i| {
+            let d = &case.data[i];
+            gpu.upload(d, &[d.len()]).unwrap()
+        });
+        let bias = case
+            .bias
+            .as_ref()
+            .map(|v| gpu.upload(v, &[v.len()]).unwrap());
+        let spec = MatmulSpec {
+            ta: case.ta,
+            tb: case.tb,
+            bias: bias.as_ref(),
+            beta: case.beta,
+            variant,
+        };
+        let [la, lb, lc] = case.layouts;
+        matmul::matmul_batched(
+            &mut r,
+            la.view(&a),
+            lb.view(&b),
+            lc.view(&c),
+            case.batch,
+            spec,
+        )
+        .unwrap();
+        outputs.push((c, a, b, bias));
+    }
+    r.submit().unwrap();
+    for (case, (c, ..)) in cases.iter().zip(&outputs) {
+        let got = gpu.read::<f32>(c).unwrap();
+        common::assert_close(&got, &case.expected(), REL, ABS, &case.label(variant));
+    }
+}
+
+fn batched_cases(seed: u64) -> Vec<BatchCase> {
+    let mut rng = Rng::new(seed);
+    let mut cases = Vec::new();
+    for (i, &t) in TRANSPOSES.iter().enumerate() {
+        // Attention-like heads side by side (vec4-aligned strides and offsets), stacked score
+        // blocks, and ragged sizes, strides and offsets that force scalar loads.
+        let sizes = [
+            (4, 20, 8, 20),
+            (3, 33, 12, 40),
+            (2, 7, 5, 3),
+            (1, 65, 36, 9),
+        ];
+        for (j, &size) in sizes.iter().enumerate() {
+            let layout = [
+                (Arrange::SideBySide, 0, 0),
+                (Arrange::Stacked, 4, 8),
+                (Arrange::SideBySide, 3, 5),
+                (Arrange::Stacked, 1, 3),
+            ][(i + j) % 4];
+            let mut case = BatchCase::new(&mut rng, size, t, layout);
+            if j == 1 {
+                case.bias = Some(common::uniform(&mut rng, size.3, -1.0, 1.0));
+            }
+            if j == 2 {
+                case.beta = -0.5;
+            }
+            cases.push(case);
+        }
+        // Ragged sizes in rows padded to whole vec4s: the vec4 kernel reads the padding past
+        // k, m or n and writes C's back unchanged.
+        for (j, size) in [(2, 7, 5, 3), (3, 33, 13, 41)].into_iter().enumerate() {
+            let mut case = BatchCase::new(&mut rng, size, t, (Arrange::Padded, 0, 4));
+            case.beta = [0.0, 0.5][j];
+            cases.push(case);
+        }
+    }
+    cases
+}
+
+#[test]
+fn batched_products_on_strided_views_match_the_reference_in_every_variant() {
+    let gpu = common::gpu();
+    for (i, v) in Variant::ALL.into_iter().enumerate() {
+        if v.available(&gpu) {
+            check_batched(&gpu, &batched_cases(80 + i as u64), Some(v));
+        }
+    }
+    let plain = common::gpu_plain();
+    check_batched(&plain, &batched_cases(85), None);
+}
+
+#[test]
+fn aligned_views_take_the_vec4_kernels() {
+    let gpu = aegis::Gpu::with_options(&aegis::GpuOptions {
+        profile: true,
+        ..Default::default()
+    })
+    .expect("the test suite needs a Vulkan adapter");
+    if !Variant::Subgroup.available(&gpu) {
+        // Only adapters without 8-lane subgroups may lack the kernel; lavapipe must have it.
+        assert!(!gpu.adapter().name.contains("llvmpipe"), "{:?}", gpu.caps());
+        return;
+    }
+    let mut rng = Rng::new(90);
+    // 4 heads of 8 columns side by side, offsets and strides multiples of 4: vec4 loads and
+    // stores. Heads of C 18 columns wide (their batch stride is not): vec4 loads, scalar
+    // stores. The first heads 5 elements in: scalar loads. Ragged sizes in padded rows: vec4.
+    let side = Arrange::SideBySide;
+    let runs = [
+        ((4, 20, 8, 20), (side, 0), "matmul_subgroup_vec4_store"),
+        ((4, 20, 8, 18), (side, 0), "matmul_subgroup_vec4"),
+        ((4, 20, 8, 20), (side, 5), "matmul_subgroup"),
+        (
+            (2, 7, 5, 3),
+            (Arrange::Padded, 4),
+            "matmul_subgroup_vec4_store",
+        ),
+    ];
+    for (size, (arrange, offset), entry) in runs {
+        let layout = (arrange, 0, offset);
+        let case = BatchCase::new(&mut rng, size, (Trans::No, Trans::Yes), layout);
+        gpu.profile_reset();
+        check_batched(&gpu, std::slice::from_ref(&case), Some(Variant::Subgroup));
+        let ran: Vec<_> = gpu.profile().iter().map(|p| p.0).collect();
+        assert_eq!(ran, [entry], "{size:?} at offset {offset}");
+    }
+}
+
+#[test]
+fn views_outside_their_tensor_are_errors() {
+    let gpu = common::gpu();
+    let t = gpu.zeros(&[64], DType::F32).unwrap();
+    let mut r = gpu.recorder("views");
+    let view = |rows, cols, stride, offset| matmul::View::strided(&t, rows, cols, stride, offset);
+    let spec = MatmulSpec::default();
+    // 4 x 4 from 48 ends at 48 + 3 * 4 + 4 = 64: fits; one more element does not.
+    assert!(matmul::matmul_batched(
+        &mut r,
+        view(4, 4, 4, 48),
+        view(4, 4, 4, 0),
+        view(4, 4, 4, 16),
+        1,
+        spec
+    )
+    .is_ok());
+    assert!(matmul::matmul_batched(
+        &mut r,
+        view(4, 4, 4, 49),
+        view(4, 4, 4, 0),
+        view(4, 4, 4, 16),
+        1,
+        spec
+    )
+    .is_err());
+    // Two products 36 apart: the second A would end at 16 + 36 + 16 = 68.
+    let a = view(4, 4, 4, 16).batched(36);
+    assert!(
+        matmul::matmul_batched(&mut r, a, view(4, 4, 4, 0), view(4, 4, 4, 0), 2, spec).is_err()
+    );
+    // Rows wider than their stride overlap; mismatched shapes do not contract.
+    assert!(matmul::matmul_batched(
+        &mut r,
+        view(4, 4, 3, 0),
+        view(4, 4, 4, 0),
+        view(4, 4, 4, 16),
+        1,
+        spec
+    )
+    .is_err());
+    assert!(matmul::matmul_batched(
+        &mut r,
+        view(4, 3, 4, 0),
+        view(4, 4, 4, 0),
+        view(4, 4, 4, 16),
+        1,
+        spec
+    )
+    .is_err());
 }

@@ -3,27 +3,31 @@
 //! `[h d/H, (h+1) d/H)`; scores scaled by `1/sqrt(d/H)`); the reference is
 //! [`crate::cpu::attention`].
 //!
-//! Memory: the forward walks over blocks of queries. For one block and one head it forms the raw
-//! scores `Q_blk K_h^T` (`[rows, N]`), turns them into weights in place (row softmax, dropout
-//! mask, per-row logsumexp kept for the backward) and multiplies by `V_h`; so at most one
-//! `rows x N` block exists, never `N x N x heads`, and the block height is chosen from a scratch
-//! budget (or forced with [`MhaOptions::block_rows`]). The backward recomputes each block's
+//! Memory: the forward walks over blocks of queries. For one block it forms every head's raw
+//! scores `Q_blk,h K_h^T` (`[heads, rows, N]`), turns them into weights in place (row softmax,
+//! dropout mask, per-row logsumexp kept for the backward) and multiplies by `V_h`; so at most one
+//! `heads x rows x N` block exists, never `N x N x heads`, and the block height is chosen from a
+//! scratch budget (or forced with [`MhaOptions::block_rows`]). The backward recomputes each block's
 //! weights from the stored logsumexp, FlashAttention-style: `dA' = dO V^T`,
 //! `dS = scale P (m dA' - D)` with `D_i = rowsum(dO_i O_i)`, `dQ_blk = dS K`, and `dK += dS^T Q`,
 //! `dV += (P m)^T dO` summed over the blocks in a fixed order (deterministic, no atomics).
 //!
 //! On CPU adapters with 8-lane subgroups and heads at most 16 wide, [`AttnKernel::Fused`]
-//! replaces that per-head, per-block chain (about 30 dispatches forward and 50 backward at 4
-//! heads) by one fused dispatch forward and two backward (`shaders/attention_fused.wgsl`, online
+//! replaces that per-block chain (3 dispatches forward and 6 backward per query block, see
+//! below) by one fused dispatch forward and two backward (`shaders/attention_fused.wgsl`, online
 //! softmax, rows shared by subgroup shuffles); the same logsumexp and mask conventions hold, so
-//! both kernels meet the same reference. On lavapipe it is 2-4x faster at the tiny preset's
-//! narrow tap blocks (405 tokens x 16: 3.5 ms forward against 7.7-14 ms blocked).
+//! both kernels meet the same reference. On lavapipe it is about 2x faster at the tiny preset's
+//! narrow tap blocks (405 tokens x 16, projections included: 4.3 ms forward against 9.6 ms
+//! blocked, BENCHMARKS.md), where the score products are too thin to pay for their dispatches.
 //!
 //! Every matrix product, the projections and the per-block score and value products alike, goes
 //! through [`crate::ops::matmul`], which brings its adapter-specific kernels (the subgroup
-//! broadcast tile on lavapipe, portable register and workgroup tiles elsewhere). The kernels of
-//! `shaders/attention.wgsl` only slice heads, take row softmaxes and do the element-wise
-//! backward step.
+//! broadcast tile on lavapipe, portable register and workgroup tiles elsewhere). The per-head
+//! products of a block are one batched dispatch over strided views
+//! ([`matmul::matmul_batched`]): `Q_h`, `K_h`, `V_h` are read in place from the packed
+//! projection and `O_h`, `dQ_h`, `dK_h`, `dV_h` written in place into theirs, so a query block
+//! costs 3 dispatches forward and 6 backward whatever the number of heads. The kernels of
+//! `shaders/attention.wgsl` only take row softmaxes and do the element-wise backward steps.
 //!
 //! Dropout on the attention weights is a counter-based hash of `(seed, head, i, j)`
 //! ([`AttnDropout`]), so the backward regenerates the mask and [`AttnDropout::mask`] gives the CPU
@@ -33,7 +37,7 @@ use bytemuck::{Pod, Zeroable};
 
 use crate::cpu::attention as reference;
 use crate::gpu::{Access, Bind, DType, Gpu, Kernel, Recorder, Shader, Tensor};
-use crate::ops::matmul::{self, MatmulSpec, Trans, Variant};
+use crate::ops::matmul::{self, MatmulSpec, Trans, Variant, View};
 use crate::ops::{to_f32, to_f64};
 use crate::{Error, Result};
 
@@ -54,17 +58,6 @@ struct Params {
     _pad: [u32; 2],
 }
 
-const COPY: Kernel = Kernel {
-    shader: Shader::Attention,
-    entry: "copy_columns",
-    bindings: &[
-        Access::Uniform,
-        Access::ReadWrite,
-        Access::ReadWrite,
-        Access::Read,
-    ],
-    workgroup: 64,
-};
 const SOFTMAX: Kernel = Kernel {
     shader: Shader::Attention,
     entry: "softmax_rows",
@@ -129,14 +122,15 @@ const FUSED_MAX_HEAD_WIDTH: usize = 16;
 /// How the score, softmax and value steps run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum AttnKernel {
-    /// Query blocks through [`crate::ops::matmul`] and row-softmax kernels, per head: any width,
-    /// any adapter; the fast path on GPUs and for wide heads.
+    /// Query blocks through batched [`crate::ops::matmul`] products (all heads in one dispatch)
+    /// and row-softmax kernels: any width, any adapter; the fast path on GPUs and for wide
+    /// heads.
     Blocked,
     /// One dispatch for the forward and two for the backward, all heads at once, rows shared by
     /// subgroup shuffles (`shaders/attention_fused.wgsl`): CPU adapters with 8-lane subgroups and
-    /// heads at most 16 wide, where the blocked path is bound by its many small dispatches (at 32
-    /// the blocked path's matrix products win on lavapipe: 484 tokens x 128 took 21 ms fused
-    /// against 16 ms blocked forward).
+    /// heads at most 16 wide, where the blocked path's thin score products cost more than they
+    /// compute (at 32 the blocked path's matrix products win on lavapipe: 484 tokens x 128 took
+    /// 21 ms fused against 16 ms blocked forward, before the blocked path batched its heads).
     Fused,
 }
 
@@ -421,9 +415,12 @@ impl Plan {
             GPU_SCRATCH
         }
         .min(gpu.caps().max_storage_binding as usize);
+        // One block holds the scores of every head: `heads x rows` rows of N floats, padded
+        // to whole vec4s ([`Plan::score_stride`]).
+        let row_bytes = 4 * n.max(1).next_multiple_of(4) * w.heads;
         let block = opts
             .block_rows
-            .unwrap_or(budget / (4 * n.max(1)))
+            .unwrap_or(budget / row_bytes)
             .clamp(1, n.max(1));
         let hd = d / w.heads;
         let kernel = match opts.kernel {
@@ -525,63 +522,59 @@ impl Plan {
         }
     }
 
-    /// K_h and V_h of every head as contiguous `[N, hd]` tensors.
-    fn split_kv(&self, r: &mut Recorder<'_>, qkv: &Tensor) -> Result<Vec<(Tensor, Tensor)>> {
-        let gpu = r.gpu();
-        let mut kv = Vec::with_capacity(self.heads);
-        for h in 0..self.heads {
-            let k = gpu.empty(&[self.n, self.hd], DType::F32)?;
-            let v = gpu.empty(&[self.n, self.hd], DType::F32)?;
-            for (part, t) in [(1, &k), (2, &v)] {
-                let slice = Slice {
-                    rows: self.n,
-                    width: self.hd,
-                    src_stride: 3 * self.d,
-                    src_offset: part * self.d + h * self.hd,
-                    dst_stride: self.hd,
-                    dst_offset: 0,
-                };
-                copy_columns(r, qkv, t, slice)?;
-            }
-            kv.push((k, v));
-        }
-        Ok(kv)
+    /// Head `h`'s part `part` (0 Q, 1 K, 2 V) of the packed projection for `rows` tokens from
+    /// `row0`, as a batch over the heads (`width` 3d), or of a `[N, d]` matrix (`width` d,
+    /// part 0): `rows x hd` with row stride `width`, the next head `hd` columns on.
+    fn heads_view<'t>(
+        &self,
+        t: &'t Tensor,
+        width: usize,
+        part: usize,
+        (row0, rows): (usize, usize),
+    ) -> View<'t> {
+        View::strided(t, rows, self.hd, width, row0 * width + part * self.d).batched(self.hd)
     }
 
-    /// The slice of `rows` rows from `row0` of head `h`'s columns in a `[N, width]` matrix.
-    fn head_rows(&self, width: usize, part: usize, h: usize, row0: usize, rows: usize) -> Slice {
-        Slice {
-            rows,
-            width: self.hd,
-            src_stride: width,
-            src_offset: row0 * width + part * self.d + h * self.hd,
-            dst_stride: self.hd,
-            dst_offset: 0,
-        }
+    /// Row stride of the score blocks: `N` rounded up to whole vec4s, so that every product
+    /// that reads or writes them takes the matmul's vec4 kernel whatever `N` is (the padding
+    /// columns are never read by the softmax kernels and zeroed where a product reads them).
+    fn score_stride(&self) -> usize {
+        self.n.next_multiple_of(4)
     }
-}
 
-/// A strided 2-D copy (`copy_columns` in the shader).
-#[derive(Clone, Copy, Debug)]
-struct Slice {
-    rows: usize,
-    width: usize,
-    src_stride: usize,
-    src_offset: usize,
-    dst_stride: usize,
-    dst_offset: usize,
-}
+    /// The `[heads, rows, N]` score block in a scratch tensor, one head after the other.
+    fn scores_view<'t>(&self, t: &'t Tensor, rows: usize) -> View<'t> {
+        let stride = self.score_stride();
+        View::strided(t, rows, self.n, stride, 0).batched(rows * stride)
+    }
 
-impl Slice {
-    /// The same slice with source and destination swapped (to put a block back).
-    fn reversed(self) -> Slice {
-        Slice {
-            src_stride: self.dst_stride,
-            src_offset: self.dst_offset,
-            dst_stride: self.src_stride,
-            dst_offset: self.src_offset,
-            ..self
-        }
+    /// `C_h = op(A_h) op(B_h) (+ beta C_h)` for every head in one dispatch.
+    fn heads_product(
+        &self,
+        r: &mut Recorder<'_>,
+        (a, b, c): (View<'_>, View<'_>, View<'_>),
+        (ta, tb): (Trans, Trans),
+        beta: f32,
+    ) -> Result<()> {
+        let spec = self.spec(ta, tb, None, beta);
+        matmul::matmul_batched(r, a, b, c, self.heads, spec)
+    }
+
+    /// The row-softmax kernel's parameters for the block `(row0, rows)` of every head.
+    fn block_params(&self, (row0, rows): (usize, usize)) -> Params {
+        self.params([
+            rows as u32,
+            self.n as u32,
+            row0 as u32,
+            self.heads as u32,
+            self.score_stride() as u32,
+            0,
+        ])
+    }
+
+    /// Invocations of the row kernels: one per (head, row of the block).
+    fn block_rows(&self, rows: usize) -> Result<u32> {
+        u32_of(rows * self.heads, "block rows x heads")
     }
 }
 
@@ -589,68 +582,23 @@ fn u32_of(x: usize, what: &str) -> Result<u32> {
     u32::try_from(x).map_err(|_| Error::Invalid(format!("mha: {what} = {x} exceeds 32 bits")))
 }
 
-fn copy_columns(r: &mut Recorder<'_>, src: &Tensor, dst: &Tensor, s: Slice) -> Result<()> {
-    let count = u32_of(s.rows * s.width, "slice size")?;
-    let u = [
-        s.rows,
-        s.width,
-        s.src_stride,
-        s.src_offset,
-        s.dst_stride,
-        s.dst_offset,
-    ];
-    let mut p = [0u32; 6];
-    for (a, b) in p.iter_mut().zip(u) {
-        *a = u32_of(b, "slice offset")?;
-    }
-    let params = Params {
-        u: p,
-        ..Params::default()
-    };
-    r.dispatch(
-        &COPY,
-        &[],
-        &params,
-        &[dst.bind(), dst.bind(), src.bind()],
-        count,
-    )
-}
-
-/// Per-block device scratch for one block height.
+/// Per-block device scratch: the score block of every head, `[heads * block, N]` (rows padded
+/// to [`Plan::score_stride`]), and in the backward its gradient; a shorter last block uses the
+/// front of the same tensors.
 struct Scratch {
-    rows: usize,
-    /// Scores, then weights: `[rows, N]`.
+    /// Scores, then weights.
     scores: Tensor,
-    /// `dA'`, then `dS` (backward only): `[rows, N]`.
+    /// `dA'`, then `dS` (backward only).
     dscores: Option<Tensor>,
-    /// Q block, `[rows, hd]`.
-    q: Tensor,
-    /// O block (forward) or dO block (backward), `[rows, hd]`.
-    o: Tensor,
-    /// dQ block (backward only), `[rows, hd]`.
-    dq: Option<Tensor>,
 }
 
 impl Scratch {
-    fn new(gpu: &Gpu, plan: &Plan, rows: usize, backward: bool) -> Result<Scratch> {
-        let block = |w| gpu.empty(&[rows, w], DType::F32);
+    fn new(gpu: &Gpu, plan: &Plan, backward: bool) -> Result<Scratch> {
+        let block = || gpu.empty(&[plan.heads * plan.block, plan.score_stride()], DType::F32);
         Ok(Scratch {
-            rows,
-            scores: block(plan.n)?,
-            dscores: backward.then(|| block(plan.n)).transpose()?,
-            q: block(plan.hd)?,
-            o: block(plan.hd)?,
-            dq: backward.then(|| block(plan.hd)).transpose()?,
+            scores: block()?,
+            dscores: backward.then(block).transpose()?,
         })
-    }
-
-    /// `self` if it has `rows` rows, else a fresh one (only the last block differs).
-    fn fit(self, gpu: &Gpu, plan: &Plan, rows: usize) -> Result<Scratch> {
-        if self.rows == rows {
-            Ok(self)
-        } else {
-            Scratch::new(gpu, plan, rows, self.dq.is_some())
-        }
     }
 }
 
@@ -687,35 +635,27 @@ pub fn mha_forward(
     Ok(cache)
 }
 
-/// `O = [softmax(Q_h K_h^T scale) m V_h]_h` block by block, with the logsumexp of every row.
+/// `O = [softmax(Q_h K_h^T scale) m V_h]_h` block by block, with the logsumexp of every row:
+/// per block one batched product for the scores, one softmax over every head's rows and one
+/// batched product writing each head's columns of `O`.
 fn attend(r: &mut Recorder<'_>, plan: &Plan, cache: &MhaCache) -> Result<()> {
-    let gpu = r.gpu();
-    let kv = plan.split_kv(r, &cache.qkv)?;
-    let mut s = Scratch::new(gpu, plan, plan.block, false)?;
-    for (row0, rows) in plan.blocks() {
-        s = s.fit(gpu, plan, rows)?;
-        for (h, (k, v)) in kv.iter().enumerate() {
-            copy_columns(
-                r,
-                &cache.qkv,
-                &s.q,
-                plan.head_rows(3 * plan.d, 0, h, row0, rows),
-            )?;
-            let nt = plan.spec(Trans::No, Trans::Yes, None, 0.0);
-            matmul::matmul(r, &s.q, k, &s.scores, nt)?;
-            let params = plan.params([rows as u32, plan.n as u32, row0 as u32, h as u32, 0, 0]);
-            r.dispatch(
-                &SOFTMAX,
-                &[],
-                &params,
-                &[s.scores.bind(), cache.lse.bind()],
-                rows as u32,
-            )?;
-            let nn = plan.spec(Trans::No, Trans::No, None, 0.0);
-            matmul::matmul(r, &s.scores, v, &s.o, nn)?;
-            let back = plan.head_rows(plan.d, 0, h, row0, rows).reversed();
-            copy_columns(r, &s.o, &cache.heads_out, back)?;
-        }
+    let s = Scratch::new(r.gpu(), plan, false)?;
+    let (n, d) = (plan.n, plan.d);
+    for blk @ (_, rows) in plan.blocks() {
+        let q = plan.heads_view(&cache.qkv, 3 * d, 0, blk);
+        let k = plan.heads_view(&cache.qkv, 3 * d, 1, (0, n));
+        let v = plan.heads_view(&cache.qkv, 3 * d, 2, (0, n));
+        let scores = plan.scores_view(&s.scores, rows);
+        let o = plan.heads_view(&cache.heads_out, d, 0, blk);
+        plan.heads_product(r, (q, k, scores), (Trans::No, Trans::Yes), 0.0)?;
+        r.dispatch(
+            &SOFTMAX,
+            &[],
+            &plan.block_params(blk),
+            &[s.scores.bind(), cache.lse.bind()],
+            plan.block_rows(rows)?,
+        )?;
+        plan.heads_product(r, (scores, v, o), (Trans::No, Trans::No), 0.0)?;
     }
     Ok(())
 }
@@ -801,77 +741,62 @@ fn attend_backward(
         plan.fused(r, &FUSED_DQ, &binds)?;
         return plan.fused(r, &FUSED_DKV, &binds);
     }
-    let kv = plan.split_kv(r, &cache.qkv)?;
-    let dkv: Vec<(Tensor, Tensor)> = (0..plan.heads)
-        .map(|_| {
-            Ok((
-                gpu.empty(&[n, hd], DType::F32)?,
-                gpu.empty(&[n, hd], DType::F32)?,
-            ))
-        })
-        .collect::<Result<_>>()?;
-    let mut s = Scratch::new(gpu, plan, plan.block, true)?;
-    for (row0, rows) in plan.blocks() {
-        s = s.fit(gpu, plan, rows)?;
-        for (h, ((k, v), (dk, dv))) in kv.iter().zip(&dkv).enumerate() {
-            let block = Block {
-                row0,
-                rows,
-                head: h,
-                inputs: [&cache.qkv, d_heads, &cache.lse, &delta],
-                head_tensors: [k, v, dk, dv],
-            };
-            block_backward(r, plan, &s, &block)?;
-            let back = plan.head_rows(3 * d, 0, h, row0, rows).reversed();
-            copy_columns(r, s.dq.as_ref().expect("backward scratch"), dqkv, back)?;
-        }
-    }
-    for (h, (dk, dv)) in dkv.iter().enumerate() {
-        for (part, t) in [(1, dk), (2, dv)] {
-            let back = plan.head_rows(3 * d, part, h, 0, n).reversed();
-            copy_columns(r, t, dqkv, back)?;
-        }
+    let s = Scratch::new(gpu, plan, true)?;
+    for blk in plan.blocks() {
+        let block = Block {
+            blk,
+            inputs: [&cache.qkv, d_heads, &cache.lse, &delta],
+            dqkv,
+        };
+        block_backward(r, plan, &s, &block)?;
     }
     Ok(())
 }
 
-/// One (query block, head) of the backward.
+/// One query block of the backward, every head at once.
 struct Block<'a> {
-    row0: usize,
-    rows: usize,
-    head: usize,
+    /// `(first row, rows)`.
+    blk: (usize, usize),
     /// The packed projection, dO, the logsumexp and D.
     inputs: [&'a Tensor; 4],
-    /// K_h, V_h, and the dK_h, dV_h accumulators.
-    head_tensors: [&'a Tensor; 4],
+    /// `dP = [dQ | dK | dV]`, `[N, 3d]`.
+    dqkv: &'a Tensor,
 }
 
 /// Recompute the block's scores, `dA' = dO V^T`, the element-wise step to `dS` and the weights,
-/// then `dQ_blk = dS K`, `dK (+)= dS^T Q`, `dV (+)= (P m)^T dO`. The first block overwrites
-/// dK and dV, later ones add to them in block order, so the sums are deterministic.
+/// then `dQ_blk = dS K`, `dK (+)= dS^T Q_blk`, `dV (+)= (P m)^T dO_blk`, each one batched
+/// dispatch over the heads. The first block overwrites dK and dV, later ones add to them in
+/// block order, so the sums are deterministic.
 fn block_backward(r: &mut Recorder<'_>, plan: &Plan, s: &Scratch, b: &Block<'_>) -> Result<()> {
-    let d = plan.d;
+    let (n, d) = (plan.n, plan.d);
     let [qkv, d_heads, lse, delta] = b.inputs;
-    let [k, v, dk, dv] = b.head_tensors;
     let ds = s.dscores.as_ref().expect("backward scratch");
-    let dq = s.dq.as_ref().expect("backward scratch");
-    let (row0, rows, h) = (b.row0, b.rows, b.head);
-    copy_columns(r, qkv, &s.q, plan.head_rows(3 * d, 0, h, row0, rows))?;
-    copy_columns(r, d_heads, &s.o, plan.head_rows(d, 0, h, row0, rows))?;
-    let nt = plan.spec(Trans::No, Trans::Yes, None, 0.0);
-    matmul::matmul(r, &s.q, k, &s.scores, nt)?;
-    matmul::matmul(r, &s.o, v, ds, nt)?;
-    let params = plan.params([rows as u32, plan.n as u32, row0 as u32, h as u32, 0, 0]);
+    let blk @ (row0, rows) = b.blk;
+    let q = plan.heads_view(qkv, 3 * d, 0, blk);
+    let k = plan.heads_view(qkv, 3 * d, 1, (0, n));
+    let v = plan.heads_view(qkv, 3 * d, 2, (0, n));
+    let d_o = plan.heads_view(d_heads, d, 0, blk);
+    let scores = plan.scores_view(&s.scores, rows);
+    let dscores = plan.scores_view(ds, rows);
+    let (nn, nt, tn) = (
+        (Trans::No, Trans::No),
+        (Trans::No, Trans::Yes),
+        (Trans::Yes, Trans::No),
+    );
+    plan.heads_product(r, (q, k, scores), nt, 0.0)?;
+    plan.heads_product(r, (d_o, v, dscores), nt, 0.0)?;
     r.dispatch(
         &SOFTMAX_BWD,
         &[],
-        &params,
+        &plan.block_params(blk),
         &[s.scores.bind(), ds.bind(), lse.bind(), delta.bind()],
-        rows as u32,
+        plan.block_rows(rows)?,
     )?;
-    matmul::matmul(r, ds, k, dq, plan.spec(Trans::No, Trans::No, None, 0.0))?;
+    let dq = plan.heads_view(b.dqkv, 3 * d, 0, blk);
+    plan.heads_product(r, (dscores, k, dq), nn, 0.0)?;
     let beta = if row0 == 0 { 0.0 } else { 1.0 };
-    let tn = plan.spec(Trans::Yes, Trans::No, None, beta);
-    matmul::matmul(r, ds, &s.q, dk, tn)?;
-    matmul::matmul(r, &s.scores, &s.o, dv, tn)
+    let dk = plan.heads_view(b.dqkv, 3 * d, 1, (0, n));
+    plan.heads_product(r, (dscores, q, dk), tn, beta)?;
+    let dv = plan.heads_view(b.dqkv, 3 * d, 2, (0, n));
+    plan.heads_product(r, (scores, d_o, dv), tn, beta)
 }

@@ -3,11 +3,17 @@
 //!
 //! Three kernels compute the same product, chosen per adapter (SPEC.md section 9):
 //! [`Variant::Subgroup`] for lavapipe (32x4 tiles shared by subgroup broadcast, vec4 loads
-//! when the shapes allow them; [`Variant::SubgroupScalar`] is the same kernel with scalar loads
-//! only, which ragged shapes get anyway),
+//! when the shapes allow them and vec4 stores when `C` does too; [`Variant::SubgroupScalar`] is
+//! the same kernel with scalar loads and stores only, which ragged shapes get anyway),
 //! [`Variant::Register`] for CPU adapters without subgroups, [`Variant::Tiled`] (workgroup-memory
 //! tiles) for real GPUs. All take any sizes and either operand transposed; tensors past one
 //! storage binding are processed in row chunks when `A` is not transposed.
+//!
+//! [`matmul_batched`] runs the same kernels on strided [`View`]s of tensors (a row stride and a
+//! first element per operand) and computes a batch of equally shaped products in one dispatch,
+//! each operand advancing by its own batch stride: the attention heads read their slices of the
+//! packed `[N, 3d]` projection in place and write theirs of the head outputs, with no copies
+//! and one dispatch for all heads.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -20,7 +26,8 @@ use crate::{Error, Result};
 pub enum Variant {
     /// 32 rows x 4 columns per invocation, rows of `A` shared by `subgroupBroadcast`; needs
     /// subgroups of exactly 8 lanes (llvmpipe at 256 bits). Loads operands as vec4s when
-    /// [`vec4_loads`] allows it, as scalars otherwise.
+    /// [`vec4_loads`] allows it (and strides and offsets are multiples of 4), as scalars
+    /// otherwise; writes `C` as vec4s when its width, stride and offset are multiples of 4.
     Subgroup,
     /// [`Variant::Subgroup`] with scalar loads whatever the shapes: the fallback path on its own,
     /// for tests and benchmarks ([`Variant::best`] never picks it).
@@ -101,6 +108,7 @@ impl Default for MatmulSpec<'_> {
     }
 }
 
+/// The uniform block of `shaders/matmul.wgsl` and `shaders/matmul_subgroup.wgsl`.
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct Params {
@@ -109,7 +117,190 @@ struct Params {
     k: u32,
     flags: u32,
     beta: f32,
-    _pad: [u32; 3],
+    batch: u32,
+    _pad0: [u32; 2],
+    /// Row strides of A, B, C (then one pad word).
+    ld: [u32; 4],
+    /// First elements of product 0 in A, B, C.
+    off: [u32; 4],
+    /// Distances between consecutive products in A, B, C.
+    batch_stride: [u32; 4],
+}
+
+/// A matrix inside a tensor: `rows x cols` as stored (before any transpose), element `(i, j)`
+/// at `offset + i * stride + j`; in a batch, product `p` reads (or writes) the same matrix
+/// `p * batch_stride` elements further on.
+#[derive(Clone, Copy, Debug)]
+pub struct View<'a> {
+    /// The tensor the matrix lives in (f32, any shape).
+    pub tensor: &'a Tensor,
+    /// Stored rows.
+    pub rows: usize,
+    /// Stored columns (at most `stride` unless there is a single row).
+    pub cols: usize,
+    /// Elements from one row to the next.
+    pub stride: usize,
+    /// First element.
+    pub offset: usize,
+    /// Elements from one product of a batch to the next.
+    pub batch_stride: usize,
+}
+
+impl<'a> View<'a> {
+    /// The whole of a 2-D tensor.
+    pub fn dense(tensor: &'a Tensor) -> Result<View<'a>> {
+        let (rows, cols) = matrix(tensor, "a dense view")?;
+        Ok(View::strided(tensor, rows, cols, cols, 0))
+    }
+
+    /// `rows x cols` from element `offset`, rows `stride` apart (batch stride 0).
+    pub fn strided(
+        tensor: &'a Tensor,
+        rows: usize,
+        cols: usize,
+        stride: usize,
+        offset: usize,
+    ) -> View<'a> {
+        View {
+            tensor,
+            rows,
+            cols,
+            stride,
+            offset,
+            batch_stride: 0,
+        }
+    }
+
+    /// The same view, product `p` of a batch `p * batch_stride` elements further on.
+    pub fn batched(self, batch_stride: usize) -> View<'a> {
+        View {
+            batch_stride,
+            ..self
+        }
+    }
+
+    /// Checks the dtype and that all `batch` matrices lie inside the tensor.
+    fn check(&self, batch: usize, what: &str) -> Result<()> {
+        if self.tensor.dtype() != DType::F32 {
+            return Err(Error::Invalid(format!(
+                "matmul: {what} must be f32, got {:?}",
+                self.tensor.dtype()
+            )));
+        }
+        if self.rows > 1 && self.cols > self.stride {
+            return Err(Error::Invalid(format!(
+                "matmul: {what} rows of {} overlap at stride {}",
+                self.cols, self.stride
+            )));
+        }
+        if self.rows == 0 || self.cols == 0 || batch == 0 {
+            return Ok(());
+        }
+        let end = self.offset
+            + (batch - 1) * self.batch_stride
+            + (self.rows - 1) * self.stride
+            + self.cols;
+        if end > self.tensor.len() {
+            return Err(Error::Invalid(format!(
+                "matmul: {what} ({} x {} at offset {}, stride {}, {batch} products {} apart) \
+                 ends at element {end} of a tensor of {}",
+                self.rows,
+                self.cols,
+                self.offset,
+                self.stride,
+                self.batch_stride,
+                self.tensor.len()
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The index geometry of one dispatch: sizes, batch, and per operand (A, B, C) the row stride,
+/// first element and batch stride, relative to the bound ranges.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    m: usize,
+    k: usize,
+    n: usize,
+    batch: usize,
+    ld: [usize; 3],
+    off: [usize; 3],
+    batch_stride: [usize; 3],
+}
+
+impl Geometry {
+    /// A dense product of one matrix per operand.
+    fn dense(m: usize, k: usize, n: usize, ta: Trans, tb: Trans) -> Geometry {
+        let lda = if ta == Trans::Yes { m } else { k };
+        let ldb = if tb == Trans::Yes { k } else { n };
+        Geometry {
+            m,
+            k,
+            n,
+            batch: 1,
+            ld: [lda, ldb, n],
+            off: [0; 3],
+            batch_stride: [0; 3],
+        }
+    }
+
+    /// Whether operand `which` (0 A, 1 B, 2 C), stored as `rows` rows of `contiguous`
+    /// elements and bound with `len` elements, can be read (or written) as aligned vec4s:
+    /// offset, row stride, batch stride and bound length in whole vec4s, and rows either a
+    /// whole number of vec4s or padded to one inside the binding (after every row of every
+    /// product: the kernel reads, and for C writes back, that padding).
+    fn quads(&self, which: usize, rows: usize, contiguous: usize, len: usize) -> bool {
+        let quad = |x: usize| x.is_multiple_of(4);
+        let aligned = quad(self.ld[which])
+            && quad(self.off[which])
+            && quad(self.batch_stride[which])
+            && quad(len);
+        if !aligned || rows == 0 || contiguous == 0 {
+            return aligned;
+        }
+        let padded_end = self.off[which]
+            + (self.batch - 1) * self.batch_stride[which]
+            + (rows - 1) * self.ld[which]
+            + contiguous.next_multiple_of(4);
+        quad(contiguous) || padded_end <= len
+    }
+
+    /// Whether the vec4 kernel may read A and B (bound with `a_len`, `b_len` elements): each
+    /// read along its contiguous length ([`Geometry::quads`]), and `k > 0` (a product over
+    /// nothing binds less than a vec4).
+    fn vec4(&self, ta: Trans, tb: Trans, a_len: usize, b_len: usize) -> bool {
+        let (m, k, n) = (self.m, self.k, self.n);
+        let a = if ta == Trans::Yes { (k, m) } else { (m, k) };
+        let b = if tb == Trans::Yes { (n, k) } else { (k, n) };
+        k > 0 && self.quads(0, a.0, a.1, a_len) && self.quads(1, b.0, b.1, b_len)
+    }
+
+    /// Whether the vec4 kernel may also write C (bound with `c_len` elements) as vec4s
+    /// ([`Geometry::quads`]); a ragged `n` needs no bias, whose vec4 view would be short.
+    fn vec4_store(&self, c_len: usize, bias: bool) -> bool {
+        (self.n.is_multiple_of(4) || !bias) && self.quads(2, self.m, self.n, c_len)
+    }
+
+    fn params(&self, spec: &MatmulSpec<'_>) -> Result<Params> {
+        let u = |x: usize| {
+            u32::try_from(x)
+                .map_err(|_| Error::Invalid(format!("matmul: an index of {x} exceeds 32 bits")))
+        };
+        let three = |v: [usize; 3]| -> Result<[u32; 4]> { Ok([u(v[0])?, u(v[1])?, u(v[2])?, 0]) };
+        Ok(Params {
+            m: u(self.m)?,
+            n: u(self.n)?,
+            k: u(self.k)?,
+            flags: u32::from(spec.bias.is_some()),
+            beta: spec.beta,
+            batch: u(self.batch)?,
+            _pad0: [0; 2],
+            ld: three(self.ld)?,
+            off: three(self.off)?,
+            batch_stride: three(self.batch_stride)?,
+        })
+    }
 }
 
 #[repr(C)]
@@ -143,6 +334,12 @@ const SUBGROUP_VEC4: Kernel = Kernel {
     bindings: PRODUCT_BINDINGS,
     workgroup: 64,
 };
+const SUBGROUP_VEC4_STORE: Kernel = Kernel {
+    shader: Shader::MatmulSubgroup,
+    entry: "matmul_subgroup_vec4_store",
+    bindings: PRODUCT_BINDINGS,
+    workgroup: 64,
+};
 const REGISTER: Kernel = Kernel {
     shader: Shader::Matmul,
     entry: "matmul_register",
@@ -169,6 +366,10 @@ const REGISTER_ROWS: usize = 16;
 const TILED_SIZE: usize = 64;
 /// Rows summed by one invocation in the first pass of [`column_sums`].
 const SUM_SPAN: usize = 256;
+/// Up to this many rows [`column_sums`] takes one pass: the attention head's token counts at the
+/// tiny preset (a few hundred) then cost one dispatch per bias gradient, not two, and a lane's
+/// loop stays short.
+const ONE_PASS_ROWS: usize = 1024;
 
 fn matrix(t: &Tensor, what: &str) -> Result<(usize, usize)> {
     match (t.shape(), t.dtype()) {
@@ -213,6 +414,11 @@ fn dims(
             c.shape()
         )));
     }
+    check_bias(spec, n)?;
+    Ok((m, k, n))
+}
+
+fn check_bias(spec: &MatmulSpec<'_>, n: usize) -> Result<()> {
     if let Some(bias) = spec.bias {
         if bias.len() != n || bias.dtype() != DType::F32 {
             return Err(Error::Invalid(format!(
@@ -222,7 +428,7 @@ fn dims(
             )));
         }
     }
-    Ok((m, k, n))
+    Ok(())
 }
 
 /// Whether the subgroup kernel may read both operands of an `op(A) [m, k] x op(B) [k, n]`
@@ -268,6 +474,19 @@ fn row_chunks(m: usize, k: usize, n: usize, caps: &Caps) -> Result<Vec<(usize, u
     Ok((0..m).step_by(rows).map(|s| (s, rows.min(m - s))).collect())
 }
 
+/// The variant that runs: `spec`'s or the adapter's best, checked against the adapter.
+fn pick_variant(r: &Recorder<'_>, spec: &MatmulSpec<'_>) -> Result<Variant> {
+    let variant = spec.variant.unwrap_or_else(|| Variant::best(r.gpu()));
+    if !variant.available(r.gpu()) {
+        return Err(Error::Invalid(format!(
+            "matmul: the {} kernel needs subgroups of 8 lanes, which {} does not offer",
+            variant.name(),
+            r.gpu().adapter().name
+        )));
+    }
+    Ok(variant)
+}
+
 /// Record `C = op(A) op(B) (+ bias) (+ beta * C)`. Shapes: `A` `[m, k]` (or `[k, m]`
 /// transposed), `B` `[k, n]` (or `[n, k]`), `C` `[m, n]`, bias `[n]`; all f32, row-major.
 pub fn matmul(
@@ -278,14 +497,7 @@ pub fn matmul(
     spec: MatmulSpec<'_>,
 ) -> Result<()> {
     let (m, k, n) = dims(a, b, c, &spec)?;
-    let variant = spec.variant.unwrap_or_else(|| Variant::best(r.gpu()));
-    if !variant.available(r.gpu()) {
-        return Err(Error::Invalid(format!(
-            "matmul: the {} kernel needs subgroups of 8 lanes, which {} does not offer",
-            variant.name(),
-            r.gpu().adapter().name
-        )));
-    }
+    let variant = pick_variant(r, &spec)?;
     if m == 0 || n == 0 {
         return Ok(());
     }
@@ -296,78 +508,137 @@ pub fn matmul(
         vec![(0, m)]
     };
     for (start, rows) in chunks {
-        let params = Params {
-            m: rows as u32,
-            n: n as u32,
-            k: k as u32,
-            flags: u32::from(spec.bias.is_some()),
-            beta: spec.beta,
-            _pad: [0; 3],
-        };
-        let (a_bind, c_bind) = if spec.ta == Trans::No {
+        let (a_bind, a_len, c_bind) = if spec.ta == Trans::No {
             (
                 a.bind_range(start * k, rows * k),
+                rows * k,
                 c.bind_range(start * n, rows * n),
             )
         } else {
-            (a.bind(), c.bind())
+            (a.bind(), a.len(), c.bind())
         };
-        // Without a bias the slot still needs a read-only buffer: A's own range serves.
-        let bias = spec.bias.map_or(a_bind, Tensor::bind);
-        let binds = [a_bind, b.bind(), bias, c_bind];
-        let constants = [
-            ("TA", u32::from(spec.ta == Trans::Yes)),
-            ("TB", u32::from(spec.tb == Trans::Yes)),
-        ];
-        let variant = match variant {
-            Variant::Subgroup if !vec4_loads(rows, k, n, spec.ta, spec.tb) => {
-                Variant::SubgroupScalar
-            }
-            v => v,
-        };
-        launch(r, variant, &constants, &params, &binds, rows, n)?;
+        let geometry = Geometry::dense(rows, k, n, spec.ta, spec.tb);
+        let binds = [a_bind, b.bind(), c_bind];
+        launch(
+            r,
+            variant,
+            &geometry,
+            &spec,
+            binds,
+            [a_len, b.len(), rows * n],
+        )?;
     }
     Ok(())
 }
 
+/// Record `batch` products `C_p = op(A_p) op(B_p) (+ bias) (+ beta * C_p)` in one dispatch,
+/// where `X_p` is the view `x` moved on by `p * x.batch_stride` elements. The views' stored
+/// shapes follow [`matmul`]'s (`A` `[m, k]` or `[k, m]` with [`Trans::Yes`], and so on); the
+/// tensors are bound whole, so each must fit one storage binding. The products' `C`s must not
+/// overlap one another or `A`, `B` (not checked).
+pub fn matmul_batched(
+    r: &mut Recorder<'_>,
+    a: View<'_>,
+    b: View<'_>,
+    c: View<'_>,
+    batch: usize,
+    spec: MatmulSpec<'_>,
+) -> Result<()> {
+    let (m, k) = if spec.ta == Trans::Yes {
+        (a.cols, a.rows)
+    } else {
+        (a.rows, a.cols)
+    };
+    let (k2, n) = if spec.tb == Trans::Yes {
+        (b.cols, b.rows)
+    } else {
+        (b.rows, b.cols)
+    };
+    if k != k2 || (c.rows, c.cols) != (m, n) {
+        return Err(Error::Invalid(format!(
+            "matmul: op(A) is {m}x{k}, op(B) {k2}x{n}, C {}x{} (A {:?}, B {:?})",
+            c.rows, c.cols, spec.ta, spec.tb
+        )));
+    }
+    for (v, what) in [(&a, "A"), (&b, "B"), (&c, "C")] {
+        v.check(batch, what)?;
+    }
+    check_bias(&spec, n)?;
+    let variant = pick_variant(r, &spec)?;
+    if m == 0 || n == 0 || batch == 0 {
+        return Ok(());
+    }
+    let geometry = Geometry {
+        m,
+        k,
+        n,
+        batch,
+        ld: [a.stride, b.stride, c.stride],
+        off: [a.offset, b.offset, c.offset],
+        batch_stride: [a.batch_stride, b.batch_stride, c.batch_stride],
+    };
+    let binds = [a.tensor.bind(), b.tensor.bind(), c.tensor.bind()];
+    launch(
+        r,
+        variant,
+        &geometry,
+        &spec,
+        binds,
+        [a.tensor.len(), b.tensor.len(), c.tensor.len()],
+    )
+}
+
+/// Record one dispatch of `variant` over `g`, with `[A, B, C]` bound as `binds` (`lens`: their
+/// bound elements, for the vec4 rules).
 fn launch(
     r: &mut Recorder<'_>,
     variant: Variant,
-    constants: &[(&'static str, u32)],
-    params: &Params,
-    binds: &[crate::gpu::Bind<'_>],
-    m: usize,
-    n: usize,
+    g: &Geometry,
+    spec: &MatmulSpec<'_>,
+    [a, b, c]: [crate::gpu::Bind<'_>; 3],
+    [a_len, b_len, c_len]: [usize; 3],
 ) -> Result<()> {
+    let params = g.params(spec)?;
+    // Without a bias the slot still needs a read-only buffer: A's own range serves.
+    let bias = spec.bias.map_or(a, Tensor::bind);
+    let binds = [a, b, bias, c];
+    let constants = [
+        ("TA", u32::from(spec.ta == Trans::Yes)),
+        ("TB", u32::from(spec.tb == Trans::Yes)),
+    ];
+    let (m, n) = (g.m, g.n);
     let count = |x: usize| -> Result<u32> {
         u32::try_from(x)
             .map_err(|_| Error::Invalid(format!("matmul: {m}x{n} needs too many invocations")))
     };
     match variant {
         Variant::Subgroup | Variant::SubgroupScalar => {
-            // One tile of 32 x 32 per subgroup of 8 invocations. Subgroup arrives here only
-            // when vec4_loads holds (matmul falls back to SubgroupScalar otherwise).
-            let kernel = if variant == Variant::Subgroup {
-                &SUBGROUP_VEC4
-            } else {
-                &SUBGROUP
+            // One tile of 32 x 32 per subgroup of 8 invocations; vec4 loads (and stores) where
+            // the shapes, strides and offsets allow them, scalar ones otherwise.
+            let vec4 = variant == Variant::Subgroup && g.vec4(spec.ta, spec.tb, a_len, b_len);
+            let kernel = match (vec4, g.vec4_store(c_len, spec.bias.is_some())) {
+                (true, true) => &SUBGROUP_VEC4_STORE,
+                (true, false) => &SUBGROUP_VEC4,
+                (false, _) => &SUBGROUP,
             };
-            let tiles = m.div_ceil(SUBGROUP_ROWS) * n.div_ceil(SUBGROUP_COLS);
-            r.dispatch(kernel, constants, params, binds, count(tiles * 8)?)
+            let tiles = m.div_ceil(SUBGROUP_ROWS) * n.div_ceil(SUBGROUP_COLS) * g.batch;
+            r.dispatch(kernel, &constants, &params, &binds, count(tiles * 8)?)
         }
         Variant::Register => {
-            let tiles = m.div_ceil(REGISTER_ROWS) * n.div_ceil(4);
-            r.dispatch(&REGISTER, constants, params, binds, count(tiles)?)
+            let tiles = m.div_ceil(REGISTER_ROWS) * n.div_ceil(4) * g.batch;
+            r.dispatch(&REGISTER, &constants, &params, &binds, count(tiles)?)
         }
         Variant::Tiled => {
             let max = r.gpu().caps().max_workgroups_per_dim as usize;
             let (x, y) = (n.div_ceil(TILED_SIZE), m.div_ceil(TILED_SIZE));
-            if x > max || y > max {
+            if x > max || y > max || g.batch > max {
                 return Err(Error::Invalid(format!(
-                    "matmul: {m}x{n} exceeds the tiled kernel's grid"
+                    "matmul: {} products of {m}x{n} exceed the tiled kernel's grid",
+                    g.batch
                 )));
             }
-            r.dispatch_groups(&TILED, constants, params, binds, [x as u32, y as u32, 1])
+            let groups = [x as u32, y as u32, g.batch as u32];
+            r.dispatch_groups(&TILED, &constants, &params, &binds, groups)
         }
     }
 }
@@ -412,7 +683,7 @@ pub fn column_sums(r: &mut Recorder<'_>, x: &Tensor, out: &Tensor, beta: f32) ->
     if cols == 0 {
         return Ok(());
     }
-    if rows <= SUM_SPAN {
+    if rows <= ONE_PASS_ROWS {
         return sums_pass(r, x, rows, cols, rows, out, beta);
     }
     // Two passes keep every invocation's loop short and the grid wide.
