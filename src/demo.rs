@@ -48,13 +48,16 @@ impl DemoConfig {
         DemoConfig {
             out: out.into(),
             seed: 0,
-            // 9 train rooms (2 scans each), 3 val and 3 test rooms: 180 + 30 + 30 clouds.
-            rooms: 15,
-            scans_per_room: 2,
-            keyframes_per_scan: 10,
-            // The frozen encoder is what stage 2 builds on: fewer epochs left its features too
-            // weak for the head to learn from (val mIoU 9% after 3 epochs of 96 clouds).
-            stage1_epochs: 5,
+            // 36 train, 12 val and 12 test rooms, one scan each: 216 + 72 + 72 clouds. Many
+            // rooms scanned once, not few scanned often: a head trained on 9 rooms of two scans
+            // learnt those rooms and did not generalise to new ones.
+            rooms: 60,
+            scans_per_room: 1,
+            keyframes_per_scan: 6,
+            // The frozen encoder is what stage 2 builds on: a head on an encoder of 180 steps
+            // (val mIoU 8%) learnt little, one on 810 steps (20%) beat the histograms. 8 epochs
+            // of 216 clouds are 432 steps, what the 10-minute budget leaves.
+            stage1_epochs: 8,
             stage2_epochs: 3,
             stage2_tuples: 40,
             // The tiny head in a budget of 120 tuples: at the paper's 1e-4 it barely moves, at

@@ -19,11 +19,11 @@ pub struct Args {
     /// Print JSON: {"seconds", "methods": [{"name", "recall": {"1", "2", "3"}}, ...]}.
     #[arg(long)]
     json: bool,
-    /// Synthetic rooms (split 60/20/20 into train/val/test; default 15). More rooms and tuples
+    /// Synthetic rooms (split 60/20/20 into train/val/test; default 60). More rooms and tuples
     /// give the head more to learn from, at a cost in time.
     #[arg(long, value_name = "N")]
     rooms: Option<usize>,
-    /// Stage-1 epochs (default 5).
+    /// Stage-1 epochs (default 8).
     #[arg(long, value_name = "N")]
     stage1_epochs: Option<u64>,
     /// Stage-2 epochs of each head variant (default 3).
