@@ -12,43 +12,10 @@
 //   16 x 4 register tile, k unrolled by 4, no workgroup memory.
 // - column_sums: the bias gradient, sums of the rows of [rows, cols] in fixed row blocks, so the
 //   result is deterministic (no float atomics).
-
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    // bit 0: add bias[n]
-    flags: u32,
-    // C = product + beta * C when beta != 0 (C is not read otherwise, so poison never leaks)
-    beta: f32,
-    // products in the batch (matmul_tiled: workgroup z; matmul_register: after the tiles)
-    batch: u32,
-    _pad0: u32,
-    _pad1: u32,
-    // Row strides of A, B and C as stored (k or m for A, n or k for B, n for C when dense).
-    lda: u32,
-    ldb: u32,
-    ldc: u32,
-    _pad2: u32,
-    // First element of product 0 in A, B and C, and the distance to the next product's.
-    a_off: u32,
-    b_off: u32,
-    c_off: u32,
-    _pad3: u32,
-    a_batch: u32,
-    b_batch: u32,
-    c_batch: u32,
-    _pad4: u32,
-}
-
-override TA: u32 = 0u;
-override TB: u32 = 0u;
-
-@group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+//
+// Params, TA/TB and the scalar operand bindings are in matmul_common.wgsl, put in front; the
+// batch's products are workgroup z in matmul_tiled, and follow one another's tiles in
+// matmul_register.
 
 // First elements of product p in A, B and C.
 fn bases(p: u32) -> vec3<u32> {

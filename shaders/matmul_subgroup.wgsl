@@ -20,34 +20,8 @@
 // view (row stride, first element) and one dispatch may compute a batch of equally shaped
 // products at fixed distances (the attention heads); dense products are the batch of one with
 // strides k or m, n or k, and n. Grids past 65,535 workgroups arrive as 2-D and are linearised.
-
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    // bit 0: add bias[n]
-    flags: u32,
-    // C = product + beta * C when beta != 0 (C is not read otherwise, so poison never leaks)
-    beta: f32,
-    // products in the batch: tile t of product b is linear tile b * tiles + t
-    batch: u32,
-    _pad0: u32,
-    _pad1: u32,
-    // Row strides of A, B and C as stored (k or m for A, n or k for B, n for C when dense).
-    lda: u32,
-    ldb: u32,
-    ldc: u32,
-    _pad2: u32,
-    // First element of product 0 in A, B and C, and the distance to the next product's.
-    a_off: u32,
-    b_off: u32,
-    c_off: u32,
-    _pad3: u32,
-    a_batch: u32,
-    b_batch: u32,
-    c_batch: u32,
-    _pad4: u32,
-}
+// Params, TA/TB and the scalar operand bindings are in matmul_common.wgsl, put in front;
+// batch b's tile t is linear tile b * tiles + t.
 
 const WG: u32 = 64u;
 // Lanes per subgroup the tiling assumes; each lane loads 4 of the 32 rows.
@@ -56,14 +30,6 @@ const ROWS: u32 = 32u;
 // Columns of one subgroup tile (4 per lane).
 const TILE_COLS: u32 = 32u;
 
-override TA: u32 = 0u;
-override TB: u32 = 0u;
-
-@group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
 // The same operands seen as vec4s, for matmul_subgroup_vec4 only (an entry point uses either
 // these or the scalar views, never both at the same binding).
 @group(0) @binding(1) var<storage, read> a4: array<vec4<f32>>;

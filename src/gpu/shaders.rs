@@ -97,8 +97,8 @@ shader_table! {
     DoctorAtomic => "doctor_atomic.wgsl", Needs { f32_atomics: true, ..PLAIN };
     DoctorF16 => "doctor_f16.wgsl", Needs { f16: true, ..PLAIN };
     Elementwise => "elementwise.wgsl", PLAIN;
-    Matmul => "matmul.wgsl", PLAIN;
-    MatmulSubgroup => "matmul_subgroup.wgsl", Needs { subgroups: true, ..PLAIN };
+    Matmul => "matmul.wgsl" after "matmul_common.wgsl", PLAIN;
+    MatmulSubgroup => "matmul_subgroup.wgsl" after "matmul_common.wgsl", Needs { subgroups: true, ..PLAIN };
     Norm => "norm.wgsl", PLAIN;
     Activation => "activation.wgsl", PLAIN;
     Pool => "pool.wgsl", PLAIN;
