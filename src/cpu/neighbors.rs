@@ -76,6 +76,33 @@ fn offsets(lengths: &[usize]) -> Vec<usize> {
     o
 }
 
+/// What both searches derive from their arguments: the shadow index, r^2, 1/r (the cell
+/// scale) and the first query and support of every cloud.
+struct Search {
+    shadow: u32,
+    r2: f32,
+    inv: f32,
+    qo: Vec<usize>,
+    so: Vec<usize>,
+}
+
+impl Search {
+    fn new(q_lengths: &[usize], s_lengths: &[usize], supports: usize, radius: f32) -> Search {
+        assert_eq!(
+            q_lengths.len(),
+            s_lengths.len(),
+            "same clouds on both sides"
+        );
+        Search {
+            shadow: supports as u32,
+            r2: radius * radius,
+            inv: 1.0 / radius,
+            qo: offsets(q_lengths),
+            so: offsets(s_lengths),
+        }
+    }
+}
+
 /// Radius search of stacked `queries` (per-cloud `q_lengths`) among stacked `supports`.
 pub fn radius_neighbors(
     queries: &[[f32; 3]],
@@ -85,16 +112,13 @@ pub fn radius_neighbors(
     radius: f32,
     limit: usize,
 ) -> NeighborMatrix {
-    assert_eq!(
-        q_lengths.len(),
-        s_lengths.len(),
-        "same clouds on both sides"
-    );
-    let shadow = supports.len() as u32;
-    let r2 = radius * radius;
-    let inv = 1.0 / radius;
-    let qo = offsets(q_lengths);
-    let so = offsets(s_lengths);
+    let Search {
+        shadow,
+        r2,
+        inv,
+        qo,
+        so,
+    } = Search::new(q_lengths, s_lengths, supports.len(), radius);
     let mut index = vec![shadow; queries.len() * limit];
     let mut count = vec![0u32; queries.len()];
     for c in 0..q_lengths.len() {
@@ -129,16 +153,13 @@ pub fn nearest_neighbors(
     s_lengths: &[usize],
     radius: f32,
 ) -> NeighborMatrix {
-    assert_eq!(
-        q_lengths.len(),
-        s_lengths.len(),
-        "same clouds on both sides"
-    );
-    let shadow = supports.len() as u32;
-    let r2 = radius * radius;
-    let inv = 1.0 / radius;
-    let qo = offsets(q_lengths);
-    let so = offsets(s_lengths);
+    let Search {
+        shadow,
+        r2,
+        inv,
+        qo,
+        so,
+    } = Search::new(q_lengths, s_lengths, supports.len(), radius);
     let mut index = vec![shadow; queries.len()];
     let mut count = vec![0u32; queries.len()];
     for c in 0..q_lengths.len() {
