@@ -790,48 +790,36 @@ fn views_outside_their_tensor_are_errors() {
     let t = gpu.zeros(&[64], DType::F32).unwrap();
     let mut r = gpu.recorder("views");
     let view = |rows, cols, stride, offset| matmul::View::strided(&t, rows, cols, stride, offset);
-    let spec = MatmulSpec::default();
+    let mut fits = |a, b, c, batch| {
+        matmul::matmul_batched(&mut r, a, b, c, batch, MatmulSpec::default()).is_ok()
+    };
     // 4 x 4 from 48 ends at 48 + 3 * 4 + 4 = 64: fits; one more element does not.
-    assert!(matmul::matmul_batched(
-        &mut r,
+    assert!(fits(
         view(4, 4, 4, 48),
         view(4, 4, 4, 0),
         view(4, 4, 4, 16),
-        1,
-        spec
-    )
-    .is_ok());
-    assert!(matmul::matmul_batched(
-        &mut r,
+        1
+    ));
+    assert!(!fits(
         view(4, 4, 4, 49),
         view(4, 4, 4, 0),
         view(4, 4, 4, 16),
-        1,
-        spec
-    )
-    .is_err());
+        1
+    ));
     // Two products 36 apart: the second A would end at 16 + 36 + 16 = 68.
     let a = view(4, 4, 4, 16).batched(36);
-    assert!(
-        matmul::matmul_batched(&mut r, a, view(4, 4, 4, 0), view(4, 4, 4, 0), 2, spec).is_err()
-    );
+    assert!(!fits(a, view(4, 4, 4, 0), view(4, 4, 4, 0), 2));
     // Rows wider than their stride overlap; mismatched shapes do not contract.
-    assert!(matmul::matmul_batched(
-        &mut r,
+    assert!(!fits(
         view(4, 4, 3, 0),
         view(4, 4, 4, 0),
         view(4, 4, 4, 16),
-        1,
-        spec
-    )
-    .is_err());
-    assert!(matmul::matmul_batched(
-        &mut r,
+        1
+    ));
+    assert!(!fits(
         view(4, 3, 4, 0),
         view(4, 4, 4, 0),
         view(4, 4, 4, 16),
-        1,
-        spec
-    )
-    .is_err());
+        1
+    ));
 }
