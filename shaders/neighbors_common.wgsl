@@ -148,6 +148,13 @@ fn place(st: ptr<function, Row>, limit: u32, b: u32, d2: f32, s: u32) {
     } else {
         (*st).hist[b] = filled + 1u;
     }
+    shift_in(st, start, pos, d2, s);
+}
+
+// Place (d2, s) at `first` of the private row, shifting larger entries (by distance, then index)
+// up one slot, no lower than `start`: the insertion step both private-row inserts share.
+fn shift_in(st: ptr<function, Row>, start: u32, first: u32, d2: f32, s: u32) {
+    var pos = first;
     for (var k = 0u; k < PRIVATE_ROW && pos > start; k++) {
         let pd = (*st).d[pos - 1u];
         let pi = (*st).i[pos - 1u];
@@ -171,19 +178,7 @@ fn insert_private(st: ptr<function, Row>, limit: u32, d2: f32, s: u32) {
             return;
         }
     }
-    var pos = min(kept, limit - 1u);
-    for (var k = 0u; k < PRIVATE_ROW && pos > 0u; k++) {
-        let pd = (*st).d[pos - 1u];
-        let pi = (*st).i[pos - 1u];
-        if pd < d2 || (pd == d2 && pi < s) {
-            break;
-        }
-        (*st).d[pos] = pd;
-        (*st).i[pos] = pi;
-        pos -= 1u;
-    }
-    (*st).d[pos] = d2;
-    (*st).i[pos] = s;
+    shift_in(st, 0u, min(kept, limit - 1u), d2, s);
     (*st).kept = min(kept + 1u, limit);
 }
 
