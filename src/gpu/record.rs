@@ -3,7 +3,6 @@
 //! [`Gpu::chunks`] plans bindings of tensors larger than one storage binding.
 
 use bytemuck::Pod;
-use wgpu::util::DeviceExt;
 
 use crate::gpu::pipeline::{Access, Kernel};
 use crate::gpu::tensor::{Bind, Tensor};
@@ -73,8 +72,10 @@ impl Gpu {
     /// A new recorder on this device.
     pub fn recorder(&self, label: &str) -> Recorder<'_> {
         Recorder {
+            pass: None,
             gpu: self,
             encoder: self.encoder(label),
+            uniforms: Vec::new(),
             label: label.to_string(),
             dispatches: 0,
         }
@@ -103,10 +104,24 @@ fn gcd(a: u64, b: u64) -> u64 {
     }
 }
 
+/// Bytes of one uniform slab: the parameter blocks of up to this many bytes of dispatches share
+/// one buffer, written once when the recording is submitted.
+const UNIFORM_SLAB: u64 = 1 << 18;
+
 /// Collects dispatches into one command encoder; [`Recorder::submit`] sends them at once.
+///
+/// Two fixed costs of a dispatch are shared here, both measured on lavapipe
+/// (`examples/dispatch_cost`): consecutive dispatches go into ONE compute pass (wgpu still
+/// orders each against the ones before it), and their parameter blocks are packed into shared
+/// uniform slabs, uploaded at submission, instead of one new buffer per dispatch.
 pub struct Recorder<'g> {
+    /// The open compute pass, closed before any other command is recorded (declared before
+    /// the encoder so that it is dropped first).
+    pass: Option<wgpu::ComputePass<'static>>,
     gpu: &'g Gpu,
     encoder: wgpu::CommandEncoder,
+    /// Uniform slabs and the bytes packed into each so far.
+    uniforms: Vec<(wgpu::Buffer, Vec<u8>)>,
     label: String,
     dispatches: usize,
 }
@@ -117,13 +132,51 @@ impl<'g> Recorder<'g> {
         self.gpu
     }
 
+    /// The encoder, for commands outside compute passes (the open pass is closed first).
     pub(crate) fn encoder(&mut self) -> &mut wgpu::CommandEncoder {
+        self.pass = None;
         &mut self.encoder
     }
 
     /// Number of dispatches recorded so far.
     pub fn dispatches(&self) -> usize {
         self.dispatches
+    }
+
+    /// Pack `bytes` (padded to 16) into the current uniform slab: the buffer and offset.
+    fn uniform(&mut self, bytes: &[u8]) -> (usize, u64, u64) {
+        let size = bytes.len().next_multiple_of(16).max(16) as u64;
+        let align = u64::from(self.gpu.device.limits().min_uniform_buffer_offset_alignment);
+        let fits = |used: usize| (used as u64).next_multiple_of(align) + size <= UNIFORM_SLAB;
+        if !self
+            .uniforms
+            .last()
+            .is_some_and(|(_, used)| fits(used.len()))
+        {
+            let buffer = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("params"),
+                size: UNIFORM_SLAB,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            self.uniforms.push((buffer, Vec::new()));
+        }
+        let slab = self.uniforms.len() - 1;
+        let used = &mut self.uniforms[slab].1;
+        let offset = (used.len() as u64).next_multiple_of(align);
+        used.resize(offset as usize, 0);
+        used.extend_from_slice(bytes);
+        used.resize((offset + size) as usize, 0);
+        (slab, offset, size)
+    }
+
+    /// Upload the packed uniforms (they reach the device before the next submission's commands).
+    fn flush_uniforms(&self) {
+        for (buffer, bytes) in &self.uniforms {
+            if !bytes.is_empty() {
+                self.gpu.queue.write_buffer(buffer, 0, bytes);
+            }
+        }
     }
 
     /// Record `kernel` over `invocations` 1-D invocations (split into a 2-D grid if needed).
@@ -174,25 +227,18 @@ impl<'g> Recorder<'g> {
         }
         let gpu = self.gpu;
         let context = format!("{} in {}", kernel.entry, self.label);
-        let encoder = &mut self.encoder;
-        gpu.scoped(&context, || {
-            let uniform = has_uniform.then(|| {
-                let bytes = bytemuck::bytes_of(params);
-                // Uniform blocks are at least 16 bytes in WGSL's layout rules.
-                let mut padded = bytes.to_vec();
-                padded.resize(bytes.len().next_multiple_of(16).max(16), 0);
-                gpu.device
-                    .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                        label: Some("params"),
-                        contents: &padded,
-                        usage: wgpu::BufferUsages::UNIFORM,
-                    })
-            });
+        let uniform = has_uniform.then(|| self.uniform(bytemuck::bytes_of(params)));
+        let uniforms = &self.uniforms;
+        let group = gpu.scoped(&context, || {
             let mut entries = Vec::with_capacity(kernel.bindings.len());
-            if let Some(u) = &uniform {
+            if let Some((slab, offset, size)) = uniform {
                 entries.push(wgpu::BindGroupEntry {
                     binding: 0,
-                    resource: u.as_entire_binding(),
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &uniforms[slab].0,
+                        offset,
+                        size: wgpu::BufferSize::new(size),
+                    }),
                 });
             }
             for (i, b) in binds.iter().enumerate() {
@@ -205,26 +251,37 @@ impl<'g> Recorder<'g> {
                     }),
                 });
             }
-            let group = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some(kernel.entry),
                 layout: &pipeline.layout,
                 entries: &entries,
-            });
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some(kernel.entry),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&pipeline.pipeline);
-            pass.set_bind_group(0, &group, &[]);
-            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+            })
         })?;
+        let encoder = &mut self.encoder;
+        let pass = self.pass.get_or_insert_with(|| {
+            encoder
+                .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("aegis"),
+                    timestamp_writes: None,
+                })
+                .forget_lifetime()
+        });
+        pass.set_pipeline(&pipeline.pipeline);
+        pass.set_bind_group(0, &group, &[]);
+        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         self.dispatches += 1;
         if let Some(profile) = &gpu.profile {
             // Everything recorded before this dispatch is flushed first, so the time is its own.
+            self.pass = None;
+            if let Some((slab, offset, size)) = uniform {
+                let (buffer, bytes) = &self.uniforms[slab];
+                let range = offset as usize..(offset + size) as usize;
+                gpu.queue.write_buffer(buffer, offset, &bytes[range]);
+            }
             let label = self.label.clone();
             let dispatch = std::mem::replace(&mut self.encoder, gpu.encoder(&label));
             let t = std::time::Instant::now();
-            gpu.queue.submit([dispatch.finish()]);
+            gpu.scoped(&context, || gpu.queue.submit([dispatch.finish()]))?;
             gpu.wait()?;
             let mut p = profile.lock().expect("profile");
             let e = p.entry(kernel.entry).or_insert((0, 0.0));
@@ -251,7 +308,7 @@ impl<'g> Recorder<'g> {
             )));
         }
         if len > 0 {
-            self.encoder.copy_buffer_to_buffer(
+            self.encoder().copy_buffer_to_buffer(
                 &src.buffer,
                 (src_start * 4) as u64,
                 &dst.buffer,
@@ -262,9 +319,19 @@ impl<'g> Recorder<'g> {
         Ok(())
     }
 
+    /// Record zeroing every byte of `t`: a transfer command, not a dispatch (on lavapipe a
+    /// memset instead of a compute launch across the thread pool).
+    pub fn zero(&mut self, t: &Tensor) {
+        if t.bytes() > 0 {
+            self.encoder().clear_buffer(&t.buffer, 0, Some(t.bytes()));
+        }
+    }
+
     /// Submit everything recorded.
-    pub fn submit(self) -> Result<()> {
+    pub fn submit(mut self) -> Result<()> {
         let gpu = self.gpu;
+        self.pass = None;
+        self.flush_uniforms();
         let encoder = self.encoder;
         gpu.scoped(&format!("submitting {}", self.label), || {
             gpu.queue.submit([encoder.finish()]);

@@ -5,7 +5,6 @@ use std::collections::BTreeMap;
 
 use crate::gpu::{DType, Gpu, Recorder, Tensor};
 use crate::model::{KeySpec, Weights};
-use crate::ops::elementwise;
 use crate::ops::optim::{adam_step, sgd_step, AdamConfig, SgdConfig};
 use crate::{Error, Result};
 
@@ -83,7 +82,7 @@ impl DeviceParams {
     pub fn zero_grads(&self, r: &mut Recorder<'_>) -> Result<()> {
         for p in self.params.values() {
             if let Some(g) = &p.grad {
-                elementwise::fill(r, g, 0.0)?;
+                r.zero(g);
             }
         }
         Ok(())

@@ -49,6 +49,9 @@ pub struct Stage1Config {
     pub epochs: u64,
     /// Clouds per batch.
     pub batch: usize,
+    /// SGD learning rate of the first epoch (the paper's [`trainer::BASE_LR`]; decayed by
+    /// 0.1^(1/150) per epoch, offsets at a tenth).
+    pub lr: f64,
     /// Initial weights (KP-FCNN tensors; more are ignored); `None`: a fresh seeded init.
     pub init: Option<PathBuf>,
     /// Continue from `RUN/checkpoint.safetensors` when there is one.
@@ -79,6 +82,7 @@ impl Stage1Config {
             out: out.into(),
             epochs: 1,
             batch: 4,
+            lr: trainer::BASE_LR,
             init: None,
             resume: false,
             limits: None,
@@ -413,7 +417,7 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         let mut g = Rng::from_state(epoch_state);
         let order = shuffled(train.len(), &mut g);
         let groups = batches(&order, cfg.batch);
-        let lr = learning_rate(epoch);
+        let lr = learning_rate(cfg.lr, epoch);
         let files = groups[sums.batches_done..]
             .iter()
             .map(|b| train.select(b))

@@ -65,7 +65,8 @@ pub struct Args {
     /// Stage 2: tuples per epoch at most (default: one per anchor).
     #[arg(long, value_name = "N")]
     pub max_tuples: Option<usize>,
-    /// Stage 2: initial Adam learning rate (default: the paper's 1e-4; x 0.9 per epoch).
+    /// Initial learning rate: stage 1's SGD (default: the paper's 1e-2, x 0.1^(1/150) per
+    /// epoch), stage 2's Adam (default: the paper's 1e-4, x 0.9 per epoch).
     #[arg(long, value_name = "LR")]
     pub lr: Option<f64>,
     #[command(flatten)]
@@ -97,9 +98,6 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 }
 
 fn stage1_entry(args: &Args) -> anyhow::Result<()> {
-    if args.lr.is_some() {
-        bail!("--lr is a stage-2 option (stage 1 follows the paper's SGD schedule)");
-    }
     let gpu = args.adapter.open()?;
     let cfg = Stage1Config {
         epochs: args.epochs,
@@ -112,6 +110,7 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
         max_points: args.max_points,
         val_clouds: args.val_clouds,
         progress: true,
+        lr: args.lr.unwrap_or(aegis::train::stage1::trainer::BASE_LR),
         ..Stage1Config::new(&args.data, args.preset, &args.out)
     };
 

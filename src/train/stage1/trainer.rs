@@ -25,9 +25,10 @@ pub const GRAD_CLIP: f64 = 100.0;
 /// Learning-rate factor of the offset (deformable) parameters.
 pub const OFFSET_LR_FACTOR: f64 = 0.1;
 
-/// The learning rate of epoch `epoch` (0-based): `1e-2 * 0.1^(epoch / 150)`.
-pub fn learning_rate(epoch: u64) -> f64 {
-    BASE_LR * 0.1f64.powf(epoch as f64 / 150.0)
+/// The learning rate of epoch `epoch` (0-based) from the base rate `base`:
+/// `base * 0.1^(epoch / 150)` (the paper's `base` is [`BASE_LR`]).
+pub fn learning_rate(base: f64, epoch: u64) -> f64 {
+    base * 0.1f64.powf(epoch as f64 / 150.0)
 }
 
 /// What one training step measured.
