@@ -224,3 +224,22 @@ fn empty_tensors_round_trip() {
     elementwise::fill(&mut r, &t, 1.0).unwrap();
     r.submit().unwrap();
 }
+
+#[test]
+fn a_lost_device_is_a_clear_error_not_a_hang() {
+    // Destroying the device stands in for a driver reset: the next readback and the next
+    // dispatch must fail promptly with the device-lost error and its remedy.
+    let gpu = Gpu::new().unwrap();
+    let t = gpu.upload(&[1.0f32; 64], &[64]).unwrap();
+    assert_eq!(gpu.read::<f32>(&t).unwrap()[0], 1.0);
+    gpu.destroy();
+    let started = std::time::Instant::now();
+    let read = gpu.read::<f32>(&t).unwrap_err();
+    let mut r = gpu.recorder("after loss");
+    let fill = aegis::ops::elementwise::fill(&mut r, &t, 2.0).unwrap_err();
+    assert!(started.elapsed() < std::time::Duration::from_secs(30));
+    for err in [read, fill] {
+        assert!(matches!(err, Error::DeviceLost { .. }), "{err}");
+        assert!(err.to_string().contains("--adapter"), "{err}");
+    }
+}

@@ -358,6 +358,10 @@ impl Gpu {
 
     /// Run `f` inside validation and out-of-memory error scopes; a captured error becomes `Err`.
     pub fn scoped<T>(&self, context: &str, f: impl FnOnce() -> T) -> Result<T> {
+        // A lost device accepts no more work: say so instead of whatever wgpu reports.
+        if let Some(m) = self.lost.lock().expect("lost flag").clone() {
+            return Err(Error::DeviceLost { message: m });
+        }
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let out = f();
@@ -376,6 +380,16 @@ impl Gpu {
             });
         }
         Ok(out)
+    }
+
+    /// Release the device now, before this value is dropped: its memory is freed, and every
+    /// later call on it returns [`Error::DeviceLost`] (as after a driver reset).
+    pub fn destroy(&self) {
+        self.device.destroy();
+        // wgpu reports the loss through the callback; record it here too, in case the callback
+        // runs only at the next poll.
+        let mut lost = self.lost.lock().expect("lost flag");
+        lost.get_or_insert_with(|| "Destroyed: the device was released".into());
     }
 
     /// Err if the device was lost or an error escaped every scope.
