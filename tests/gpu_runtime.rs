@@ -136,6 +136,8 @@ fn the_profile_counts_every_dispatch_and_keeps_results() {
     assert_eq!(count("fill"), Some(1), "{p:?}");
     assert_eq!(p.iter().map(|e| e.1).sum::<u64>(), 4, "{p:?}");
     assert!(gpu.profile_table().unwrap().contains("fill"));
+    // 1000 floats in workgroups of 256 (elementwise kernels) are 4 workgroups a dispatch.
+    assert_eq!(gpu.profile_workgroups("affine"), Some(4.0));
     gpu.profile_reset();
     assert!(gpu.profile().is_empty());
     // Without the option (and without AEGIS_PROFILE) nothing is collected.

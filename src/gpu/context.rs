@@ -32,6 +32,15 @@ pub struct AdapterDesc {
     pub caps: Caps,
 }
 
+/// What the profile keeps per kernel entry point.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Profiled {
+    pub dispatches: u64,
+    pub seconds: f64,
+    /// Workgroups over all its dispatches.
+    pub workgroups: u64,
+}
+
 /// Limits and optional features of an adapter (or of an opened device).
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Caps {
@@ -209,7 +218,7 @@ pub struct Gpu {
     lost: Arc<Mutex<Option<String>>>,
     uncaptured: Arc<Mutex<Vec<String>>>,
     /// Per-kernel wall time when profiling (`AEGIS_PROFILE`): entry -> (dispatches, seconds).
-    pub(crate) profile: Option<Mutex<std::collections::BTreeMap<&'static str, (u64, f64)>>>,
+    pub(crate) profile: Option<Mutex<std::collections::BTreeMap<&'static str, Profiled>>>,
 }
 
 impl std::fmt::Debug for Gpu {
@@ -293,6 +302,13 @@ impl Gpu {
         })
     }
 
+    /// The workgroups per dispatch of `entry` so far, on average (`None` unless profiled).
+    pub fn profile_workgroups(&self, entry: &str) -> Option<f64> {
+        let p = self.profile.as_ref()?.lock().expect("profile");
+        p.get(entry)
+            .map(|e| e.workgroups as f64 / e.dispatches.max(1) as f64)
+    }
+
     /// Whether dispatches are being profiled (`AEGIS_PROFILE=1`).
     pub fn profiling(&self) -> bool {
         self.profile.is_some()
@@ -309,7 +325,7 @@ impl Gpu {
             .lock()
             .expect("profile")
             .iter()
-            .map(|(k, &(n, s))| (*k, n, s))
+            .map(|(k, e)| (*k, e.dispatches, e.seconds))
             .collect();
         v.sort_by(|a, b| b.2.total_cmp(&a.2));
         v
@@ -322,18 +338,21 @@ impl Gpu {
         }
     }
 
-    /// The profile as a table (kernel, dispatches, seconds, share), or `None` unless profiling.
+    /// The profile as a table (kernel, dispatches, seconds, share, workgroups per dispatch), or
+    /// `None` unless profiling. On a CPU adapter a dispatch of one workgroup runs on one thread,
+    /// so the last column shows which kernels leave cores idle.
     pub fn profile_table(&self) -> Option<String> {
         self.profile.as_ref()?;
         let rows = self.profile();
         let total: f64 = rows.iter().map(|r| r.2).sum();
         let mut out = format!(
-            "{:<28} {:>10} {:>10} {:>6}\n",
-            "kernel", "dispatches", "seconds", "share"
+            "{:<28} {:>10} {:>10} {:>6} {:>12}\n",
+            "kernel", "dispatches", "seconds", "share", "workgroups"
         );
         for (k, n, s) in rows {
+            let wg = self.profile_workgroups(k).unwrap_or(0.0);
             out += &format!(
-                "{k:<28} {n:>10} {s:>10.3} {:>5.1}%\n",
+                "{k:<28} {n:>10} {s:>10.3} {:>5.1}% {wg:>12.1}\n",
                 100.0 * s / total.max(1e-12)
             );
         }

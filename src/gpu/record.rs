@@ -284,9 +284,10 @@ impl<'g> Recorder<'g> {
             gpu.scoped(&context, || gpu.queue.submit([dispatch.finish()]))?;
             gpu.wait()?;
             let mut p = profile.lock().expect("profile");
-            let e = p.entry(kernel.entry).or_insert((0, 0.0));
-            e.0 += 1;
-            e.1 += t.elapsed().as_secs_f64();
+            let e = p.entry(kernel.entry).or_default();
+            e.dispatches += 1;
+            e.seconds += t.elapsed().as_secs_f64();
+            e.workgroups += groups.iter().map(|&g| u64::from(g)).product::<u64>();
         }
         Ok(())
     }
