@@ -186,6 +186,28 @@ fn steps_of(line: &str) -> u64 {
 /// Two epochs straight, one epoch then `--resume` to two, and a run killed after 3 steps (a
 /// checkpoint every step) then resumed: the same weights, BN statistics and log, bit for bit.
 #[test]
+fn the_learning_rate_option_sets_the_schedule() {
+    use aegis::train::stage1::{learning_rate, trainer::BASE_LR};
+    assert_eq!(learning_rate(0.03, 0), 0.03);
+    // 0.1 per 150 epochs, as the paper's schedule.
+    assert!((learning_rate(BASE_LR, 150) - BASE_LR / 10.0).abs() < 1e-15);
+    let dir = TempDir::new("lr");
+    let root = synth(&dir.0, 2, 4, 9);
+    let gpu = gpu();
+    let trained = |lr: f64, out: &str| {
+        let mut c = Stage1Config::new(&root, Preset::Tiny, dir.0.join(out));
+        c.batch = 2;
+        c.max_points = Some(CAP);
+        c.val_clouds = Some(2);
+        c.lr = lr;
+        let records = run(&gpu, &c).unwrap();
+        assert_eq!(records[0].lr, lr, "{out}: the epoch ran at another rate");
+        tensors(&dir.0.join(out).join("model.safetensors"))
+    };
+    assert!(trained(BASE_LR, "paper") != trained(0.03, "faster"));
+}
+
+#[test]
 fn resumed_runs_equal_an_uninterrupted_run() {
     let dir = TempDir::new("resume");
     let root = synth(&dir.0, 2, 4, 9);
