@@ -76,6 +76,7 @@ impl Gpu {
             gpu: self,
             encoder: self.encoder(label),
             uniforms: Vec::new(),
+            uniform_align: u64::from(self.device.limits().min_uniform_buffer_offset_alignment),
             label: label.to_string(),
             dispatches: 0,
         }
@@ -122,6 +123,8 @@ pub struct Recorder<'g> {
     encoder: wgpu::CommandEncoder,
     /// Uniform slabs and the bytes packed into each so far.
     uniforms: Vec<(wgpu::Buffer, Vec<u8>)>,
+    /// The device's uniform offset alignment, read once rather than per dispatch.
+    uniform_align: u64,
     label: String,
     dispatches: usize,
 }
@@ -146,7 +149,7 @@ impl<'g> Recorder<'g> {
     /// Pack `bytes` (padded to 16) into the current uniform slab: the buffer and offset.
     fn uniform(&mut self, bytes: &[u8]) -> (usize, u64, u64) {
         let size = bytes.len().next_multiple_of(16).max(16) as u64;
-        let align = u64::from(self.gpu.device.limits().min_uniform_buffer_offset_alignment);
+        let align = self.uniform_align;
         let fits = |used: usize| (used as u64).next_multiple_of(align) + size <= UNIFORM_SLAB;
         if !self
             .uniforms

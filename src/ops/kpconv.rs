@@ -666,7 +666,8 @@ fn scaled_mean(
 ) -> Result<()> {
     need(loss, DType::F32, 1, "loss", true)?;
     if n == 0 {
-        return elementwise::fill(r, loss, 0.0);
+        r.zero(loss);
+        return Ok(());
     }
     matmul::column_sums(r, &values.reshape(&[n, 1])?, loss, 0.0)?;
     elementwise::affine(r, loss, (scale / n as f64) as f32, 0.0)
