@@ -2,11 +2,13 @@
 // prediction. A label < 0 is ignored; so is a label >= cols, which the f64 reference rejects but
 // a kernel cannot report (the model maps every class outside the 20 to -1 anyway).
 //
-// - ce_rows: one invocation per row: the row's loss max + log(sum exp) - logit[label] and the
-//   unscaled gradient softmax - onehot (zeros for an ignored row), plus (loss, valid) in
-//   rowstat[2 * row ..]. The caller sums rowstat in fixed-order blocks.
-// - ce_finish: one invocation per logit: grad *= 1 / count; invocation 0 also writes the mean
-//   loss. No valid label at all gives loss 0 and a zero gradient, as the reference.
+// - ce_rows: one invocation per row: with w = class_w[label], the row's weighted loss
+//   w (max + log(sum exp) - logit[label]) and unscaled gradient w (softmax - onehot) (zeros for
+//   an ignored row), plus (loss, w) in rowstat[2 * row ..]. The caller sums rowstat in
+//   fixed-order blocks. Unit weights give the plain mean.
+// - ce_finish: one invocation per logit: grad *= 1 / sum w; invocation 0 also writes the mean
+//   loss. No valid label at all (or a zero weight sum) gives loss 0 and a zero gradient, as the
+//   reference (PyTorch's weighted mean: sum w l / sum w).
 // - argmax_rows: one invocation per row: the first column attaining the row's maximum.
 
 struct Params {
@@ -28,6 +30,7 @@ fn linear_id(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 @group(0) @binding(2) var<storage, read> labels: array<i32>;
 @group(0) @binding(3) var<storage, read_write> grad: array<f32>;
 @group(0) @binding(4) var<storage, read_write> rowstat: array<f32>;
+@group(0) @binding(5) var<storage, read> class_w: array<f32>;
 
 // One invocation: one row's loss and unscaled gradient.
 @compute @workgroup_size(WG)
@@ -55,14 +58,15 @@ fn ce_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     for (var k = 0u; k < c; k++) {
         s += exp(logits[at + k] - m);
     }
-    let inv_s = 1.0 / s;
+    let l = u32(label);
+    let w = class_w[l];
+    let inv_s = w / s;
     for (var k = 0u; k < c; k++) {
         grad[at + k] = exp(logits[at + k] - m) * inv_s;
     }
-    let l = u32(label);
-    grad[at + l] -= 1.0;
-    rowstat[2u * row] = m + log(s) - logits[at + l];
-    rowstat[2u * row + 1u] = 1.0;
+    grad[at + l] -= w;
+    rowstat[2u * row] = w * (m + log(s) - logits[at + l]);
+    rowstat[2u * row + 1u] = w;
 }
 
 @group(0) @binding(1) var<storage, read> totals: array<f32>;

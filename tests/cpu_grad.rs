@@ -905,6 +905,40 @@ fn cross_entropy_values_and_gradients() {
 }
 
 #[test]
+fn weighted_cross_entropy_values_and_gradients() {
+    // Two rows of 2 classes, logits 0: each row's loss is ln 2, whatever the weights; with
+    // weights 1 and 3 the mean is still ln 2 and the rows' gradients scale as 1/4 and 3/4.
+    let w = [1.0, 3.0];
+    let (loss, grad) = weighted_cross_entropy(&[0.0; 4], &[0, 1], 2, Some(&w));
+    assert!((loss - 2f64.ln()).abs() < 1e-12, "loss {loss}");
+    assert_close("row 0", &grad[..2], &[-0.125, 0.125], 1e-12);
+    assert_close("row 1", &grad[2..], &[0.375, -0.375], 1e-12);
+    // Unequal row losses: (1 l0 + 3 l1) / 4.
+    let logits = [2.0, 0.0, 0.0, 1.0];
+    let l0 = (2f64.exp() + 1.0).ln() - 2.0;
+    let l1 = (1.0 + 1f64.exp()).ln() - 1.0;
+    let (loss, _) = weighted_cross_entropy(&logits, &[0, 1], 2, Some(&w));
+    assert!((loss - (l0 + 3.0 * l1) / 4.0).abs() < 1e-12, "loss {loss}");
+    // Only zero-weight rows: 0 and a zero gradient.
+    let (loss, grad) = weighted_cross_entropy(&logits, &[0, -1], 2, Some(&[0.0, 1.0]));
+    assert_eq!((loss, grad), (0.0, vec![0.0; 4]));
+    // Unit weights are the unweighted loss.
+    let mut rng = Rng::new(19);
+    let (n, c) = (65, 7);
+    let logits = random_vec(&mut rng, n * c, 3.0);
+    let labels: Vec<i32> = (0..n).map(|_| rng.below(c + 2) as i32 - 2).collect();
+    assert_eq!(
+        weighted_cross_entropy(&logits, &labels, c, Some(&[1.0; 7])),
+        cross_entropy(&logits, &labels, c)
+    );
+    let w: Vec<f64> = (0..c).map(|k| 0.25 + k as f64).collect();
+    let (_, grad) = weighted_cross_entropy(&logits, &labels, c, Some(&w));
+    check("weighted cross_entropy", &logits, &grad, |v| {
+        weighted_cross_entropy(v, &labels, c, Some(&w)).0
+    });
+}
+
+#[test]
 fn lazy_quadruplet_by_hand() {
     // 1-d descriptors: a = 0, p = (0.1, 0.3), negatives 0.4, 1..5, n* = 0.45.
     let desc = [0.0, 0.1, 0.3, 0.4, 1.0, 2.0, 3.0, 4.0, 5.0, 0.45];

@@ -1,7 +1,8 @@
-//! Softmax cross-entropy with ignored labels and per-row predictions on the GPU against the f64
-//! reference of `cpu::loss::cross_entropy`: awkward sizes (1, 7, 65, 1000 rows; 1, 3, 20, 33
-//! classes), ignored labels, all labels ignored (loss 0, zero gradient), large logits (the
-//! max-shift), ties in the prediction. Gradients are poisoned with NaN first.
+//! Softmax cross-entropy with ignored labels, class weights and per-row predictions on the GPU
+//! against the f64 reference of `cpu::loss::weighted_cross_entropy`: awkward sizes (1, 7, 65,
+//! 1000 rows; 1, 3, 20, 33 classes), ignored labels, all labels ignored (loss 0, zero gradient),
+//! zero-weight classes, large logits (the max-shift), ties in the prediction. Gradients are
+//! poisoned with NaN first.
 
 mod common;
 
@@ -76,6 +77,82 @@ fn cross_entropy_matches_cpu() {
             check(&gpu, &logits, &lab, c, &format!("{n} x {c}"));
         }
     }
+}
+
+/// The weighted loss on the device against the reference: loss, weight sum and gradient.
+fn check_weighted(gpu: &Gpu, logits: &[f32], lab: &[i32], w: &[f32], what: &str) {
+    let (n, c) = (lab.len(), w.len());
+    let x = gpu.upload(logits, &[n, c]).unwrap();
+    let l = gpu.upload(lab, &[n]).unwrap();
+    let wt = gpu.upload(w, &[c]).unwrap();
+    let grad = poisoned(gpu, &[n, c]);
+    let mut r = gpu.recorder("weighted cross entropy");
+    let out = loss::weighted_cross_entropy(&mut r, &x, &l, Some(&wt), &grad).unwrap();
+    r.submit().unwrap();
+    let (want, want_grad) =
+        reference::weighted_cross_entropy(&f64s(logits), lab, c, Some(&f64s(w)));
+    let got: Vec<f32> = gpu.read(&out).unwrap();
+    let sum: f64 = lab
+        .iter()
+        .filter(|&&v| v >= 0)
+        .map(|&v| w[v as usize] as f64)
+        .sum();
+    common::assert_close(
+        &got,
+        &[want as f32, sum as f32],
+        REL,
+        ABS,
+        &format!("{what}: loss and weight sum"),
+    );
+    let want_grad: Vec<f32> = want_grad.iter().map(|&v| v as f32).collect();
+    let got_grad: Vec<f32> = gpu.read(&grad).unwrap();
+    common::assert_close(&got_grad, &want_grad, REL, ABS, &format!("{what}: grad"));
+}
+
+#[test]
+fn weighted_cross_entropy_matches_cpu() {
+    let gpu = common::gpu();
+    let mut rng = Rng::new(75);
+    for &n in &[1usize, 7, 65, 1000] {
+        for &c in &[1usize, 3, 20, 33] {
+            let logits = common::uniform(&mut rng, n * c, -4.0, 4.0);
+            let lab = labels(&mut rng, n, c, 0.3);
+            // Some classes weigh nothing, the rest between 0.1 and 5.
+            let w: Vec<f32> = (0..c)
+                .map(|_| {
+                    if rng.f64() < 0.2 {
+                        0.0
+                    } else {
+                        0.1 + 4.9 * rng.f64() as f32
+                    }
+                })
+                .collect();
+            check_weighted(&gpu, &logits, &lab, &w, &format!("{n} x {c}"));
+        }
+    }
+    // Unit weights are the plain mean.
+    let logits = common::uniform(&mut rng, 65 * 20, -4.0, 4.0);
+    let lab = labels(&mut rng, 65, 20, 0.3);
+    check_weighted(&gpu, &logits, &lab, &[1.0; 20], "unit weights");
+    check(
+        &gpu,
+        &logits,
+        &lab,
+        20,
+        "unit weights, unweighted entry point",
+    );
+}
+
+#[test]
+fn mismatched_class_weights_are_an_error() {
+    let gpu = common::gpu();
+    let x = gpu.zeros(&[4, 3], DType::F32).unwrap();
+    let l = gpu.zeros(&[4], DType::I32).unwrap();
+    let g = gpu.zeros(&[4, 3], DType::F32).unwrap();
+    let w = gpu.zeros(&[4], DType::F32).unwrap();
+    let mut r = gpu.recorder("bad weights");
+    let err = loss::weighted_cross_entropy(&mut r, &x, &l, Some(&w), &g).unwrap_err();
+    assert!(err.to_string().contains("class weights"), "{err}");
 }
 
 #[test]

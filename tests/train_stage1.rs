@@ -183,8 +183,6 @@ fn steps_of(line: &str) -> u64 {
     v["steps"].as_u64().unwrap()
 }
 
-/// Two epochs straight, one epoch then `--resume` to two, and a run killed after 3 steps (a
-/// checkpoint every step) then resumed: the same weights, BN statistics and log, bit for bit.
 #[test]
 fn the_learning_rate_option_sets_the_schedule() {
     use aegis::train::stage1::{learning_rate, trainer::BASE_LR};
@@ -207,6 +205,70 @@ fn the_learning_rate_option_sets_the_schedule() {
     assert!(trained(BASE_LR, "paper") != trained(0.03, "faster"));
 }
 
+#[test]
+fn class_weights_follow_the_label_frequencies() {
+    use aegis::train::stage1::{balanced_class_weights, class_counts};
+    // Shares 0.9 and 0.1: raw weights 0.9^-0.5 and 0.1^-0.5, scaled to a mean of 1 per point.
+    let w = balanced_class_weights(&[900, 100, 0], 0.5);
+    let raw = [0.9f64.powf(-0.5), 0.1f64.powf(-0.5)];
+    let mean = 0.9 * raw[0] + 0.1 * raw[1];
+    for (got, want) in w.iter().zip([raw[0] / mean, raw[1] / mean, 0.0]) {
+        assert!((f64::from(*got) - want).abs() < 1e-6, "{w:?}");
+    }
+    assert_eq!(balanced_class_weights(&[5, 0, 7], 0.0), vec![1.0, 0.0, 1.0]);
+    assert_eq!(balanced_class_weights(&[0, 0], 0.5), vec![1.0, 1.0]);
+
+    let dir = TempDir::new("classw");
+    let root = synth(&dir.0, 2, 4, 9);
+    let train = Dataset::open(&root, Split::Train).unwrap();
+    let counts = class_counts(&train, 20, usize::MAX).unwrap();
+    let labelled: usize = train
+        .paths
+        .iter()
+        .map(|p| {
+            let c = read_labelled(p).unwrap();
+            c.labels.unwrap().iter().filter(|&&l| l >= 0).count()
+        })
+        .sum();
+    assert_eq!(counts.iter().sum::<u64>(), labelled as u64);
+    // Walls and floor are most of a room: the weighted classes include rarer ones.
+    let w = balanced_class_weights(&counts, 0.5);
+    let (rare, common) = (0..20)
+        .filter(|&c| counts[c] > 0)
+        .fold(
+            (0, 0),
+            |(r, m), c| if w[c] > 1.0 { (r + 1, m) } else { (r, m + 1) },
+        );
+    assert!(rare > 0 && common > 0, "{counts:?} -> {w:?}");
+
+    let gpu = gpu();
+    let trained = |power: f64, out: &str| {
+        let mut c = Stage1Config::new(&root, Preset::Tiny, dir.0.join(out));
+        c.batch = 2;
+        c.max_points = Some(CAP);
+        c.val_clouds = Some(2);
+        c.class_weight_power = power;
+        run(&gpu, &c).unwrap();
+        tensors(&dir.0.join(out).join("model.safetensors"))
+    };
+    assert!(trained(0.0, "plain") != trained(0.5, "weighted"));
+    // A checkpoint of one weighting does not resume under another.
+    let mut other = Stage1Config::new(&root, Preset::Tiny, dir.0.join("weighted"));
+    other.batch = 2;
+    other.max_points = Some(CAP);
+    other.val_clouds = Some(2);
+    other.epochs = 2;
+    other.resume = true;
+    other.class_weight_power = 1.0;
+    let err = run(&gpu, &other).unwrap_err().to_string();
+    assert!(err.contains("class_weight_power"), "{err}");
+    other.class_weight_power = f64::NAN;
+    let err = run(&gpu, &other).unwrap_err().to_string();
+    assert!(err.contains("--class-weights"), "{err}");
+}
+
+/// Two epochs straight, one epoch then `--resume` to two, and a run killed after 3 steps (a
+/// checkpoint every step) then resumed: the same weights, BN statistics and log, bit for bit.
 #[test]
 fn resumed_runs_equal_an_uninterrupted_run() {
     let dir = TempDir::new("resume");

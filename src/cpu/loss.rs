@@ -37,36 +37,62 @@ pub const FIT_WEIGHT: f64 = 2.0;
 /// # Panics
 /// If a label is `>= c` or the shapes disagree.
 pub fn cross_entropy(logits: &[f64], labels: &[i32], c: usize) -> (f64, Vec<f64>) {
+    weighted_cross_entropy(logits, labels, c, None)
+}
+
+/// Softmax cross-entropy weighted per class as PyTorch's `CrossEntropyLoss(weight=w)`:
+/// `sum_i w[y_i] l_i / sum_i w[y_i]` over the labelled rows (`None`: every weight 1, the plain
+/// mean), and its gradient with respect to the logits (`[N, C]`). No labelled row, or a zero
+/// weight sum, gives 0 and a zero gradient.
+///
+/// # Panics
+/// If a label is `>= c` or the shapes disagree.
+pub fn weighted_cross_entropy(
+    logits: &[f64],
+    labels: &[i32],
+    c: usize,
+    weights: Option<&[f64]>,
+) -> (f64, Vec<f64>) {
     assert_eq!(
         logits.len(),
         labels.len() * c,
         "cross_entropy: logits must be [N, {c}]"
     );
-    let valid = labels.iter().filter(|&&l| l >= 0).count();
+    if let Some(w) = weights {
+        assert_eq!(w.len(), c, "cross_entropy: {c} class weights expected");
+    }
+    let weight = |label: usize| weights.map_or(1.0, |w| w[label]);
+    for &l in labels.iter().filter(|&&l| l >= 0) {
+        assert!(
+            (l as usize) < c,
+            "cross_entropy: label {l} out of range 0..{c}"
+        );
+    }
+    let total: f64 = labels
+        .iter()
+        .filter(|&&l| l >= 0)
+        .map(|&l| weight(l as usize))
+        .sum();
     let mut grad = vec![0.0; logits.len()];
-    if valid == 0 {
+    if total <= 0.0 {
         return (0.0, grad);
     }
-    let inv = 1.0 / valid as f64;
     let mut loss = 0.0;
     for (i, &label) in labels.iter().enumerate() {
         if label < 0 {
             continue;
         }
         let label = label as usize;
-        assert!(
-            label < c,
-            "cross_entropy: label {label} out of range 0..{c}"
-        );
+        let scale = weight(label) / total;
         let row = &logits[i * c..(i + 1) * c];
         let max = row.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let sum: f64 = row.iter().map(|v| (v - max).exp()).sum();
-        loss += (max + sum.ln() - row[label]) * inv;
+        loss += (max + sum.ln() - row[label]) * scale;
         let g = &mut grad[i * c..(i + 1) * c];
         for ch in 0..c {
-            g[ch] = (row[ch] - max).exp() / sum * inv;
+            g[ch] = (row[ch] - max).exp() / sum * scale;
         }
-        g[label] -= inv;
+        g[label] -= scale;
     }
     (loss, grad)
 }

@@ -1,10 +1,12 @@
-//! Softmax cross-entropy with ignored labels and per-point predictions on the device
-//! (`shaders/loss.wgsl`). The CPU reference is [`crate::cpu::loss::cross_entropy`]: the loss is
-//! the mean over the points whose label is `>= 0`; with none it is 0 with a zero gradient.
+//! Softmax cross-entropy with ignored labels, optional class weights, and per-point predictions
+//! on the device (`shaders/loss.wgsl`). The CPU reference is
+//! [`crate::cpu::loss::weighted_cross_entropy`]: the loss is the mean over the points whose
+//! label is `>= 0`, weighted by their class's weight as PyTorch's `CrossEntropyLoss(weight=w)`
+//! (`sum w_y l / sum w_y`); with none it is 0 with a zero gradient.
 //!
-//! One pass over the logits writes each row's loss and unscaled gradient; the per-row losses
-//! and valid counts are summed in fixed-order blocks ([`matmul::column_sums`], no atomics) and
-//! a last pass divides the gradient by the count. Labels `>= C` are ignored on the device (the
+//! One pass over the logits writes each row's weighted loss and unscaled gradient; the per-row
+//! losses and weights are summed in fixed-order blocks ([`matmul::column_sums`], no atomics)
+//! and a last pass divides the gradient by the weight sum. Labels `>= C` are ignored on the device (the
 //! reference panics on them; a kernel cannot).
 
 use crate::gpu::{Access, DType, Kernel, Recorder, Shader, Tensor};
@@ -26,7 +28,7 @@ const W: Access = Access::ReadWrite;
 const CE_ROWS: Kernel = Kernel {
     shader: Shader::Loss,
     entry: "ce_rows",
-    bindings: &[U, R, R, W, W],
+    bindings: &[U, R, R, W, W, R],
     workgroup: 64,
 };
 const CE_FINISH: Kernel = Kernel {
@@ -64,7 +66,29 @@ pub fn cross_entropy(
     labels: &Tensor,
     grad: &Tensor,
 ) -> Result<Tensor> {
+    weighted_cross_entropy(r, logits, labels, None, grad)
+}
+
+/// [`cross_entropy`] with per-class weights `class_weights` (`[C]` f32, each `>= 0`; `None`:
+/// all 1): the loss is `sum w_y l / sum w_y` over the labelled points and the returned tensor
+/// holds the loss, then `sum w_y` (the labelled count with unit weights).
+pub fn weighted_cross_entropy(
+    r: &mut Recorder<'_>,
+    logits: &Tensor,
+    labels: &Tensor,
+    class_weights: Option<&Tensor>,
+    grad: &Tensor,
+) -> Result<Tensor> {
     let (n, c) = logits_shape(logits)?;
+    if let Some(w) = class_weights {
+        if w.shape() != [c] || w.dtype() != DType::F32 {
+            return Err(Error::Invalid(format!(
+                "cross_entropy: class weights are {:?} {:?}, expected [{c}] f32",
+                w.shape(),
+                w.dtype()
+            )));
+        }
+    }
     if labels.len() != n || labels.dtype() != DType::I32 {
         return Err(Error::Invalid(format!(
             "cross_entropy: labels are {:?} {:?}, expected {n} i32",
@@ -87,7 +111,21 @@ pub fn cross_entropy(
         cols: c as u32,
         _pad: [0; 2],
     };
-    let binds = [logits.bind(), labels.bind(), grad.bind(), rowstat.bind()];
+    let ones;
+    let weights = match class_weights {
+        Some(w) => w,
+        None => {
+            ones = gpu.upload(&vec![1.0f32; c], &[c])?;
+            &ones
+        }
+    };
+    let binds = [
+        logits.bind(),
+        labels.bind(),
+        grad.bind(),
+        rowstat.bind(),
+        weights.bind(),
+    ];
     r.dispatch(&CE_ROWS, &[], &p, &binds, invocations(n, "cross_entropy")?)?;
     matmul::column_sums(r, &rowstat, &totals, 0.0)?;
     let binds = [totals.bind(), grad.bind(), loss.bind()];

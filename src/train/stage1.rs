@@ -52,6 +52,10 @@ pub struct Stage1Config {
     /// SGD learning rate of the first epoch (the paper's [`trainer::BASE_LR`]; decayed by
     /// 0.1^(1/150) per epoch, offsets at a tenth).
     pub lr: f64,
+    /// Class weighting of the cross-entropy: each class weighs `f^-power`, `f` its share of
+    /// the training split's labelled points ([`balanced_class_weights`]); 0 (the paper's): no
+    /// weighting, 0.5: the inverse square root of the frequency.
+    pub class_weight_power: f64,
     /// Initial weights (KP-FCNN tensors; more are ignored); `None`: a fresh seeded init.
     pub init: Option<PathBuf>,
     /// Continue from `RUN/checkpoint.safetensors` when there is one.
@@ -83,6 +87,7 @@ impl Stage1Config {
             epochs: 1,
             batch: 4,
             lr: trainer::BASE_LR,
+            class_weight_power: 0.0,
             init: None,
             resume: false,
             limits: None,
@@ -103,6 +108,10 @@ pub struct EpochRecord {
     pub epoch: u64,
     /// Mean training loss over the epoch's steps.
     pub loss: f64,
+    /// Its cross-entropy part (the rest is the deformable blocks' fitting and repulsion
+    /// regularisers).
+    #[serde(default)]
+    pub cross_entropy: f64,
     /// Training accuracy over the epoch (training mode, before each update).
     pub train_accuracy: f64,
     /// Validation overall accuracy (inference mode); NaN (null) without validation clouds.
@@ -122,6 +131,7 @@ pub struct EpochRecord {
 struct EpochSums {
     batches_done: usize,
     loss: f64,
+    cross_entropy: f64,
     correct: u64,
     labelled: u64,
     seconds: f64,
@@ -132,6 +142,10 @@ impl EpochSums {
         out.insert("batches_done".into(), self.batches_done.to_string());
         // f64 bits, so a resumed epoch's mean is the uninterrupted one's.
         out.insert("loss_sum".into(), format!("{:016x}", self.loss.to_bits()));
+        out.insert(
+            "cross_entropy_sum".into(),
+            format!("{:016x}", self.cross_entropy.to_bits()),
+        );
         out.insert("correct".into(), self.correct.to_string());
         out.insert("labelled".into(), self.labelled.to_string());
         out.insert("seconds".into(), format!("{:016x}", self.seconds.to_bits()));
@@ -153,6 +167,12 @@ impl EpochSums {
                 .parse()
                 .map_err(|_| bad("batches_done"))?,
             loss: bits("loss_sum")?,
+            // Checkpoints from before the split into cross-entropy and regularisers lack it.
+            cross_entropy: if m.contains_key("cross_entropy_sum") {
+                bits("cross_entropy_sum")?
+            } else {
+                0.0
+            },
             correct: get("correct")?.parse().map_err(|_| bad("correct"))?,
             labelled: get("labelled")?.parse().map_err(|_| bad("labelled"))?,
             seconds: bits("seconds")?,
@@ -187,7 +207,15 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<(
     for (key, want) in [
         ("seed", cfg.seed.to_string()),
         ("batch", cfg.batch.to_string()),
+        ("class_weight_power", cfg.class_weight_power.to_string()),
     ] {
+        // Checkpoints from before class weighting had none.
+        if key == "class_weight_power"
+            && !ck.extra.contains_key(key)
+            && cfg.class_weight_power == 0.0
+        {
+            continue;
+        }
         if ck.extra.get(key) != Some(&want) {
             problems.push(format!("{key} {:?} (asked: {want})", ck.extra.get(key)));
         }
@@ -375,12 +403,67 @@ fn epoch_bar(
     bar
 }
 
+/// Training clouds [`class_counts`] reads at most (spread evenly over the split).
+pub const CLASS_COUNT_CLOUDS: usize = 256;
+
+/// Labelled points per class over at most `limit` clouds of `data`, spread evenly over it.
+pub fn class_counts(data: &Dataset, classes: usize, limit: usize) -> Result<Vec<u64>> {
+    let n = data.len();
+    let take = n.min(limit.max(1));
+    let mut counts = vec![0u64; classes];
+    for k in 0..take {
+        let i = k * n / take;
+        let cloud = read_labelled(&data.paths[i])?;
+        for &l in cloud.labels.as_deref().unwrap_or(&[]) {
+            if let Ok(c) = usize::try_from(l) {
+                if c < classes {
+                    counts[c] += 1;
+                }
+            }
+        }
+    }
+    Ok(counts)
+}
+
+/// Class weights `f_c^-power` from per-class counts (`f_c` the class's share of the labelled
+/// points; 0 for an absent class), scaled so that the mean weight of a labelled point is 1:
+/// `power` 0.5 is the inverse square root of the frequency, 1 the inverse frequency.
+pub fn balanced_class_weights(counts: &[u64], power: f64) -> Vec<f32> {
+    let total: u64 = counts.iter().sum();
+    if total == 0 {
+        return vec![1.0; counts.len()];
+    }
+    let raw: Vec<f64> = counts
+        .iter()
+        .map(|&n| {
+            if n == 0 {
+                0.0
+            } else {
+                (n as f64 / total as f64).powf(-power)
+            }
+        })
+        .collect();
+    let mean: f64 = counts
+        .iter()
+        .zip(&raw)
+        .map(|(&n, w)| n as f64 * w)
+        .sum::<f64>()
+        / total as f64;
+    raw.iter().map(|w| (w / mean) as f32).collect()
+}
+
 /// Run stage-1 training as `cfg` says; returns the log records of the epochs run now.
 pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
     let model_cfg = ModelConfig::new(cfg.preset);
     model_cfg.validate()?;
     if cfg.batch == 0 {
         return Err(Error::Invalid("--batch must be at least 1".into()));
+    }
+    if !(cfg.class_weight_power.is_finite() && cfg.class_weight_power >= 0.0) {
+        return Err(Error::Invalid(format!(
+            "--class-weights must be a finite power >= 0, got {}",
+            cfg.class_weight_power
+        )));
     }
     let max_points = Some(cfg.max_points.unwrap_or(model_cfg.max_points));
     let train = Dataset::open(&cfg.data, Split::Train)?;
@@ -404,6 +487,14 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
     )?;
     st.weights.meta.limits = Some(limits);
     let mut trainer = Trainer::new(gpu, &model_cfg, &st.weights, limits, max_points)?;
+    if cfg.class_weight_power != 0.0 {
+        let counts = class_counts(&train, model_cfg.classes, CLASS_COUNT_CLOUDS)?;
+        let w = balanced_class_weights(&counts, cfg.class_weight_power);
+        if cfg.progress {
+            eprintln!("class weights (power {}): {w:.2?}", cfg.class_weight_power);
+        }
+        trainer.set_class_weights(Some(&w))?;
+    }
     if let Some(opt) = &st.optimizer {
         trainer.restore_optimizer(opt)?;
     }
@@ -433,12 +524,14 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
             step += 1;
             sums.batches_done = bi + 1;
             sums.loss += s.loss;
+            sums.cross_entropy += s.cross_entropy;
             sums.correct += s.correct;
             sums.labelled += s.labelled;
             bar.inc(1);
             bar.set_message(format!(
-                "loss {:.3} acc {:.1}% {:.1} clouds/s",
+                "loss {:.3} (cross-entropy {:.3}) acc {:.1}% {:.1} clouds/s",
                 s.loss,
+                s.cross_entropy,
                 100.0 * s.accuracy(),
                 clouds.len() as f64 / t.elapsed().as_secs_f64()
             ));
@@ -460,6 +553,7 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         let record = EpochRecord {
             epoch: epoch + 1,
             loss: sums.loss / batches_run,
+            cross_entropy: sums.cross_entropy / batches_run,
             train_accuracy: sums.correct as f64 / sums.labelled.max(1) as f64,
             val_accuracy: confusion.accuracy(),
             val_miou: confusion.miou(),
@@ -469,9 +563,11 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         };
         if cfg.progress {
             eprintln!(
-                "epoch {}: loss {:.4}, train acc {:.1}%, val acc {:.1}%, val mIoU {:.1}% ({:.1} s)",
+                "epoch {}: loss {:.4} (cross-entropy {:.4}), train acc {:.1}%, val acc {:.1}%, \
+                 val mIoU {:.1}% ({:.1} s)",
                 record.epoch,
                 record.loss,
+                record.cross_entropy,
                 100.0 * record.train_accuracy,
                 100.0 * record.val_accuracy,
                 100.0 * record.val_miou,
@@ -531,6 +627,10 @@ fn checkpoint(
     extra.insert("stage".into(), "1".into());
     extra.insert("seed".into(), cfg.seed.to_string());
     extra.insert("batch".into(), cfg.batch.to_string());
+    extra.insert(
+        "class_weight_power".into(),
+        cfg.class_weight_power.to_string(),
+    );
     sums.to_extra(&mut extra);
     Ok(Checkpoint {
         model,

@@ -69,6 +69,11 @@ pub struct Args {
     /// epoch), stage 2's Adam (default: the paper's 1e-4, x 0.9 per epoch).
     #[arg(long, value_name = "LR")]
     pub lr: Option<f64>,
+    /// Stage 1: weigh each class's cross-entropy by f^-POWER, f its share of the training
+    /// split's labelled points (0, the paper's: unweighted; 0.5: inverse square root of the
+    /// frequency, which lifts the classes that walls and floor drown out).
+    #[arg(long, value_name = "POWER", default_value_t = 0.0)]
+    pub class_weights: f64,
     #[command(flatten)]
     pub adapter: AdapterArgs,
 }
@@ -111,6 +116,7 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
         val_clouds: args.val_clouds,
         progress: true,
         lr: args.lr.unwrap_or(aegis::train::stage1::trainer::BASE_LR),
+        class_weight_power: args.class_weights,
         ..Stage1Config::new(&args.data, args.preset, &args.out)
     };
 
@@ -138,6 +144,9 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
 
 /// Stage 2: the head on the frozen encoder of `--init` (SPEC.md 5).
 fn stage2_entry(args: &Args) -> anyhow::Result<()> {
+    if args.class_weights != 0.0 {
+        bail!("--class-weights weighs stage 1's segmentation loss; stage 2 has no classes");
+    }
     let gpu = args.adapter.open()?;
     let init = args
         .init

@@ -8,7 +8,7 @@ use crate::data::Cloud;
 use crate::gpu::{DType, Gpu, Tensor};
 use crate::model::kpfcnn::{input_features, Kpfcnn, Levels, Mode, FIT_LOSS_WEIGHT};
 use crate::model::{ModelConfig, Weights};
-use crate::ops::loss::{cross_entropy, predictions};
+use crate::ops::loss::{predictions, weighted_cross_entropy};
 use crate::ops::optim::SgdConfig;
 use crate::ops::pyramid::{build, level0, DevicePyramid, PyramidConfig};
 use crate::pyramid::{PyramidSpec, LEVELS};
@@ -62,6 +62,7 @@ pub struct Trainer<'g> {
     template: Weights,
     pyramid: PyramidConfig,
     sgd: SgdConfig,
+    class_weights: Option<Tensor>,
 }
 
 /// Stacked labels of level-0 clouds.
@@ -109,7 +110,26 @@ impl<'g> Trainer<'g> {
                 weight_decay: WEIGHT_DECAY,
                 clip: Some(GRAD_CLIP),
             },
+            class_weights: None,
         })
+    }
+
+    /// Weigh the cross-entropy per class (`[classes]`, each finite and `>= 0`; see
+    /// [`crate::ops::loss::weighted_cross_entropy`]); `None`: every class weighs 1.
+    pub fn set_class_weights(&mut self, weights: Option<&[f32]>) -> Result<()> {
+        let classes = self.model.config().classes;
+        self.class_weights = match weights {
+            None => None,
+            Some(w) => {
+                if w.len() != classes || w.iter().any(|v| !v.is_finite() || *v < 0.0) {
+                    return Err(Error::Invalid(format!(
+                        "class weights must be {classes} finite values >= 0, got {w:?}"
+                    )));
+                }
+                Some(self.gpu.upload(w, &[classes])?)
+            }
+        };
+        Ok(())
     }
 
     /// The model.
@@ -143,7 +163,13 @@ impl<'g> Trainer<'g> {
             .model
             .forward(&mut r, &levels, &features, Mode::Train)?;
         let dlogits = gpu.empty(fwd.logits.shape(), DType::F32)?;
-        let ce = cross_entropy(&mut r, &fwd.logits, &labels, &dlogits)?;
+        let ce = weighted_cross_entropy(
+            &mut r,
+            &fwd.logits,
+            &labels,
+            self.class_weights.as_ref(),
+            &dlogits,
+        )?;
         self.model.backward(&mut r, &levels, &fwd, &dlogits)?;
         let sgd = self.sgd;
         self.model.sgd(&mut r, &sgd, lr, OFFSET_LR_FACTOR)?;
