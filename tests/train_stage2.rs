@@ -182,6 +182,90 @@ fn the_training_step_fits_a_fixed_tuple() {
     assert!(best < 0.25 * losses[0], "the loss must fall: {losses:?}");
 }
 
+/// `netvlad_kmeans`: a fresh head's NetVLAD starts at k-means centres of its own tokens with the
+/// nearest-centre assignment (`FC_1.weight[k] = 2 alpha c_k`, `FC_1.bias[k] = -alpha |c_k|^2`,
+/// one alpha), the rest of the head as the seeded initialisation; and the untrained model's
+/// descriptors of different clouds lie farther apart than with the random centres.
+#[test]
+fn netvlad_kmeans_initialisation_spreads_the_untrained_descriptors() {
+    let gpu = common::gpu();
+    let dir = scratch("stage2-kmeans");
+    let data = dir.join("data");
+    let synth = SynthConfig {
+        rooms: 10,
+        scans_per_room: 1,
+        keyframes_per_scan: 6,
+        seed: 31,
+    };
+    generate(&data, &synth).unwrap();
+    let encoder =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_stage1_synth.safetensors");
+    let untrained = |kmeans: bool, out: &str| {
+        let mut o = Stage2Options::new(data.clone(), encoder.clone(), dir.join(out));
+        o.preset = Preset::Tiny;
+        o.epochs = 0;
+        o.max_points = Some(600);
+        o.validate_initial = false;
+        o.progress = false;
+        o.seed = 2;
+        o.netvlad_kmeans = kmeans;
+        Weights::load(&run(&gpu, &o).unwrap().model).unwrap()
+    };
+    let random = untrained(false, "random");
+    let kmeans = untrained(true, "kmeans");
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let (d, k) = (cfg.head_width, cfg.clusters);
+    let vlad = ["cluster_centers", "FC_1.weight", "FC_1.bias"].map(|n| format!("vlad_layer.{n}"));
+    for key in head_keys(&cfg) {
+        let same = random.get(&key.name).unwrap().data == kmeans.get(&key.name).unwrap().data;
+        assert_eq!(same, !vlad.contains(&key.name), "{}", key.name);
+    }
+    let [cc, w, b] = vlad.map(|n| kmeans.get(&n).unwrap().data.clone());
+    let centre = |c: usize| (0..d).map(|j| f64::from(cc[j * k + c])).collect::<Vec<_>>();
+    let alpha = f64::from(w[0]) / (2.0 * centre(0)[0]);
+    assert!(alpha > 0.0 && alpha.is_finite(), "alpha {alpha}");
+    for c in 0..k {
+        let cv = centre(c);
+        for j in 0..d {
+            let want = 2.0 * alpha * cv[j];
+            assert!((f64::from(w[c * d + j]) - want).abs() < 1e-4 * (1.0 + want.abs()));
+        }
+        let want = -alpha * cv.iter().map(|v| v * v).sum::<f64>();
+        assert!((f64::from(b[c]) - want).abs() < 1e-4 * (1.0 + want.abs()));
+    }
+    // Median distance between the descriptors of the training clouds.
+    let train = aegis::data::scannetpr::ScanNetPR::open(&data)
+        .unwrap()
+        .load_split(aegis::data::scannetpr::Split::Train)
+        .unwrap();
+    let clouds: Vec<_> = train
+        .frames
+        .iter()
+        .map(|f| aegis::data::ply::read_ply(&f.cloud, &Default::default()).unwrap())
+        .collect();
+    let spread = |model: &Weights| {
+        let embedder = Embedder::new(&gpu, model, None, None).unwrap();
+        let desc = embedder.describe_batch(&gpu, &clouds).unwrap();
+        let mut dist = Vec::new();
+        for i in 0..desc.len() {
+            for j in 0..i {
+                let s: f32 = desc[i]
+                    .iter()
+                    .zip(&desc[j])
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum();
+                dist.push(s.sqrt());
+            }
+        }
+        dist.sort_by(f32::total_cmp);
+        dist[dist.len() / 2]
+    };
+    let (r, m) = (spread(&random), spread(&kmeans));
+    eprintln!("median descriptor distance: random centres {r:.4}, k-means {m:.4}");
+    assert!(m > 1.5 * r, "random centres {r}, k-means {m}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
 /// Learning on real tuples: the tiny head on a frozen stage-1 encoder. Its loss falls, its val
 /// recall@1 rises clearly above that of the same head untrained (epoch 0 of the log), and its
 /// val descriptors stay spread out.

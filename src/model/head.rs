@@ -103,7 +103,8 @@ pub struct Head {
 pub struct HeadForward {
     /// The L2-normalised descriptor, `[1, descriptor_dim]`.
     pub descriptor: Tensor,
-    tokens: Tensor,
+    /// NetVLAD's input tokens, `[N2 + N4 + N5, head_width]`.
+    pub tokens: Tensor,
     netvlad: NetVladCache,
     body: Body,
 }

@@ -7,6 +7,7 @@
 pub mod batch;
 pub mod stage1;
 pub mod stage2;
+pub mod vlad_init;
 
 use std::collections::BTreeMap;
 use std::io::Write;

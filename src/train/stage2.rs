@@ -34,7 +34,7 @@ use crate::ops::pyramid::{build, level0, PyramidConfig};
 use crate::ops::quadruplet::{lazy_quadruplet, TupleShape};
 use crate::pyramid::{Calibration, Limits};
 use crate::rng::Rng;
-use crate::train::{checkpoint_due, Checkpoint, RunDir};
+use crate::train::{checkpoint_due, vlad_init, Checkpoint, RunDir};
 use crate::{Error, Result};
 
 /// Positives per tuple.
@@ -594,6 +594,10 @@ pub struct Stage2Options {
     pub checkpoint_every: Option<u64>,
     /// Evaluate the untrained head on the val split before the first epoch.
     pub validate_initial: bool,
+    /// Start NetVLAD from k-means centres of the untrained head's tokens on a sample of
+    /// training clouds ([`crate::train::vlad_init`]) instead of the reference's random
+    /// centres; applies to a fresh head (not to one taken from the init file, nor on resume).
+    pub netvlad_kmeans: bool,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -620,6 +624,7 @@ impl Stage2Options {
             max_points: None,
             checkpoint_every: None,
             validate_initial: true,
+            netvlad_kmeans: false,
             progress: true,
         }
     }
@@ -727,6 +732,71 @@ impl<'g> Trainer<'g> {
             bar.inc(rows as u64);
         }
         Ok(out)
+    }
+
+    /// Replace the NetVLAD centres and assignment of `head` (the head's current values) by the
+    /// k-means initialisation of [`crate::train::vlad_init`], from the inference-mode tokens of
+    /// up to [`VLAD_INIT_CLOUDS`] training clouds spread over the `frames` of the split;
+    /// returns alpha.
+    fn kmeans_netvlad(&mut self, head: &mut Weights, frames: usize, seed: u64) -> Result<f64> {
+        let gpu = self.gpu;
+        let d = self.cfg.head_width;
+        let k = self.cfg.clusters;
+        let take = frames.min(VLAD_INIT_CLOUDS);
+        let mut tokens = Vec::new();
+        for j in 0..take {
+            let f = j * frames / take;
+            let t = self
+                .taps
+                .train
+                .get(gpu, &self.encoder, &self.pyramid, f)?
+                .upload(gpu)?;
+            let mut r = gpu.recorder("NetVLAD k-means tokens");
+            let fwd = self
+                .head
+                .forward(&mut r, &self.params, [&t[0], &t[1], &t[2]], Mode::Eval)?;
+            r.submit()?;
+            tokens.extend(gpu.read::<f32>(&fwd.tokens)?);
+        }
+        let n = tokens.len() / d;
+        if n == 0 {
+            return Err(Error::Invalid(
+                "NetVLAD k-means initialisation: the training clouds gave no tokens".into(),
+            ));
+        }
+        let sample: Vec<f32> = if n > VLAD_INIT_TOKENS {
+            (0..VLAD_INIT_TOKENS)
+                .flat_map(|i| {
+                    let row = i * n / VLAD_INIT_TOKENS;
+                    tokens[row * d..(row + 1) * d].iter().copied()
+                })
+                .collect()
+        } else {
+            tokens
+        };
+        let mut rng = Rng::new(seed ^ 0x7A1D_C3E5);
+        let centres = vlad_init::kmeans(&sample, d, k, VLAD_INIT_ITERATIONS, &mut rng);
+        let (cc, weight, bias, alpha) = vlad_init::netvlad_parameters(&sample, &centres, d);
+        for (name, data) in [
+            ("vlad_layer.cluster_centers", cc),
+            ("vlad_layer.FC_1.weight", weight),
+            ("vlad_layer.FC_1.bias", bias),
+        ] {
+            let p = head.get_mut(name).ok_or_else(|| {
+                Error::Invalid(format!(
+                    "NetVLAD k-means initialisation: no {name} in the head"
+                ))
+            })?;
+            if p.data.len() != data.len() {
+                return Err(Error::Invalid(format!(
+                    "NetVLAD k-means initialisation: {name} holds {} values, not {}",
+                    p.data.len(),
+                    data.len()
+                )));
+            }
+            p.data = data;
+        }
+        Ok(alpha)
     }
 
     /// Recall@1 (%) of the current head on the val split.
@@ -882,8 +952,9 @@ fn bar(len: usize, what: &str, show: bool) -> indicatif::ProgressBar {
     b
 }
 
-/// The head's starting values: the init file's, when it holds this variant's head, else fresh.
-fn initial_head(init: &Weights, cfg: &ModelConfig, seed: u64) -> Weights {
+/// The head's starting values: the init file's, when it holds this variant's head (`true`),
+/// else fresh (`false`).
+fn initial_head(init: &Weights, cfg: &ModelConfig, seed: u64) -> (Weights, bool) {
     let keys = head_keys(cfg);
     if init.check(Path::new("init"), &keys, true).is_ok() {
         let mut w = Weights::new();
@@ -893,10 +964,17 @@ fn initial_head(init: &Weights, cfg: &ModelConfig, seed: u64) -> Weights {
                     .expect("checked shape");
             }
         }
-        return w;
+        return (w, true);
     }
-    init_weights(&keys, seed)
+    (init_weights(&keys, seed), false)
 }
+
+/// Training clouds whose tokens the k-means NetVLAD initialisation clusters at most.
+pub const VLAD_INIT_CLOUDS: usize = 32;
+/// Tokens it clusters at most (an even sample of those clouds' tokens).
+pub const VLAD_INIT_TOKENS: usize = 16384;
+/// Lloyd iterations of that k-means.
+const VLAD_INIT_ITERATIONS: usize = 30;
 
 fn resolve_limits(opts: &Stage2Options, init: &Weights) -> Result<Limits> {
     if opts.limits.is_some() {
@@ -965,10 +1043,11 @@ pub fn run_sharing_taps(
         Some(t) if t.key == key => t,
         _ => SplitTaps::new(key, &train, &val),
     };
+    let (head_weights, head_from_init) = initial_head(&init, &cfg, opts.seed);
     let mut trainer = Trainer {
         gpu,
         encoder: Kpfcnn::new(gpu, &cfg, &init)?,
-        params: DeviceParams::upload(gpu, &initial_head(&init, &cfg, opts.seed), &head.keys())?,
+        params: DeviceParams::upload(gpu, &head_weights, &head.keys())?,
         head,
         pyramid,
         taps: split_taps,
@@ -989,6 +1068,16 @@ pub fn run_sharing_taps(
     } else {
         // A fresh run starts a fresh log.
         run.retain_log(|_| false)?;
+        if opts.netvlad_kmeans && !head_from_init {
+            let mut w = head_weights;
+            let alpha = trainer.kmeans_netvlad(&mut w, train.frames.len(), opts.seed)?;
+            if opts.progress {
+                eprintln!(
+                    "NetVLAD initialised from k-means of the head's tokens (alpha {alpha:.3e})"
+                );
+            }
+            trainer.params = DeviceParams::upload(gpu, &w, &trainer.head.keys())?;
+        }
         if opts.validate_initial {
             let t = Instant::now();
             let line = EpochLog {

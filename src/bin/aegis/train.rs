@@ -74,6 +74,10 @@ pub struct Args {
     /// frequency, which lifts the classes that walls and floor drown out).
     #[arg(long, value_name = "POWER", default_value_t = 0.0)]
     pub class_weights: f64,
+    /// Stage 2: start NetVLAD from k-means centres of the untrained head's tokens (the NetVLAD
+    /// paper's initialisation) instead of the reference's random centres.
+    #[arg(long)]
+    pub netvlad_kmeans: bool,
     #[command(flatten)]
     pub adapter: AdapterArgs,
 }
@@ -163,6 +167,7 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         attention: !args.no_attention,
         other_negative: args.other_negative,
         max_tuples: args.max_tuples,
+        netvlad_kmeans: args.netvlad_kmeans,
         ..aegis::train::stage2::Stage2Options::new(args.data.clone(), init, args.out.clone())
     };
     let opts = aegis::train::stage2::Stage2Options {
