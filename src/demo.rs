@@ -54,14 +54,15 @@ impl DemoConfig {
             rooms: 60,
             scans_per_room: 1,
             keyframes_per_scan: 6,
-            // The frozen encoder is what stage 2 builds on: a head on an encoder of 180 steps
-            // (val mIoU 8%) learnt little, one on 810 steps (20%) beat the histograms. 8 epochs
-            // of 216 clouds are 432 steps. 10 epochs (540 steps, val mIoU 9.2% and 11.0% on
-            // seeds 0 and 1, against 8.0% and 9.1%) fit the budget too, but their test R@1 was
-            // 40.0 and 23.1 against 40.0 and 32.7: what stage 2 makes of such an encoder varies
-            // more than the extra steps add, so the default stays at the shorter run.
+            // 8 epochs of 216 clouds are 432 SGD steps (val mIoU about 8%). A head on an
+            // untrained encoder learns little; one on 432 or 810 steps about the same
+            // (BENCHMARKS.md, "Recall at the demo's budget"), and 10 epochs scored test R@1 40.0
+            // and 23.1 on seeds 0 and 1 against 40.0 and 32.7, so the budget goes no further.
             stage1_epochs: 8,
             stage2_epochs: 3,
+            // Stage-2 tuples are what the trained model is short of (360 took the attention
+            // head level with the histograms on unseen rooms), but each costs about 1.2 s on
+            // llvmpipe: 3 x 80 took the demo to 8 min 51 s, 3 x 120 would pass 10 minutes.
             stage2_tuples: 40,
             // The tiny head in a budget of 120 tuples: at the paper's 1e-4 it barely moves, at
             // 1e-3 the post-norm attention head collapses every descriptor onto one point.
