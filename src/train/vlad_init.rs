@@ -52,7 +52,7 @@ fn nearest(x: &[f32], centres: &[f32], d: usize) -> (usize, f64) {
 pub fn kmeans(points: &[f32], d: usize, k: usize, iterations: usize, rng: &mut Rng) -> Vec<f32> {
     assert!(d > 0 && k > 0, "kmeans: d and k must be positive");
     assert!(
-        !points.is_empty() && points.len() % d == 0,
+        !points.is_empty() && points.len().is_multiple_of(d),
         "kmeans: points must be a non-empty [n, {d}] matrix"
     );
     let n = points.len() / d;
