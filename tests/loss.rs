@@ -41,29 +41,46 @@ fn labels(rng: &mut Rng, n: usize, c: usize, ignored: f64) -> Vec<i32> {
         .collect()
 }
 
-/// Runs the device loss and compares loss, count and gradient with the reference.
-fn check(gpu: &Gpu, logits: &[f32], lab: &[i32], c: usize, what: &str) {
+/// Runs the device loss (the unweighted entry point without `weights`) and compares the loss,
+/// the weight sum (the labelled count without weights) and the gradient with the reference.
+fn check_with(gpu: &Gpu, logits: &[f32], lab: &[i32], c: usize, w: Option<&[f32]>, what: &str) {
     let n = lab.len();
     let x = gpu.upload(logits, &[n, c]).unwrap();
     let l = gpu.upload(lab, &[n]).unwrap();
     let grad = poisoned(gpu, &[n, c]);
     let mut r = gpu.recorder("cross entropy");
-    let out = loss::cross_entropy(&mut r, &x, &l, &grad).unwrap();
+    let out = match w {
+        None => loss::cross_entropy(&mut r, &x, &l, &grad).unwrap(),
+        Some(w) => {
+            let wt = gpu.upload(w, &[c]).unwrap();
+            loss::weighted_cross_entropy(&mut r, &x, &l, Some(&wt), &grad).unwrap()
+        }
+    };
     r.submit().unwrap();
-    let (want, want_grad) = reference::cross_entropy(&f64s(logits), lab, c);
+    let w64 = w.map(f64s);
+    let (want, want_grad) =
+        reference::weighted_cross_entropy(&f64s(logits), lab, c, w64.as_deref());
     let got: Vec<f32> = gpu.read(&out).unwrap();
+    let sum: f64 = lab
+        .iter()
+        .filter(|&&v| v >= 0)
+        .map(|&v| w.map_or(1.0, |w| f64::from(w[v as usize])))
+        .sum();
     common::assert_close(
-        &got[..1],
-        &[want as f32],
+        &got,
+        &[want as f32, sum as f32],
         REL,
         ABS,
-        &format!("{what}: loss"),
+        &format!("{what}: loss and weight sum"),
     );
-    let valid = lab.iter().filter(|&&v| v >= 0).count();
-    assert_eq!(got[1], valid as f32, "{what}: labelled points");
     let want_grad: Vec<f32> = want_grad.iter().map(|&v| v as f32).collect();
     let got_grad: Vec<f32> = gpu.read(&grad).unwrap();
     common::assert_close(&got_grad, &want_grad, REL, ABS, &format!("{what}: grad"));
+}
+
+/// [`check_with`] for the unweighted loss.
+fn check(gpu: &Gpu, logits: &[f32], lab: &[i32], c: usize, what: &str) {
+    check_with(gpu, logits, lab, c, None, what);
 }
 
 #[test]
@@ -77,36 +94,6 @@ fn cross_entropy_matches_cpu() {
             check(&gpu, &logits, &lab, c, &format!("{n} x {c}"));
         }
     }
-}
-
-/// The weighted loss on the device against the reference: loss, weight sum and gradient.
-fn check_weighted(gpu: &Gpu, logits: &[f32], lab: &[i32], w: &[f32], what: &str) {
-    let (n, c) = (lab.len(), w.len());
-    let x = gpu.upload(logits, &[n, c]).unwrap();
-    let l = gpu.upload(lab, &[n]).unwrap();
-    let wt = gpu.upload(w, &[c]).unwrap();
-    let grad = poisoned(gpu, &[n, c]);
-    let mut r = gpu.recorder("weighted cross entropy");
-    let out = loss::weighted_cross_entropy(&mut r, &x, &l, Some(&wt), &grad).unwrap();
-    r.submit().unwrap();
-    let (want, want_grad) =
-        reference::weighted_cross_entropy(&f64s(logits), lab, c, Some(&f64s(w)));
-    let got: Vec<f32> = gpu.read(&out).unwrap();
-    let sum: f64 = lab
-        .iter()
-        .filter(|&&v| v >= 0)
-        .map(|&v| w[v as usize] as f64)
-        .sum();
-    common::assert_close(
-        &got,
-        &[want as f32, sum as f32],
-        REL,
-        ABS,
-        &format!("{what}: loss and weight sum"),
-    );
-    let want_grad: Vec<f32> = want_grad.iter().map(|&v| v as f32).collect();
-    let got_grad: Vec<f32> = gpu.read(&grad).unwrap();
-    common::assert_close(&got_grad, &want_grad, REL, ABS, &format!("{what}: grad"));
 }
 
 #[test]
@@ -127,13 +114,13 @@ fn weighted_cross_entropy_matches_cpu() {
                     }
                 })
                 .collect();
-            check_weighted(&gpu, &logits, &lab, &w, &format!("{n} x {c}"));
+            check_with(&gpu, &logits, &lab, c, Some(&w), &format!("{n} x {c}"));
         }
     }
     // Unit weights are the plain mean.
     let logits = common::uniform(&mut rng, 65 * 20, -4.0, 4.0);
     let lab = labels(&mut rng, 65, 20, 0.3);
-    check_weighted(&gpu, &logits, &lab, &[1.0; 20], "unit weights");
+    check_with(&gpu, &logits, &lab, 20, Some(&[1.0; 20]), "unit weights");
     check(
         &gpu,
         &logits,

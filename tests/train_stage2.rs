@@ -40,6 +40,38 @@ fn options(data: &Path, init: &Path, out: &Path, epochs: usize) -> Stage2Options
     o
 }
 
+/// The stage-1 encoder fixture (tests/fixtures/README.md).
+fn fixture_encoder() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_stage1_synth.safetensors")
+}
+
+/// The clouds of `split` under the ScanNetPR root `data`.
+fn split_clouds(data: &Path, split: aegis::data::scannetpr::Split) -> Vec<aegis::data::Cloud> {
+    aegis::data::scannetpr::ScanNetPR::open(data)
+        .unwrap()
+        .load_split(split)
+        .unwrap()
+        .frames
+        .iter()
+        .map(|f| aegis::data::ply::read_ply(&f.cloud, &Default::default()).unwrap())
+        .collect()
+}
+
+/// Median Euclidean distance between the descriptors `model` gives `clouds`, over all pairs.
+fn median_distance(gpu: &aegis::Gpu, model: &Weights, clouds: &[aegis::data::Cloud]) -> f32 {
+    let embedder = Embedder::new(gpu, model, None, None).unwrap();
+    let d = embedder.describe_batch(gpu, clouds).unwrap();
+    let mut dist: Vec<f32> = Vec::new();
+    for i in 0..d.len() {
+        for j in 0..i {
+            let s: f32 = d[i].iter().zip(&d[j]).map(|(a, b)| (a - b) * (a - b)).sum();
+            dist.push(s.sqrt());
+        }
+    }
+    dist.sort_by(f32::total_cmp);
+    dist[dist.len() / 2]
+}
+
 #[test]
 fn stage2_writes_its_run_describes_and_resumes() {
     let gpu = common::gpu();
@@ -198,8 +230,7 @@ fn netvlad_kmeans_initialisation_spreads_the_untrained_descriptors() {
         seed: 31,
     };
     generate(&data, &synth).unwrap();
-    let encoder =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_stage1_synth.safetensors");
+    let encoder = fixture_encoder();
     let untrained = |kmeans: bool, out: &str| {
         let mut o = Stage2Options::new(data.clone(), encoder.clone(), dir.join(out));
         o.preset = Preset::Tiny;
@@ -294,9 +325,7 @@ fn the_tiny_head_learns_from_tuples_without_collapsing() {
         seed: 21,
     };
     generate(&data, &synth).unwrap();
-    let encoder =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_stage1_synth.safetensors");
-    let mut o = Stage2Options::new(data.clone(), encoder, dir.join("stage2"));
+    let mut o = Stage2Options::new(data.clone(), fixture_encoder(), dir.join("stage2"));
     o.preset = Preset::Tiny;
     o.attention = false;
     o.epochs = 3;
@@ -321,26 +350,8 @@ fn the_tiny_head_learns_from_tuples_without_collapsing() {
     // The trained descriptors of the val clouds are spread over the sphere, not squeezed
     // together (a collapsed head still ranks, so the recall alone does not show it).
     let model = Weights::load(&report.model).unwrap();
-    let embedder = Embedder::new(&gpu, &model, None, None).unwrap();
-    let val = aegis::data::scannetpr::ScanNetPR::open(&data)
-        .unwrap()
-        .load_split(aegis::data::scannetpr::Split::Val)
-        .unwrap();
-    let clouds: Vec<_> = val
-        .frames
-        .iter()
-        .map(|f| aegis::data::ply::read_ply(&f.cloud, &Default::default()).unwrap())
-        .collect();
-    let d = embedder.describe_batch(&gpu, &clouds).unwrap();
-    let mut dist: Vec<f32> = Vec::new();
-    for i in 0..d.len() {
-        for j in 0..i {
-            let s: f32 = d[i].iter().zip(&d[j]).map(|(a, b)| (a - b) * (a - b)).sum();
-            dist.push(s.sqrt());
-        }
-    }
-    dist.sort_by(f32::total_cmp);
-    let median = dist[dist.len() / 2];
+    let clouds = split_clouds(&data, aegis::data::scannetpr::Split::Val);
+    let median = median_distance(&gpu, &model, &clouds);
     eprintln!("median distance between val descriptors {median:.3}");
     assert!(
         median > 0.3,
