@@ -4,7 +4,8 @@
 //! deterministically, and resumes from its checkpoint to the same weights as an uninterrupted
 //! run (and so does a run on taps handed on from an earlier run); and on tuples of a synthetic
 //! set with a trained encoder (a fixture), the head's loss falls and its val recall@1 rises
-//! clearly above the untrained head's, without its descriptors collapsing.
+//! clearly above the untrained head's, for the "w/o attention" and the attention head, without
+//! their descriptors collapsing.
 
 mod common;
 
@@ -309,13 +310,27 @@ fn netvlad_kmeans_initialisation_spreads_the_untrained_descriptors() {
 /// queries: the seed is fixed at 21, and the spread says how far this is from a margin every
 /// seed clears.
 /// The set has many rooms scanned once: a head trained on 9 rooms (two scans each) learnt those
-/// rooms and stayed at its untrained val recall on new ones. The head is the "w/o attention"
-/// variant: the attention variant takes about 2 s a tuple on lavapipe at this size; its step is
-/// checked on a fixed tuple above and against the CPU reference in tests/head.rs.
+/// rooms and stayed at its untrained val recall on new ones. This is the "w/o attention" head at
+/// the demo's 600-point cap; the attention head's test below runs at 256 points.
 #[test]
 fn the_tiny_head_learns_from_tuples_without_collapsing() {
+    learns_without_collapsing("stage2-learns", false, 600);
+}
+
+/// The same for the attention head (AEGIS-Net's own), at a 256-point cap: a tuple costs about
+/// 0.4 s on lavapipe there, against 1.2 s at the demo's 600. Measured with this test's settings
+/// (3 epochs of 200 tuples), data seeds 21 and 22 took val recall@1 from 23.2 to 36.6 and from
+/// 11.5 to 27.6 (+13.4, +16.1); after the first 200 tuples the gains were +8.5 and +9.2.
+#[test]
+fn the_tiny_attention_head_learns_from_tuples_without_collapsing() {
+    learns_without_collapsing("stage2-learns-attention", true, 256);
+}
+
+/// Train the tiny head (`attention` or not, clouds capped at `cap` points) on 100 synthetic
+/// rooms for 3 epochs of 200 tuples on the fixture encoder, and check it learnt (see above).
+fn learns_without_collapsing(name: &str, attention: bool, cap: usize) {
     let gpu = common::gpu();
-    let dir = scratch("stage2-learns");
+    let dir = scratch(name);
     let data = dir.join("data");
     // 60 train rooms and 20 val rooms, one scan each.
     let synth = SynthConfig {
@@ -327,11 +342,11 @@ fn the_tiny_head_learns_from_tuples_without_collapsing() {
     generate(&data, &synth).unwrap();
     let mut o = Stage2Options::new(data.clone(), fixture_encoder(), dir.join("stage2"));
     o.preset = Preset::Tiny;
-    o.attention = false;
+    o.attention = attention;
     o.epochs = 3;
     o.max_tuples = Some(200);
     o.lr = 3e-4;
-    o.max_points = Some(600);
+    o.max_points = Some(cap);
     o.validate_initial = true;
     o.progress = false;
     o.seed = 4;
