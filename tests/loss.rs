@@ -83,40 +83,43 @@ fn check(gpu: &Gpu, logits: &[f32], lab: &[i32], c: usize, what: &str) {
     check_with(gpu, logits, lab, c, None, what);
 }
 
+/// `f(rng, n, c, logits, labels)` for every awkward size: 1, 7, 65, 1000 rows of 1, 3, 20, 33
+/// classes, logits in [-4, 4], 30% of the labels ignored.
+fn each_size(rng: &mut Rng, mut f: impl FnMut(&mut Rng, usize, usize, Vec<f32>, Vec<i32>)) {
+    for &n in &[1usize, 7, 65, 1000] {
+        for &c in &[1usize, 3, 20, 33] {
+            let logits = common::uniform(rng, n * c, -4.0, 4.0);
+            let lab = labels(rng, n, c, 0.3);
+            f(rng, n, c, logits, lab);
+        }
+    }
+}
+
 #[test]
 fn cross_entropy_matches_cpu() {
     let gpu = common::gpu();
-    let mut rng = Rng::new(71);
-    for &n in &[1usize, 7, 65, 1000] {
-        for &c in &[1usize, 3, 20, 33] {
-            let logits = common::uniform(&mut rng, n * c, -4.0, 4.0);
-            let lab = labels(&mut rng, n, c, 0.3);
-            check(&gpu, &logits, &lab, c, &format!("{n} x {c}"));
-        }
-    }
+    each_size(&mut Rng::new(71), |_, n, c, logits, lab| {
+        check(&gpu, &logits, &lab, c, &format!("{n} x {c}"));
+    });
 }
 
 #[test]
 fn weighted_cross_entropy_matches_cpu() {
     let gpu = common::gpu();
     let mut rng = Rng::new(75);
-    for &n in &[1usize, 7, 65, 1000] {
-        for &c in &[1usize, 3, 20, 33] {
-            let logits = common::uniform(&mut rng, n * c, -4.0, 4.0);
-            let lab = labels(&mut rng, n, c, 0.3);
-            // Some classes weigh nothing, the rest between 0.1 and 5.
-            let w: Vec<f32> = (0..c)
-                .map(|_| {
-                    if rng.f64() < 0.2 {
-                        0.0
-                    } else {
-                        0.1 + 4.9 * rng.f64() as f32
-                    }
-                })
-                .collect();
-            check_with(&gpu, &logits, &lab, c, Some(&w), &format!("{n} x {c}"));
-        }
-    }
+    each_size(&mut rng, |rng, n, c, logits, lab| {
+        // Some classes weigh nothing, the rest between 0.1 and 5.
+        let w: Vec<f32> = (0..c)
+            .map(|_| {
+                if rng.f64() < 0.2 {
+                    0.0
+                } else {
+                    0.1 + 4.9 * rng.f64() as f32
+                }
+            })
+            .collect();
+        check_with(&gpu, &logits, &lab, c, Some(&w), &format!("{n} x {c}"));
+    });
     // Unit weights are the plain mean.
     let logits = common::uniform(&mut rng, 65 * 20, -4.0, 4.0);
     let lab = labels(&mut rng, 65, 20, 0.3);

@@ -183,6 +183,15 @@ fn steps_of(line: &str) -> u64 {
     v["steps"].as_u64().unwrap()
 }
 
+/// A short run on `root` into `dir/out`: batch 2, the test cap, 2 validation clouds.
+fn quick_config(root: &Path, dir: &Path, out: &str) -> Stage1Config {
+    let mut c = Stage1Config::new(root, Preset::Tiny, dir.join(out));
+    c.batch = 2;
+    c.max_points = Some(CAP);
+    c.val_clouds = Some(2);
+    c
+}
+
 #[test]
 fn the_learning_rate_option_sets_the_schedule() {
     use aegis::train::stage1::{learning_rate, trainer::BASE_LR};
@@ -193,10 +202,7 @@ fn the_learning_rate_option_sets_the_schedule() {
     let root = synth(&dir.0, 2, 4, 9);
     let gpu = gpu();
     let trained = |lr: f64, out: &str| {
-        let mut c = Stage1Config::new(&root, Preset::Tiny, dir.0.join(out));
-        c.batch = 2;
-        c.max_points = Some(CAP);
-        c.val_clouds = Some(2);
+        let mut c = quick_config(&root, &dir.0, out);
         c.lr = lr;
         let records = run(&gpu, &c).unwrap();
         assert_eq!(records[0].lr, lr, "{out}: the epoch ran at another rate");
@@ -243,20 +249,14 @@ fn class_weights_follow_the_label_frequencies() {
 
     let gpu = gpu();
     let trained = |power: f64, out: &str| {
-        let mut c = Stage1Config::new(&root, Preset::Tiny, dir.0.join(out));
-        c.batch = 2;
-        c.max_points = Some(CAP);
-        c.val_clouds = Some(2);
+        let mut c = quick_config(&root, &dir.0, out);
         c.class_weight_power = power;
         run(&gpu, &c).unwrap();
         tensors(&dir.0.join(out).join("model.safetensors"))
     };
     assert!(trained(0.0, "plain") != trained(0.5, "weighted"));
     // A checkpoint of one weighting does not resume under another.
-    let mut other = Stage1Config::new(&root, Preset::Tiny, dir.0.join("weighted"));
-    other.batch = 2;
-    other.max_points = Some(CAP);
-    other.val_clouds = Some(2);
+    let mut other = quick_config(&root, &dir.0, "weighted");
     other.epochs = 2;
     other.resume = true;
     other.class_weight_power = 1.0;
@@ -275,10 +275,7 @@ fn resumed_runs_equal_an_uninterrupted_run() {
     let root = synth(&dir.0, 2, 4, 9);
     let gpu = gpu();
     let base = |out: &str| {
-        let mut c = Stage1Config::new(&root, Preset::Tiny, dir.0.join(out));
-        c.batch = 2;
-        c.max_points = Some(CAP);
-        c.val_clouds = Some(2);
+        let mut c = quick_config(&root, &dir.0, out);
         c.seed = 4;
         c
     };

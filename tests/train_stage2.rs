@@ -41,6 +41,18 @@ fn options(data: &Path, init: &Path, out: &Path, epochs: usize) -> Stage2Options
     o
 }
 
+/// Synthetic rooms in `data`: `rooms` rooms, `scans` scans of each train room, at most
+/// `keyframes` keyframes a scan, data seed `seed`.
+fn synth(data: &Path, rooms: usize, scans: usize, keyframes: usize, seed: u64) {
+    let cfg = SynthConfig {
+        rooms,
+        scans_per_room: scans,
+        keyframes_per_scan: keyframes,
+        seed,
+    };
+    generate(data, &cfg).unwrap();
+}
+
 /// The stage-1 encoder fixture (tests/fixtures/README.md).
 fn fixture_encoder() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_stage1_synth.safetensors")
@@ -78,13 +90,7 @@ fn stage2_writes_its_run_describes_and_resumes() {
     let gpu = common::gpu();
     let dir = scratch("stage2");
     let data = dir.join("data");
-    let synth = SynthConfig {
-        rooms: 8,
-        scans_per_room: 2,
-        keyframes_per_scan: 8,
-        seed: 11,
-    };
-    generate(&data, &synth).unwrap();
+    synth(&data, 8, 2, 8, 11);
     let cfg = ModelConfig::new(Preset::Tiny);
     let init = dir.join("init.safetensors");
     init_model(&cfg, 3).save(&init).unwrap();
@@ -224,13 +230,7 @@ fn netvlad_kmeans_initialisation_spreads_the_untrained_descriptors() {
     let gpu = common::gpu();
     let dir = scratch("stage2-kmeans");
     let data = dir.join("data");
-    let synth = SynthConfig {
-        rooms: 10,
-        scans_per_room: 1,
-        keyframes_per_scan: 6,
-        seed: 31,
-    };
-    generate(&data, &synth).unwrap();
+    synth(&data, 10, 1, 6, 31);
     let encoder = fixture_encoder();
     let untrained = |kmeans: bool, out: &str| {
         let mut o = Stage2Options::new(data.clone(), encoder.clone(), dir.join(out));
@@ -333,13 +333,7 @@ fn learns_without_collapsing(name: &str, attention: bool, cap: usize) {
     let dir = scratch(name);
     let data = dir.join("data");
     // 60 train rooms and 20 val rooms, one scan each.
-    let synth = SynthConfig {
-        rooms: 100,
-        scans_per_room: 1,
-        keyframes_per_scan: 6,
-        seed: 21,
-    };
-    generate(&data, &synth).unwrap();
+    synth(&data, 100, 1, 6, 21);
     let mut o = Stage2Options::new(data.clone(), fixture_encoder(), dir.join("stage2"));
     o.preset = Preset::Tiny;
     o.attention = attention;

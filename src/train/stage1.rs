@@ -162,17 +162,20 @@ impl EpochSums {
                 .map(f64::from_bits)
                 .map_err(|_| bad(k))
         };
+        let bits_or_zero = |k: &str| {
+            if m.contains_key(k) {
+                bits(k)
+            } else {
+                Ok(0.0)
+            }
+        };
         Ok(EpochSums {
             batches_done: get("batches_done")?
                 .parse()
                 .map_err(|_| bad("batches_done"))?,
             loss: bits("loss_sum")?,
             // Checkpoints from before the split into cross-entropy and regularisers lack it.
-            cross_entropy: if m.contains_key("cross_entropy_sum") {
-                bits("cross_entropy_sum")?
-            } else {
-                0.0
-            },
+            cross_entropy: bits_or_zero("cross_entropy_sum")?,
             correct: get("correct")?.parse().map_err(|_| bad("correct"))?,
             labelled: get("labelled")?.parse().map_err(|_| bad("labelled"))?,
             seconds: bits("seconds")?,
@@ -204,19 +207,19 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<(
             ck.model.meta.preset, cfg.preset
         ));
     }
-    for (key, want) in [
-        ("seed", cfg.seed.to_string()),
-        ("batch", cfg.batch.to_string()),
-        ("class_weight_power", cfg.class_weight_power.to_string()),
+    // (key, asked value, value of a checkpoint written before the key existed)
+    for (key, want, absent) in [
+        ("seed", cfg.seed.to_string(), None),
+        ("batch", cfg.batch.to_string(), None),
+        // Checkpoints from before class weighting trained unweighted.
+        (
+            "class_weight_power",
+            cfg.class_weight_power.to_string(),
+            Some(0.0f64.to_string()),
+        ),
     ] {
-        // Checkpoints from before class weighting had none.
-        if key == "class_weight_power"
-            && !ck.extra.contains_key(key)
-            && cfg.class_weight_power == 0.0
-        {
-            continue;
-        }
-        if ck.extra.get(key) != Some(&want) {
+        let got = ck.extra.get(key).cloned().or(absent);
+        if got.as_ref() != Some(&want) {
             problems.push(format!("{key} {:?} (asked: {want})", ck.extra.get(key)));
         }
     }

@@ -62,7 +62,8 @@ pub struct Trainer<'g> {
     template: Weights,
     pyramid: PyramidConfig,
     sgd: SgdConfig,
-    class_weights: Option<Tensor>,
+    /// `[classes]`, uploaded once: every step binds it (all 1 without weighting).
+    class_weights: Tensor,
 }
 
 /// Stacked labels of level-0 clouds.
@@ -94,7 +95,9 @@ impl<'g> Trainer<'g> {
                 "stage 1 trains the whole KP-FCNN: the weights lack the decoder or head".into(),
             ));
         }
+        let classes = model.config().classes;
         Ok(Trainer {
+            class_weights: gpu.upload(&vec![1.0f32; classes], &[classes])?,
             gpu,
             model,
             template: weights.clone(),
@@ -110,7 +113,6 @@ impl<'g> Trainer<'g> {
                 weight_decay: WEIGHT_DECAY,
                 clip: Some(GRAD_CLIP),
             },
-            class_weights: None,
         })
     }
 
@@ -118,17 +120,14 @@ impl<'g> Trainer<'g> {
     /// [`crate::ops::loss::weighted_cross_entropy`]); `None`: every class weighs 1.
     pub fn set_class_weights(&mut self, weights: Option<&[f32]>) -> Result<()> {
         let classes = self.model.config().classes;
-        self.class_weights = match weights {
-            None => None,
-            Some(w) => {
-                if w.len() != classes || w.iter().any(|v| !v.is_finite() || *v < 0.0) {
-                    return Err(Error::Invalid(format!(
-                        "class weights must be {classes} finite values >= 0, got {w:?}"
-                    )));
-                }
-                Some(self.gpu.upload(w, &[classes])?)
-            }
-        };
+        let ones = vec![1.0f32; classes];
+        let w = weights.unwrap_or(&ones);
+        if w.len() != classes || w.iter().any(|v| !v.is_finite() || *v < 0.0) {
+            return Err(Error::Invalid(format!(
+                "class weights must be {classes} finite values >= 0, got {w:?}"
+            )));
+        }
+        self.class_weights = self.gpu.upload(w, &[classes])?;
         Ok(())
     }
 
@@ -167,7 +166,7 @@ impl<'g> Trainer<'g> {
             &mut r,
             &fwd.logits,
             &labels,
-            self.class_weights.as_ref(),
+            Some(&self.class_weights),
             &dlogits,
         )?;
         self.model.backward(&mut r, &levels, &fwd, &dlogits)?;
