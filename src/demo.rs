@@ -38,6 +38,8 @@ pub struct DemoConfig {
     pub stage2_lr: f64,
     /// Points per cloud at most.
     pub max_points: usize,
+    /// Stage-2 hard-negative mining ([`Stage2Options::hard_negatives`]).
+    pub hard_negatives: usize,
     /// Show progress bars.
     pub progress: bool,
 }
@@ -68,6 +70,7 @@ impl DemoConfig {
             // 1e-3 the post-norm attention head collapses every descriptor onto one point.
             stage2_lr: 3e-4,
             max_points: 600,
+            hard_negatives: 0,
             progress: true,
         }
     }
@@ -168,6 +171,7 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
         s2.max_points = Some(cfg.max_points);
         s2.max_tuples = Some(cfg.stage2_tuples);
         s2.lr = cfg.stage2_lr;
+        s2.hard_negatives = cfg.hard_negatives;
         s2.progress = cfg.progress;
         runs.push(stage2::run_sharing_taps(gpu, &s2, &mut taps)?.model);
     }

@@ -532,6 +532,10 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
         "1",
         "--tuples",
         "2",
+        "--max-points",
+        "400",
+        "--hard-negatives",
+        "2",
         "--json",
         "--out",
         out.to_str().unwrap(),
@@ -571,6 +575,20 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     ] {
         assert!(out.join(p).exists(), "{p} missing");
     }
+    // The point cap and the mining reach both stages' runs.
+    for run in ["aegis", "aegis-no-attention"] {
+        let w = aegis::model::Weights::load(&out.join(run).join("model.safetensors")).unwrap();
+        assert_eq!(
+            w.meta.extra.get(aegis::train::stage2::META_MAX_POINTS),
+            Some(&"400".to_string())
+        );
+        let c = aegis::train::Checkpoint::load(&out.join(run).join("checkpoint.safetensors"));
+        assert_eq!(
+            c.unwrap().extra.get("stage2.hard_negatives"),
+            Some(&"2".to_string()),
+            "{run}"
+        );
+    }
     // A demo too small to split is refused with a usage error.
     let o = aegis(&["demo", "--rooms", "2"]);
     assert!(!o.status.success());
@@ -582,34 +600,76 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
 /// first step checkpoint, then `--resume`d, ends with the same weights as a run never killed.
 #[test]
 fn a_training_run_killed_with_sigkill_resumes_to_the_same_weights() {
-    use aegis::model::Weights;
     let data = synth("kill9", 3, 6);
+    let args: Vec<String> = [
+        "--stage",
+        "1",
+        "--preset",
+        "tiny",
+        "--epochs",
+        "4",
+        "--batch",
+        "2",
+        "--max-points",
+        "300",
+        "--checkpoint-every",
+        "1",
+        "--seed",
+        "9",
+    ]
+    .map(String::from)
+    .to_vec();
+    killed_and_resumed(&data, &args);
+    std::fs::remove_dir_all(&data).unwrap();
+}
+
+/// The same for stage 2 with hard-negative mining: the first checkpoint falls inside the first
+/// epoch, whose negatives were mined with the head as it stood at the epoch's start; the
+/// resumed run must mine from those descriptors (kept in the checkpoint), not from the head
+/// it resumes with.
+#[test]
+fn a_stage2_run_with_mining_killed_with_sigkill_resumes_to_the_same_weights() {
+    let data = synth("kill9-s2", 10, 4);
+    let args: Vec<String> = [
+        "--stage",
+        "2",
+        "--preset",
+        "tiny",
+        "--epochs",
+        "2",
+        "--max-tuples",
+        "5",
+        "--max-points",
+        "200",
+        "--hard-negatives",
+        "4",
+        "--lr",
+        "3e-3",
+        "--checkpoint-every",
+        "1",
+        "--seed",
+        "4",
+        "--init",
+        &fixture("tiny_stage1_synth.safetensors"),
+    ]
+    .map(String::from)
+    .to_vec();
+    killed_and_resumed(&data, &args);
+    std::fs::remove_dir_all(&data).unwrap();
+}
+
+/// `aegis train --data DATA ARGS --out` run whole, and run again killed (SIGKILL) as soon as it
+/// has written a checkpoint, then resumed: both end with the same weights.
+fn killed_and_resumed(data: &std::path::Path, args: &[String]) {
+    use aegis::model::Weights;
     let root = data.with_extension("runs");
     let (whole, killed) = (root.join("whole"), root.join("killed"));
     let args = |out: &std::path::Path| -> Vec<String> {
-        [
-            "train",
-            "--stage",
-            "1",
-            "--preset",
-            "tiny",
-            "--epochs",
-            "4",
-            "--batch",
-            "2",
-            "--max-points",
-            "300",
-            "--checkpoint-every",
-            "1",
-            "--seed",
-            "9",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ]
-        .map(String::from)
-        .to_vec()
+        let mut a: Vec<String> = vec!["train".into(), "--data".into()];
+        a.push(data.to_str().unwrap().into());
+        a.extend_from_slice(args);
+        a.extend(["--out".into(), out.to_str().unwrap().into()]);
+        a
     };
     let o = Command::new(env!("CARGO_BIN_EXE_aegis"))
         .args(args(&whole))
@@ -657,6 +717,5 @@ fn a_training_run_killed_with_sigkill_resumes_to_the_same_weights() {
         a == b,
         "the resumed run's weights differ from the uninterrupted run's"
     );
-    std::fs::remove_dir_all(&data).unwrap();
     std::fs::remove_dir_all(&root).unwrap();
 }

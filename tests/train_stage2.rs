@@ -160,6 +160,15 @@ fn stage2_writes_its_run_describes_and_resumes() {
     let again = run(&gpu, &o).unwrap();
     assert_eq!(again.epochs.len(), 2, "{:?}", again.epochs);
     assert_eq!(again.epochs[1].loss, whole.epochs[1].loss);
+    // A checkpoint of random negatives does not resume as a mining run, and a tuple has only
+    // six negatives to mine.
+    o.hard_negatives = 2;
+    let e = run(&gpu, &o).unwrap_err().to_string();
+    assert!(e.contains("--hard-negatives 0, not 2"), "{e}");
+    o.resume = false;
+    o.hard_negatives = 7;
+    let e = run(&gpu, &o).unwrap_err().to_string();
+    assert!(e.contains("more than a tuple's 6"), "{e}");
     let a = Weights::load(&whole.model).unwrap();
     let b = Weights::load(&again.model).unwrap();
     for k in head_keys(&cfg) {

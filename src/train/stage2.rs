@@ -7,6 +7,10 @@
 //! - The encoder is frozen, so the taps of a cloud never change during the run: they are
 //!   computed once, on first use, and kept on the host ([`TapCache`]); an epoch then costs one
 //!   head forward and backward per tuple cloud and at most one encoder pass per cloud.
+//! - Optionally ([`Stage2Options::hard_negatives`], off by default as in the paper), some of a
+//!   tuple's other-room negatives are mined: the training clouds nearest the anchor under the
+//!   head as it stood at the epoch's start ([`Mining`]), as PointNetVLAD trains; a checkpoint
+//!   inside an epoch keeps those descriptors, so a resumed run mines the same negatives.
 //! - Adam (lr 1e-4, L2 weight decay 1e-3 added to the gradient), lr x 0.9 per epoch; after every
 //!   epoch recall@1 on the validation split (`eval::evaluate`), one JSON line in
 //!   `RUN/log.jsonl` ([`EpochLog`]; epoch 0 is the untrained head), and
@@ -85,6 +89,44 @@ pub struct TupleSampler {
 /// One tuple: frame indices in the order the loss expects.
 pub type Tuple = [usize; TUPLE];
 
+/// Hard-negative mining (as PointNetVLAD's training does): descriptors of every frame of the
+/// training split under the head as it stood at the start of the epoch, and how many of a
+/// tuple's other-room negatives are the anchor's nearest in them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Mining {
+    /// Row-major descriptors, one row per frame of the split.
+    pub descriptors: Vec<f32>,
+    /// Descriptor width.
+    pub dim: usize,
+    /// Negatives taken by distance (the rest are drawn at random).
+    pub hard: usize,
+}
+
+impl Mining {
+    /// The `count` frames of `pool` nearest `anchor` (Euclidean; ties to the smaller index).
+    fn nearest(&self, anchor: usize, pool: Vec<usize>, count: usize) -> Result<Vec<usize>> {
+        let row = |i: usize| {
+            self.descriptors
+                .get(i * self.dim..(i + 1) * self.dim)
+                .ok_or_else(|| {
+                    Error::Invalid(format!(
+                        "stage 2 mining: no descriptor for frame {i} ({} rows of {})",
+                        self.descriptors.len() / self.dim.max(1),
+                        self.dim
+                    ))
+                })
+        };
+        let a = row(anchor)?;
+        let mut scored = Vec::with_capacity(pool.len());
+        for f in pool {
+            let d: f32 = row(f)?.iter().zip(a).map(|(x, y)| (x - y) * (x - y)).sum();
+            scored.push((d, f));
+        }
+        scored.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+        Ok(scored.into_iter().take(count).map(|(_, f)| f).collect())
+    }
+}
+
 impl TupleSampler {
     /// The sampler of `set` (its positives and negatives are computed here, once).
     pub fn new(set: &SceneSet, rule: OtherNegative) -> Result<TupleSampler> {
@@ -150,19 +192,37 @@ impl TupleSampler {
         order
     }
 
-    /// A frame drawn uniformly from the rooms not in `avoid_rooms`, not in `taken`; `None`
-    /// when no such frame exists.
-    fn draw_outside(&self, rng: &mut Rng, avoid_rooms: &[usize], taken: &[usize]) -> Option<usize> {
-        let pool: Vec<usize> = (0..self.rooms.len())
+    /// The frames of the rooms not in `avoid_rooms` that are not in `taken`, in frame order.
+    fn pool(&self, avoid_rooms: &[usize], taken: &[usize]) -> Vec<usize> {
+        (0..self.rooms.len())
             .filter(|r| !avoid_rooms.contains(r))
             .flat_map(|r| self.rooms[r].iter().copied())
             .filter(|f| !taken.contains(f))
-            .collect();
+            .collect()
+    }
+
+    /// A frame drawn uniformly from the rooms not in `avoid_rooms`, not in `taken`; `None`
+    /// when no such frame exists.
+    fn draw_outside(&self, rng: &mut Rng, avoid_rooms: &[usize], taken: &[usize]) -> Option<usize> {
+        let pool = self.pool(avoid_rooms, taken);
         (!pool.is_empty()).then(|| pool[rng.below(pool.len())])
     }
 
     /// The tuple of `anchor`.
     pub fn tuple(&self, anchor: usize, rng: &mut Rng) -> Result<Tuple> {
+        self.tuple_mined(anchor, rng, None)
+    }
+
+    /// The tuple of `anchor`, with the first `mining.hard` of its other-room negatives the
+    /// clouds nearest the anchor in `mining`'s descriptors (of the split's frames, row-major)
+    /// among every cloud the rules allow there, and the rest drawn as [`TupleSampler::tuple`]
+    /// draws them. Positives, the same-scan negative and `n*` are drawn as without mining.
+    pub fn tuple_mined(
+        &self,
+        anchor: usize,
+        rng: &mut Rng,
+        mining: Option<&Mining>,
+    ) -> Result<Tuple> {
         let positives = &self.positives[anchor];
         if positives.len() < POSITIVES {
             return Err(Error::Invalid(format!(
@@ -190,6 +250,10 @@ impl TupleSampler {
             OtherNegative::Reference => None,
         };
         let avoid: Vec<usize> = std::iter::once(own).chain(star_room).collect();
+        if let Some(m) = mining {
+            let hard = m.hard.min(1 + POSITIVES + NEGATIVES - t.len());
+            t.extend(m.nearest(anchor, self.pool(&avoid, &t), hard)?);
+        }
         while t.len() < 1 + POSITIVES + NEGATIVES {
             let f = self.draw_outside(rng, &avoid, &t).ok_or_else(|| {
                 Error::Invalid("stage 2: too few clouds in other rooms for 6 negatives".into())
@@ -328,6 +392,16 @@ impl TapCache {
             entries: vec![None; set.frames.len()],
             stream,
         }
+    }
+
+    /// Clouds of the split.
+    pub fn len(&self) -> usize {
+        self.paths.len()
+    }
+
+    /// Whether the split has no cloud.
+    pub fn is_empty(&self) -> bool {
+        self.paths.is_empty()
     }
 
     /// Clouds whose taps are cached.
@@ -598,6 +672,11 @@ pub struct Stage2Options {
     /// training clouds ([`crate::train::vlad_init`]) instead of the reference's random
     /// centres; applies to a fresh head (not to one taken from the init file, nor on resume).
     pub netvlad_kmeans: bool,
+    /// Hard-negative mining: this many of each tuple's other-room negatives are the anchor's
+    /// nearest training clouds under the head as it stood at the start of the epoch (its
+    /// descriptors of the whole training split are computed then; [`Mining`]); 0: every
+    /// negative drawn at random, as SPEC.md 5.
+    pub hard_negatives: usize,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -625,6 +704,7 @@ impl Stage2Options {
             checkpoint_every: None,
             validate_initial: true,
             netvlad_kmeans: false,
+            hard_negatives: 0,
             progress: true,
         }
     }
@@ -661,6 +741,9 @@ pub const META_MAX_POINTS: &str = "aegis.max_points";
 const EXTRA_POSITION: &str = "stage2.position";
 const EXTRA_LOSS_SUM: &str = "stage2.loss_sum";
 const EXTRA_SECONDS: &str = "stage2.seconds";
+const EXTRA_HARD: &str = "stage2.hard_negatives";
+/// Optimiser-state name of the mining descriptors of a checkpoint written inside an epoch.
+const MINING_TENSOR: &str = "stage2.mining.descriptors";
 
 /// The frozen encoder, the head and its parameters, and the caches of both splits.
 struct Trainer<'g> {
@@ -673,6 +756,8 @@ struct Trainer<'g> {
     val: SceneSet,
     taps: SplitTaps,
     seed: u64,
+    /// [`Stage2Options::hard_negatives`].
+    hard_negatives: usize,
 }
 
 /// The dropout seed of cloud `slot` in global step `step`.
@@ -701,26 +786,31 @@ impl<'g> Trainer<'g> {
         )
     }
 
-    /// Descriptors of every val cloud (inference mode), row-major.
-    fn val_descriptors(&mut self, bar: &indicatif::ProgressBar) -> Result<Vec<f32>> {
+    /// Descriptors of every cloud of the val split (`val`) or the training split (inference
+    /// mode), row-major.
+    fn descriptors(&mut self, val: bool, bar: &indicatif::ProgressBar) -> Result<Vec<f32>> {
         const CHUNK: usize = 32;
         let gpu = self.gpu;
         let dim = self.cfg.descriptor_dim;
-        let n = self.val.frames.len();
+        let cache = if val {
+            &mut self.taps.val
+        } else {
+            &mut self.taps.train
+        };
+        let n = cache.len();
         let mut out = Vec::with_capacity(n * dim);
         for start in (0..n).step_by(CHUNK) {
             let rows = CHUNK.min(n - start);
             let mut uploads = Vec::with_capacity(rows);
             for i in start..start + rows {
                 uploads.push(
-                    self.taps
-                        .val
+                    cache
                         .get(gpu, &self.encoder, &self.pyramid, i)?
                         .upload(gpu)?,
                 );
             }
             let desc = gpu.empty(&[rows, dim], DType::F32)?;
-            let mut r = gpu.recorder("stage 2 validation");
+            let mut r = gpu.recorder("stage 2 descriptors");
             for (k, t) in uploads.iter().enumerate() {
                 let fwd =
                     self.head
@@ -802,7 +892,7 @@ impl<'g> Trainer<'g> {
     /// Recall@1 (%) of the current head on the val split.
     fn validate(&mut self, progress: bool) -> Result<f64> {
         let bar = bar(self.val.frames.len(), "validation", progress);
-        let desc = self.val_descriptors(&bar)?;
+        let desc = self.descriptors(true, &bar)?;
         bar.finish_and_clear();
         let recall = evaluate(&self.val.keyframes(), &desc, self.cfg.descriptor_dim)?;
         Ok(recall.recall[0])
@@ -835,18 +925,24 @@ impl<'g> Trainer<'g> {
         Ok(w)
     }
 
-    /// The head, its Adam state and where the run stands.
-    fn checkpoint(&self, at: &Position, rng: &Rng) -> Result<Checkpoint> {
+    /// The head, its Adam state and where the run stands; `mining`, the epoch's mining
+    /// descriptors, when the checkpoint falls inside an epoch that mines.
+    fn checkpoint(&self, at: &Position, rng: &Rng, mining: Option<&Mining>) -> Result<Checkpoint> {
         let mut model = Weights::new();
         self.params.download(self.gpu, &mut model)?;
         model.meta.preset = Some(self.cfg.preset);
         model.meta.attention = Some(self.cfg.attention);
         let mut optimizer = Weights::new();
         self.params.download_state(self.gpu, &mut optimizer)?;
+        if let Some(m) = mining {
+            let rows = m.descriptors.len() / m.dim.max(1);
+            optimizer.insert(MINING_TENSOR, vec![rows, m.dim], m.descriptors.clone())?;
+        }
         let extra = [
             (EXTRA_POSITION, at.position.to_string()),
             (EXTRA_LOSS_SUM, format!("{:e}", at.loss_sum)),
             (EXTRA_SECONDS, format!("{:e}", at.seconds)),
+            (EXTRA_HARD, self.hard_negatives.to_string()),
         ];
         Ok(Checkpoint {
             model,
@@ -1005,6 +1101,12 @@ fn resumed_log(run: &RunDir, done: usize) -> Result<Vec<EpochLog>> {
 /// The model configuration of a run: the preset, the head variant and the point cap.
 fn run_config(opts: &Stage2Options) -> Result<ModelConfig> {
     let mut cfg = ModelConfig::new(opts.preset).with_attention(opts.attention);
+    if opts.hard_negatives > NEGATIVES {
+        return Err(Error::Invalid(format!(
+            "stage 2: --hard-negatives {} is more than a tuple's {NEGATIVES} negatives",
+            opts.hard_negatives
+        )));
+    }
     if let Some(cap) = opts.max_points {
         if cap == 0 {
             return Err(Error::Invalid(
@@ -1054,16 +1156,30 @@ pub fn run_sharing_taps(
         val,
         cfg,
         seed: opts.seed,
+        hard_negatives: opts.hard_negatives,
     };
     let mut at = Position::default();
-    let mut resumed_rng = None;
+    let mut resumed = None;
     let mut log = Vec::new();
     if opts.resume && run.checkpoint_path().exists() {
         let c = Checkpoint::load(&run.checkpoint_path())?;
+        // Checkpoints from before mining drew every negative at random.
+        let hard = c.extra.get(EXTRA_HARD).map_or("0", String::as_str);
+        if hard != opts.hard_negatives.to_string() {
+            return Err(Error::checkpoint(
+                run.checkpoint_path(),
+                format!(
+                    "it was written with --hard-negatives {hard}, not {}; \
+                     resume with the same setting or start a new run",
+                    opts.hard_negatives
+                ),
+            ));
+        }
         trainer.params = DeviceParams::upload(gpu, &c.model, &trainer.head.keys())?;
         trainer.params.upload_state(gpu, &c.optimizer)?;
         at = Position::of(&c)?;
-        resumed_rng = Some(Rng::from_state(c.rng));
+        let mining = c.optimizer.get(MINING_TENSOR).map(|p| p.data.clone());
+        resumed = Some((Rng::from_state(c.rng), mining));
         log = resumed_log(&run, at.epoch)?;
     } else {
         // A fresh run starts a fresh log.
@@ -1093,18 +1209,11 @@ pub fn run_sharing_taps(
         }
     }
     while at.epoch < opts.epochs {
-        let line = train_epoch(
-            &mut trainer,
-            &sampler,
-            opts,
-            &run,
-            &mut at,
-            resumed_rng.take(),
-        )?;
+        let line = train_epoch(&mut trainer, &sampler, opts, &run, &mut at, resumed.take())?;
         trainer.model_weights(&init)?.save(&run.model_path())?;
         let fresh = Rng::new(opts.seed).fork(1 + at.epoch as u64);
         trainer
-            .checkpoint(&at, &fresh)?
+            .checkpoint(&at, &fresh, None)?
             .save(&run.checkpoint_path())?;
         append_log(&run, &line)?;
         log.push(line);
@@ -1119,16 +1228,17 @@ pub fn run_sharing_taps(
     })
 }
 
-/// One epoch (`at.epoch` completed so far): the tuples of every anchor, from `at.position` on
-/// (with the checkpoint's `rng` when resuming inside the epoch), then the validation recall.
-/// Leaves `at` at the start of the next epoch.
+/// One epoch (`at.epoch` completed so far): with mining, the training split's descriptors
+/// (the checkpoint's when resuming inside the epoch); the tuples of every anchor, from
+/// `at.position` on (with the checkpoint's `rng` when resuming inside the epoch), then the
+/// validation recall. Leaves `at` at the start of the next epoch.
 fn train_epoch(
     trainer: &mut Trainer<'_>,
     sampler: &TupleSampler,
     opts: &Stage2Options,
     run: &RunDir,
     at: &mut Position,
-    resumed: Option<Rng>,
+    resumed: Option<(Rng, Option<Vec<f32>>)>,
 ) -> Result<EpochLog> {
     let t = Instant::now();
     let epoch = at.epoch;
@@ -1137,9 +1247,30 @@ fn train_epoch(
     // The order is drawn first from the epoch's stream; the tuples continue the same stream.
     let mut rng = Rng::new(opts.seed).fork(1 + epoch as u64);
     let mut order = sampler.epoch_order(&mut rng);
-    if let Some(r) = resumed.filter(|_| at.position > 0) {
+    let mut saved = None;
+    if let Some((r, m)) = resumed.filter(|_| at.position > 0) {
         rng = r;
+        saved = m;
     }
+    let dim = trainer.cfg.descriptor_dim;
+    let mining = match (opts.hard_negatives, saved) {
+        (0, _) => None,
+        (hard, Some(descriptors)) => Some(Mining {
+            descriptors,
+            dim,
+            hard,
+        }),
+        (hard, None) => {
+            let bar = bar(trainer.taps.train.len(), "mining", opts.progress);
+            let descriptors = trainer.descriptors(false, &bar)?;
+            bar.finish_and_clear();
+            Some(Mining {
+                descriptors,
+                dim,
+                hard,
+            })
+        }
+    };
     if let Some(cap) = opts.max_tuples {
         order.truncate(cap);
     }
@@ -1148,7 +1279,7 @@ fn train_epoch(
     bar.set_position(at.position as u64);
     let (start, before) = (at.position, at.seconds);
     for k in at.position..order.len() {
-        let tuple = sampler.tuple(order[k], &mut rng)?;
+        let tuple = sampler.tuple_mined(order[k], &mut rng, mining.as_ref())?;
         let loss = trainer.step(&tuple, at.step + 1, &adam)?;
         if !loss.is_finite() {
             return Err(Error::Invalid(format!(
@@ -1167,7 +1298,9 @@ fn train_epoch(
             at.loss_sum / (k + 1) as f64
         ));
         if checkpoint_due(at.step, opts.checkpoint_every) && at.position < order.len() {
-            trainer.checkpoint(at, &rng)?.save(&run.checkpoint_path())?;
+            trainer
+                .checkpoint(at, &rng, mining.as_ref())?
+                .save(&run.checkpoint_path())?;
         }
     }
     bar.finish_and_clear();
@@ -1265,6 +1398,56 @@ mod tests {
                 check_tuple(&s, &t, rule);
             }
         }
+    }
+
+    #[test]
+    fn mined_negatives_are_the_anchors_nearest_the_rules_allow() {
+        let s = set(5, 2, 8);
+        let n = s.frames.len();
+        // One-dimensional descriptors scattered by a hash: nearness has nothing to do with rooms.
+        let descriptors: Vec<f32> = (0..n as u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 8) as f32 / (1u32 << 24) as f32)
+            .collect();
+        for rule in [OtherNegative::Paper, OtherNegative::Reference] {
+            let sampler = TupleSampler::new(&s, rule).unwrap();
+            for hard in [1, 3, NEGATIVES] {
+                let mining = Mining {
+                    descriptors: descriptors.clone(),
+                    dim: 1,
+                    hard,
+                };
+                let mut rng = Rng::new(7);
+                for &a in &sampler.epoch_order(&mut rng) {
+                    let t = sampler.tuple_mined(a, &mut rng, Some(&mining)).unwrap();
+                    check_tuple(&s, &t, rule);
+                    let first = 1 + POSITIVES + usize::from(!s.negatives(a).is_empty());
+                    let mined = &t[first..(first + hard).min(1 + POSITIVES + NEGATIVES)];
+                    let star = s.frames[t[TUPLE - 1]].room();
+                    let room = |i: usize| s.frames[i].room();
+                    let d = |i: usize| (descriptors[i] - descriptors[a]).abs();
+                    // Every allowed cloud left out is at least as far as every mined one.
+                    let worst = mined.iter().map(|&m| d(m)).fold(0.0, f32::max);
+                    for f in 0..n {
+                        let allowed = room(f) != room(a)
+                            && (rule == OtherNegative::Reference || room(f) != star);
+                        if allowed && !t.contains(&f) {
+                            assert!(d(f) >= worst, "{f} is nearer {a} than a mined one: {t:?}");
+                        }
+                    }
+                }
+            }
+        }
+        // Descriptors that do not cover the split are an error, not a panic.
+        let sampler = TupleSampler::new(&s, OtherNegative::Paper).unwrap();
+        let short = Mining {
+            descriptors: vec![0.0; 3],
+            dim: 1,
+            hard: 2,
+        };
+        let e = sampler
+            .tuple_mined(sampler.anchors()[0], &mut Rng::new(1), Some(&short))
+            .unwrap_err();
+        assert!(e.to_string().contains("no descriptor"), "{e}");
     }
 
     #[test]

@@ -32,6 +32,13 @@ pub struct Args {
     /// Stage-2 tuples per epoch at most (default 40).
     #[arg(long, value_name = "N")]
     tuples: Option<usize>,
+    /// Points per cloud at most, in both stages and in the evaluation (default 600; the
+    /// attention head's cost grows with the square of the tokens).
+    #[arg(long, value_name = "N")]
+    max_points: Option<usize>,
+    /// Stage 2: hard-negative mining for both heads (`aegis train --hard-negatives`; default 0).
+    #[arg(long, value_name = "N")]
+    hard_negatives: Option<usize>,
     #[command(flatten)]
     adapter: AdapterArgs,
 }
@@ -51,10 +58,15 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
     cfg.stage1_epochs = args.stage1_epochs.unwrap_or(cfg.stage1_epochs);
     cfg.stage2_epochs = args.stage2_epochs.unwrap_or(cfg.stage2_epochs);
     cfg.stage2_tuples = args.tuples.unwrap_or(cfg.stage2_tuples);
+    cfg.max_points = args.max_points.unwrap_or(cfg.max_points);
+    cfg.hard_negatives = args.hard_negatives.unwrap_or(cfg.hard_negatives);
     if cfg.rooms < 3 || cfg.stage1_epochs == 0 || cfg.stage2_epochs == 0 || cfg.stage2_tuples == 0 {
         anyhow::bail!(
             "the demo needs at least 3 rooms (one per split) and one epoch and tuple per stage"
         );
+    }
+    if cfg.max_points == 0 {
+        anyhow::bail!("the demo's point cap must be positive");
     }
     eprintln!(
         "demo on {} (data and runs in {})",

@@ -78,6 +78,13 @@ pub struct Args {
     /// paper's initialisation) instead of the reference's random centres.
     #[arg(long)]
     pub netvlad_kmeans: bool,
+    /// Stage 2: hard-negative mining. N of each tuple's 6 other-room negatives (at most 6) are
+    /// the training clouds nearest the anchor under the head as it stood at the start of the
+    /// epoch, whose descriptors of the whole training split are computed then (one inference
+    /// pass per cloud and epoch); the rest are drawn at random. Default 0: all at random, as
+    /// the paper.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub hard_negatives: usize,
     #[command(flatten)]
     pub adapter: AdapterArgs,
 }
@@ -168,6 +175,7 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         other_negative: args.other_negative,
         max_tuples: args.max_tuples,
         netvlad_kmeans: args.netvlad_kmeans,
+        hard_negatives: args.hard_negatives,
         ..aegis::train::stage2::Stage2Options::new(args.data.clone(), init, args.out.clone())
     };
     let opts = aegis::train::stage2::Stage2Options {
