@@ -2,7 +2,11 @@
 // for lavapipe: one invocation walks one block of 256 elements sequentially (no workgroup
 // memory, no barriers), so every loop is bounded by 256 and results are deterministic.
 
-const WG: u32 = 64u;
+// Workgroups of 8 invocations, one 256-bit SIMD group on llvmpipe: a workgroup covers 2,048
+// elements, so a level of 20k points spreads over ten workgroups and both of llvmpipe's threads
+// (64 made one to four workgroups a level, one thread's work). GPUs run these few invocations in
+// one wave either way.
+const WG: u32 = 8u;
 const BLOCK: u32 = 256u;
 
 struct ScanParams {

@@ -8,8 +8,8 @@
 // order and results are bit-for-bit reproducible.
 //
 // Points are flat xyz triples (array<f32>, 3 per point). Counts that are only known on the
-// device (points of a level) are read from a one-element `count` buffer; dispatches are sized
-// for the capacity and guard against it.
+// device (points of a level) are read from a one-element `count` buffer; dispatches cover the
+// counted rows (Recorder::dispatch_counted) or the capacity, and every kernel guards both.
 
 const WG: u32 = 64u;
 const CHUNK: u32 = 64u;

@@ -5,9 +5,34 @@
 use bytemuck::Pod;
 
 use crate::gpu::pipeline::{Access, Kernel};
-use crate::gpu::tensor::{Bind, Tensor};
+use crate::gpu::shaders::Shader;
+use crate::gpu::tensor::{Bind, DType, Tensor};
 use crate::gpu::Gpu;
 use crate::{Error, Result};
+
+/// Writes the indirect arguments of [`Recorder::dispatch_counted`].
+const COUNTED_GROUPS: Kernel = Kernel {
+    shader: Shader::Dispatch,
+    entry: "counted_groups",
+    bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
+    workgroup: 1,
+};
+
+/// `shaders/dispatch.wgsl`'s parameters.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CountedParams {
+    base: u32,
+    len: u32,
+    per_group: u32,
+    _pad0: u32,
+}
+
+/// A dispatch's workgroups: given, or read by the device from a tensor of three u32.
+enum Grid<'t> {
+    Direct([u32; 3]),
+    Indirect(&'t Tensor),
+}
 
 /// Workgroup counts for `groups` 1-D workgroups under a per-dimension limit `max`: `(x, y)`
 /// with `x * y >= groups` and both within the limit. Shaders recover the linear id as
@@ -197,6 +222,48 @@ impl<'g> Recorder<'g> {
         self.dispatch_groups(kernel, constants, params, binds, [x, y, 1])
     }
 
+    /// Record `kernel` over rows `[base, base + len)` of a set whose size is on the device
+    /// (`count[0]`, u32, e.g. [`crate::ops::voxel::Points::count`]): a first one-invocation
+    /// dispatch writes the workgroups that hold rows, and `kernel` runs as an indirect dispatch
+    /// of just those (a 1-D grid: `nwg.y` is 1). The kernel still reads the count and guards
+    /// its rows, so it works either way: where `len` rows could need a 2-D grid, it is
+    /// dispatched over all `len` as [`Recorder::dispatch`] does.
+    ///
+    /// Why: a set's capacity is known on the host, its size only on the device, and a
+    /// dispatch over the capacity runs workgroups with nothing to do. On llvmpipe that also
+    /// serialises the work, since each thread takes one contiguous run of the workgroups:
+    /// a pyramid level holding 40% of its capacity ran its searches on one core.
+    #[allow(clippy::too_many_arguments)]
+    pub fn dispatch_counted<P: Pod>(
+        &mut self,
+        kernel: &Kernel,
+        constants: &[(&'static str, u32)],
+        params: &P,
+        binds: &[Bind<'_>],
+        count: &Tensor,
+        base: u32,
+        len: u32,
+    ) -> Result<()> {
+        if len.div_ceil(kernel.workgroup) > self.gpu.caps().max_workgroups_per_dim {
+            return self.dispatch(kernel, constants, params, binds, len);
+        }
+        let args = self.gpu.empty(&[3], DType::U32)?;
+        let p = CountedParams {
+            base,
+            len,
+            per_group: kernel.workgroup,
+            _pad0: 0,
+        };
+        self.dispatch_groups(
+            &COUNTED_GROUPS,
+            &[],
+            &p,
+            &[count.bind(), args.bind()],
+            [1, 1, 1],
+        )?;
+        self.issue(kernel, constants, params, binds, Grid::Indirect(&args))
+    }
+
     /// Record `kernel` over an explicit workgroup grid.
     pub fn dispatch_groups<P: Pod>(
         &mut self,
@@ -205,6 +272,17 @@ impl<'g> Recorder<'g> {
         params: &P,
         binds: &[Bind<'_>],
         groups: [u32; 3],
+    ) -> Result<()> {
+        self.issue(kernel, constants, params, binds, Grid::Direct(groups))
+    }
+
+    fn issue<P: Pod>(
+        &mut self,
+        kernel: &Kernel,
+        constants: &[(&'static str, u32)],
+        params: &P,
+        binds: &[Bind<'_>],
+        grid: Grid<'_>,
     ) -> Result<()> {
         let pipeline = self.gpu.pipeline(kernel, constants)?;
         let has_uniform = kernel.bindings.first() == Some(&Access::Uniform);
@@ -271,7 +349,10 @@ impl<'g> Recorder<'g> {
         });
         pass.set_pipeline(&pipeline.pipeline);
         pass.set_bind_group(0, &group, &[]);
-        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        match grid {
+            Grid::Direct(g) => pass.dispatch_workgroups(g[0], g[1], g[2]),
+            Grid::Indirect(args) => pass.dispatch_workgroups_indirect(&args.buffer, 0),
+        }
         self.dispatches += 1;
         if let Some(profile) = &gpu.profile {
             // Everything recorded before this dispatch is flushed first, so the time is its own.
@@ -286,10 +367,18 @@ impl<'g> Recorder<'g> {
             let t = std::time::Instant::now();
             gpu.scoped(&context, || gpu.queue.submit([dispatch.finish()]))?;
             gpu.wait()?;
+            let seconds = t.elapsed().as_secs_f64();
+            let groups = match grid {
+                Grid::Direct(g) => g,
+                Grid::Indirect(args) => {
+                    let a = gpu.read::<u32>(args)?;
+                    [a[0], a[1], a[2]]
+                }
+            };
             let mut p = profile.lock().expect("profile");
             let e = p.entry(kernel.entry).or_default();
             e.dispatches += 1;
-            e.seconds += t.elapsed().as_secs_f64();
+            e.seconds += seconds;
             e.workgroups += groups.iter().map(|&g| u64::from(g)).product::<u64>();
         }
         Ok(())
@@ -347,6 +436,63 @@ impl<'g> Recorder<'g> {
 #[cfg(test)]
 mod tests {
     use super::split_grid;
+    use crate::gpu::pipeline::{Access, Kernel};
+    use crate::gpu::shaders::Shader;
+    use crate::gpu::DType;
+
+    /// `shaders/elementwise.wgsl`'s fill, which guards only its own `n`: every element of a
+    /// workgroup that runs is written, so the written prefix shows the grid's size.
+    const FILL: Kernel = Kernel {
+        shader: Shader::Elementwise,
+        entry: "fill",
+        bindings: &[Access::Uniform, Access::ReadWrite],
+        workgroup: 256,
+    };
+
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    struct FillParams {
+        n: u32,
+        _pad: u32,
+        a: f32,
+        b: f32,
+    }
+
+    #[test]
+    fn counted_dispatches_run_the_workgroups_that_hold_rows() {
+        let gpu = crate::Gpu::new().unwrap();
+        // (rows on the device, first row, rows asked for) -> workgroups of 256 that run.
+        for (count, base, len, groups) in [
+            (300u32, 0u32, 1000u32, 2usize),
+            (1000, 0, 1000, 4),
+            (256, 0, 1000, 1),
+            (1000, 600, 300, 2),
+            (1000, 900, 300, 1),
+            (500, 600, 300, 0),
+            (0, 0, 1000, 0),
+        ] {
+            let y = gpu.zeros(&[1024], DType::F32).unwrap();
+            let c = gpu.upload(&[count], &[1]).unwrap();
+            let p = FillParams {
+                n: 1024,
+                _pad: 0,
+                a: 1.0,
+                b: 0.0,
+            };
+            let mut r = gpu.recorder("counted dispatch test");
+            r.dispatch_counted(&FILL, &[], &p, &[y.bind()], &c, base, len)
+                .unwrap();
+            r.submit().unwrap();
+            let got = gpu.read::<f32>(&y).unwrap();
+            let filled = got.iter().take_while(|&&v| v == 1.0).count();
+            assert_eq!(
+                filled,
+                groups * 256,
+                "count {count}, base {base}, len {len}"
+            );
+            assert!(got[filled..].iter().all(|&v| v == 0.0));
+        }
+    }
 
     #[test]
     fn grid_split_covers_and_respects_limit() {

@@ -15,6 +15,8 @@ pub enum Shader {
     DoctorF16,
     /// Element-wise utilities (fill, affine, axpy) used by every family.
     Elementwise,
+    /// Indirect dispatch arguments from a count on the device.
+    Dispatch,
     /// Prefix sums and the stable radix sort.
     Scan,
     /// Grid subsampling and per-cloud grids.
@@ -97,6 +99,7 @@ shader_table! {
     DoctorAtomic => "doctor_atomic.wgsl", Needs { f32_atomics: true, ..PLAIN };
     DoctorF16 => "doctor_f16.wgsl", Needs { f16: true, ..PLAIN };
     Elementwise => "elementwise.wgsl", PLAIN;
+    Dispatch => "dispatch.wgsl", PLAIN;
     Matmul => "matmul.wgsl" after "matmul_common.wgsl", PLAIN;
     MatmulSubgroup => "matmul_subgroup.wgsl" after "matmul_common.wgsl", Needs { subgroups: true, ..PLAIN };
     Norm => "norm.wgsl", PLAIN;

@@ -129,9 +129,11 @@ pub struct Bind<'a> {
     pub(crate) size: u64,
 }
 
+/// Every tensor can also hold indirect dispatch arguments ([`crate::gpu::Recorder::dispatch_counted`]).
 const STORAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
     .union(wgpu::BufferUsages::COPY_SRC)
-    .union(wgpu::BufferUsages::COPY_DST);
+    .union(wgpu::BufferUsages::COPY_DST)
+    .union(wgpu::BufferUsages::INDIRECT);
 
 impl Gpu {
     fn check_size(&self, what: &str, bytes: u64) -> Result<()> {
@@ -220,6 +222,12 @@ impl Gpu {
 
     /// Download a whole tensor. This is the one readback helper: it waits for all submitted work.
     pub fn read<T: Element>(&self, t: &Tensor) -> Result<Vec<T>> {
+        self.read_prefix(t, t.len())
+    }
+
+    /// Download the first `len` elements of a tensor (of a buffer sized for a capacity, the
+    /// part in use), waiting for all submitted work.
+    pub fn read_prefix<T: Element>(&self, t: &Tensor, len: usize) -> Result<Vec<T>> {
         if T::DTYPE != t.dtype {
             return Err(Error::Invalid(format!(
                 "read: tensor is {:?}, asked for {:?}",
@@ -227,14 +235,22 @@ impl Gpu {
                 T::DTYPE
             )));
         }
-        let bytes = t.bytes();
+        if len > t.len() {
+            return Err(Error::Invalid(format!(
+                "read: {len} elements asked of a tensor of {:?}",
+                t.shape
+            )));
+        }
+        let bytes = (len * t.dtype.size()) as u64;
         if bytes == 0 {
             return Ok(Vec::new());
         }
+        // Copies move whole 4-byte words; the tensor's buffer is allocated in whole words.
+        let words = bytes.next_multiple_of(4);
         let staging = self.scoped("allocating a readback buffer", || {
             self.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("readback"),
-                size: bytes,
+                size: words,
                 usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             })
@@ -244,7 +260,7 @@ impl Gpu {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
                 label: Some("readback"),
             });
-        enc.copy_buffer_to_buffer(&t.buffer, 0, &staging, 0, bytes);
+        enc.copy_buffer_to_buffer(&t.buffer, 0, &staging, 0, words);
         self.scoped("submitting a readback", || {
             self.queue.submit([enc.finish()]);
         })?;
@@ -266,7 +282,7 @@ impl Gpu {
             context: "reading a readback buffer".into(),
             message: e.to_string(),
         })?;
-        let out = bytemuck::cast_slice::<u8, T>(&view).to_vec();
+        let out = bytemuck::cast_slice::<u8, T>(&view[..bytes as usize]).to_vec();
         drop(view);
         staging.unmap();
         Ok(out)

@@ -241,7 +241,7 @@ fn cell_table(
         stride: stride as u32,
         _pad: [0; 2],
     };
-    r.dispatch(
+    r.dispatch_counted(
         &CELL_TABLE,
         &[],
         &p,
@@ -253,6 +253,8 @@ fn cell_table(
             supports.count.bind(),
             table.bind(),
         ],
+        &cells.runs,
+        0,
         supports.cap as u32,
     )?;
     Ok(Some((table, stride)))
@@ -268,7 +270,7 @@ pub fn support_grid(r: &mut Recorder<'_>, supports: &Points, radius: f32) -> Res
         _pad: [0; 2],
     };
     let sorted = gpu.zeros(&[4 * supports.cap.max(1)], DType::U32)?;
-    r.dispatch(
+    r.dispatch_counted(
         &SORT_POINTS,
         &[],
         &prep,
@@ -278,10 +280,12 @@ pub fn support_grid(r: &mut Recorder<'_>, supports: &Points, radius: f32) -> Res
             supports.xyz.bind(),
             sorted.bind(),
         ],
+        &supports.count,
+        0,
         supports.cap as u32,
     )?;
     let cloud_runs = gpu.zeros(&[3 * supports.clouds.max(1)], DType::U32)?;
-    r.dispatch(
+    r.dispatch_counted(
         &CLOUD_RUNS,
         &[],
         &prep,
@@ -292,6 +296,8 @@ pub fn support_grid(r: &mut Recorder<'_>, supports: &Points, radius: f32) -> Res
             supports.count.bind(),
             cloud_runs.bind(),
         ],
+        &cells.runs,
+        0,
         supports.cap as u32,
     )?;
     let table = cell_table(r, supports, &cells, radius)?;
@@ -477,7 +483,7 @@ fn dispatch_search(
             table_stride: table_stride as u32,
             self_query: self_query as u32,
         };
-        r.dispatch(
+        r.dispatch_counted(
             search.kernel,
             &[],
             &p,
@@ -496,6 +502,8 @@ fn dispatch_search(
                 count.bind(),
                 table.bind(),
             ],
+            &queries.count,
+            c.start as u32,
             c.len as u32,
         )?;
     }

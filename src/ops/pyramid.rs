@@ -240,12 +240,11 @@ fn host_neighbors(
     queries: usize,
     lengths: &[usize],
 ) -> Result<HostNeighbors> {
-    let index: Vec<u32> = gpu.read(&nb.index)?;
-    let count: Vec<u32> = gpu.read(&nb.count)?;
-    let count = count[..queries].to_vec();
+    let index: Vec<u32> = gpu.read_prefix(&nb.index, queries * nb.width)?;
+    let count: Vec<u32> = gpu.read_prefix(&nb.count, queries)?;
     Ok(HostNeighbors {
         stride: nb.width,
-        index: index[..queries * nb.width].to_vec(),
+        index,
         width: widths(&count, lengths, nb.width),
         count,
     })
@@ -286,14 +285,14 @@ impl DevicePyramid {
             .colors
             .as_ref()
             .map(|t| {
-                gpu.read::<f32>(t)
-                    .map(|v| bytemuck::cast_slice::<f32, [f32; 3]>(&v[..3 * n0]).to_vec())
+                gpu.read_prefix::<f32>(t, 3 * n0)
+                    .map(|v| bytemuck::cast_slice::<f32, [f32; 3]>(&v).to_vec())
             })
             .transpose()?;
         let labels = self
             .labels
             .as_ref()
-            .map(|t| gpu.read::<i32>(t).map(|v| v[..n0].to_vec()))
+            .map(|t| gpu.read_prefix::<i32>(t, n0))
             .transpose()?;
         Ok(HostPyramid {
             levels,

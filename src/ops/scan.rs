@@ -11,13 +11,13 @@ const REDUCE: Kernel = Kernel {
     shader: Shader::Scan,
     entry: "scan_reduce",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
-    workgroup: 64,
+    workgroup: 8,
 };
 const APPLY: Kernel = Kernel {
     shader: Shader::Scan,
     entry: "scan_apply",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
-    workgroup: 64,
+    workgroup: 8,
 };
 const SINGLE_SCAN: Kernel = Kernel {
     shader: Shader::Scan,
@@ -35,7 +35,7 @@ const HIST: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    workgroup: 64,
+    workgroup: 8,
 };
 const SCATTER: Kernel = Kernel {
     shader: Shader::Scan,
@@ -51,7 +51,7 @@ const SCATTER: Kernel = Kernel {
         Access::ReadWrite,
         Access::ReadWrite,
     ],
-    workgroup: 64,
+    workgroup: 8,
 };
 
 #[repr(C)]

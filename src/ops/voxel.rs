@@ -80,9 +80,15 @@ impl Points {
     /// Read back the points and per-cloud lengths.
     pub fn download(&self, gpu: &Gpu) -> Result<(Vec<[f32; 3]>, Vec<usize>)> {
         let n = gpu.read::<u32>(&self.count)?[0] as usize;
-        let xyz: Vec<f32> = gpu.read(&self.xyz)?;
+        if n > self.cap {
+            return Err(Error::Invalid(format!(
+                "points: the device counts {n} points in a capacity of {}",
+                self.cap
+            )));
+        }
+        let xyz: Vec<f32> = gpu.read_prefix(&self.xyz, 3 * n)?;
         let lengths: Vec<u32> = gpu.read(&self.lengths)?;
-        let pts = bytemuck::cast_slice::<f32, [f32; 3]>(&xyz[..3 * n]).to_vec();
+        let pts = bytemuck::cast_slice::<f32, [f32; 3]>(&xyz).to_vec();
         Ok((pts, lengths.iter().map(|&l| l as usize).collect()))
     }
 }
@@ -235,7 +241,7 @@ pub fn bin(r: &mut Recorder<'_>, pts: &Points, dl: f32) -> Result<Cells> {
         hi: gpu.zeros(&[cap], DType::U32)?,
         val: gpu.zeros(&[cap], DType::U32)?,
     };
-    r.dispatch(
+    r.dispatch_counted(
         &KEYS,
         &[],
         &p,
@@ -248,6 +254,8 @@ pub fn bin(r: &mut Recorder<'_>, pts: &Points, dl: f32) -> Result<Cells> {
             pairs.hi.bind(),
             pairs.val.bind(),
         ],
+        &pts.count,
+        0,
         pts.cap as u32,
     )?;
     let sorted = radix_sort(
@@ -281,7 +289,7 @@ pub fn bin(r: &mut Recorder<'_>, pts: &Points, dl: f32) -> Result<Cells> {
         run_cloud: gpu.zeros(&[cap], DType::U32)?,
         runs,
     };
-    r.dispatch(
+    r.dispatch_counted(
         &STARTS,
         &[],
         &p,
@@ -295,6 +303,8 @@ pub fn bin(r: &mut Recorder<'_>, pts: &Points, dl: f32) -> Result<Cells> {
             cells.key.bind(),
             cells.run_cloud.bind(),
         ],
+        &pts.count,
+        0,
         pts.cap as u32,
     )?;
     Ok(cells)
@@ -350,7 +360,7 @@ pub fn grid_subsample(
         .transpose()?;
     let out_labels = labels.map(|_| gpu.zeros(&[cap], DType::I32)).transpose()?;
     let p = params(pts, dl, colors.is_some(), labels.is_some());
-    r.dispatch(
+    r.dispatch_counted(
         &REDUCE,
         &[],
         &p,
@@ -369,6 +379,8 @@ pub fn grid_subsample(
             out.cloud.bind(),
             out.lengths.bind(),
         ],
+        &cells.runs,
+        0,
         pts.cap as u32,
     )?;
     Ok(Subsampled {
