@@ -23,7 +23,11 @@
 // Params, TA/TB and the scalar operand bindings are in matmul_common.wgsl, put in front;
 // batch b's tile t is linear tile b * tiles + t.
 
-const WG: u32 = 64u;
+// One subgroup, one tile per workgroup: llvmpipe gives each of its threads one contiguous run
+// of a dispatch's workgroups, and a product of few tiles (a weight gradient of 8 tiles and a
+// long k) was one workgroup of 64, one thread's work. With 8 a stage-1 epoch of the demo ran
+// 1.2x faster; products of hundreds of tiles lost about 4% (BENCHMARKS.md).
+const WG: u32 = 8u;
 // Lanes per subgroup the tiling assumes; each lane loads 4 of the 32 rows.
 const LANES: u32 = 8u;
 const ROWS: u32 = 32u;

@@ -326,19 +326,19 @@ const SUBGROUP: Kernel = Kernel {
     shader: Shader::MatmulSubgroup,
     entry: "matmul_subgroup",
     bindings: PRODUCT_BINDINGS,
-    workgroup: 64,
+    workgroup: 8,
 };
 const SUBGROUP_VEC4: Kernel = Kernel {
     shader: Shader::MatmulSubgroup,
     entry: "matmul_subgroup_vec4",
     bindings: PRODUCT_BINDINGS,
-    workgroup: 64,
+    workgroup: 8,
 };
 const SUBGROUP_VEC4_STORE: Kernel = Kernel {
     shader: Shader::MatmulSubgroup,
     entry: "matmul_subgroup_vec4_store",
     bindings: PRODUCT_BINDINGS,
-    workgroup: 64,
+    workgroup: 8,
 };
 const REGISTER: Kernel = Kernel {
     shader: Shader::Matmul,
