@@ -245,12 +245,10 @@ impl Gpu {
         if bytes == 0 {
             return Ok(Vec::new());
         }
-        // Copies move whole 4-byte words; the tensor's buffer is allocated in whole words.
-        let words = bytes.next_multiple_of(4);
         let staging = self.scoped("allocating a readback buffer", || {
             self.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("readback"),
-                size: words,
+                size: bytes,
                 usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             })
@@ -260,7 +258,7 @@ impl Gpu {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
                 label: Some("readback"),
             });
-        enc.copy_buffer_to_buffer(&t.buffer, 0, &staging, 0, words);
+        enc.copy_buffer_to_buffer(&t.buffer, 0, &staging, 0, bytes);
         self.scoped("submitting a readback", || {
             self.queue.submit([enc.finish()]);
         })?;
@@ -282,7 +280,7 @@ impl Gpu {
             context: "reading a readback buffer".into(),
             message: e.to_string(),
         })?;
-        let out = bytemuck::cast_slice::<u8, T>(&view[..bytes as usize]).to_vec();
+        let out = bytemuck::cast_slice::<u8, T>(&view).to_vec();
         drop(view);
         staging.unmap();
         Ok(out)
