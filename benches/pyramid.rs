@@ -40,6 +40,41 @@ fn room(n: usize, seed: u64) -> Cloud {
     }
 }
 
+/// A raw scan of a closed 6 x 5 x 3 m room: `n` points spread evenly over its floor, ceiling and
+/// four walls (each face gets points in proportion to its area), 1 cm sensor noise. At 100k
+/// points its pyramid (levels of about 74k, 30k, 7.3k, 1.8k and 430 points) is a little larger
+/// than the room scan (about 70k, 27k, 6.8k, 1.5k and 350).
+fn closed_room(n: usize, seed: u64) -> Cloud {
+    let (sx, sy, h) = (6.0f32, 5.0f32, 3.0f32);
+    let areas = [sx * sy, sx * sy, sx * h, sx * h, sy * h, sy * h];
+    let total: f32 = areas.iter().sum();
+    let mut rng = Rng::new(seed);
+    let mut points = Vec::with_capacity(n);
+    for _ in 0..n {
+        let mut pick = rng.f32() * total;
+        let mut face = 0;
+        while face < areas.len() - 1 && pick >= areas[face] {
+            pick -= areas[face];
+            face += 1;
+        }
+        let (u, v) = (rng.f32(), rng.f32());
+        let noise = 0.01 * (rng.f32() - 0.5);
+        points.push(match face {
+            0 => [sx * u, sy * v, noise],
+            1 => [sx * u, sy * v, h + noise],
+            2 => [sx * u, noise, h * v],
+            3 => [sx * u, sy + noise, h * v],
+            4 => [noise, sy * u, h * v],
+            _ => [sx + noise, sy * u, h * v],
+        });
+    }
+    Cloud {
+        colors: Some((0..n).map(|_| [rng.f32(), rng.f32(), rng.f32()]).collect()),
+        labels: None,
+        points,
+    }
+}
+
 /// `n` points on the floor and walls of a hall at level-0 density (625 points per m^2, jittered
 /// by a quarter cell), so a 0.1 m neighbourhood holds about 20 points at every size.
 fn level0_hall(n: usize, seed: u64) -> Vec<[f32; 3]> {
@@ -125,7 +160,7 @@ fn bench(c: &mut Criterion) {
 
     let mut g = c.benchmark_group(format!("pyramid of a 100k-point raw scan [{adapter}]"));
     g.sample_size(10).measurement_time(Duration::from_secs(6));
-    let scan = room(100_000, 3);
+    let scan = closed_room(100_000, 3);
     let cfg = PyramidConfig {
         limits: Some([40, 40, 60, 60, 60]),
         max_points: Some(100_000),
@@ -140,7 +175,12 @@ fn bench(c: &mut Criterion) {
             .levels
             .len()
     };
-    run_gpu();
+    {
+        let l0 = level0(&gpu, std::slice::from_ref(&scan), &cfg).unwrap();
+        let p = build(&gpu, &l0, &cfg).unwrap().download(&gpu).unwrap();
+        let sizes: Vec<usize> = p.levels.iter().map(|l| l.points.len()).collect();
+        eprintln!("pyramid of the 100k-point room: levels of {sizes:?} points");
+    }
     // The default kernel choice per search, then the portable kernel everywhere (forced with
     // AEGIS_NEIGHBORS, which the library reads per search).
     g.bench_function("gpu", |b| b.iter(run_gpu));
