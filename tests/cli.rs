@@ -327,7 +327,17 @@ fn extract_shards_partition_the_inputs_and_agree_bit_for_bit() {
     let bad = fixture("broken_truncated_binary.ply");
     let (o, _) = run("bad.npy", &["--input", &bad]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("broken_truncated_binary.ply"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("skipped "))
+        .unwrap_or_else(|| panic!("no skipped line in {err}"));
+    assert!(line.contains("truncated body"), "the reason: {line}");
+    assert_eq!(
+        line.matches("broken_truncated_binary.ply").count(),
+        1,
+        "the file named once: {line}"
+    );
     let (o, badnpy) = run("bad2.npy", &["--input", &bad, "--keep-going"]);
     assert!(o.status.success());
     assert_eq!(read(&badnpy).0.len(), 5);

@@ -87,7 +87,14 @@ struct Collected {
 
 impl Collected {
     fn skip(&mut self, bar: &indicatif::ProgressBar, path: &Path, why: &dyn std::fmt::Display) {
-        bar.suspend(|| eprintln!("skipped {}: {why}", path.display()));
+        // Reading errors already start with the file's name; say it once.
+        let (name, why) = (path.display().to_string(), why.to_string());
+        let line = if why.starts_with(&name) {
+            format!("skipped {why}")
+        } else {
+            format!("skipped {name}: {why}")
+        };
+        bar.suspend(|| eprintln!("{line}"));
         self.failed.push(path.to_path_buf());
     }
 
