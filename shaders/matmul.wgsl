@@ -260,22 +260,11 @@ fn matmul_register(
         accumulate(&acc, fetch_a(base.x, r0, kc), fetch_a(base.x, r1, kc), fetch_a(base.x, r2, kc), fetch_a(base.x, r3, kc), fb);
     }
 
-    put(base.z, row0 + 0u, cols, acc[0]);
-    put(base.z, row0 + 1u, cols, acc[1]);
-    put(base.z, row0 + 2u, cols, acc[2]);
-    put(base.z, row0 + 3u, cols, acc[3]);
-    put(base.z, row0 + 4u, cols, acc[4]);
-    put(base.z, row0 + 5u, cols, acc[5]);
-    put(base.z, row0 + 6u, cols, acc[6]);
-    put(base.z, row0 + 7u, cols, acc[7]);
-    put(base.z, row0 + 8u, cols, acc[8]);
-    put(base.z, row0 + 9u, cols, acc[9]);
-    put(base.z, row0 + 10u, cols, acc[10]);
-    put(base.z, row0 + 11u, cols, acc[11]);
-    put(base.z, row0 + 12u, cols, acc[12]);
-    put(base.z, row0 + 13u, cols, acc[13]);
-    put(base.z, row0 + 14u, cols, acc[14]);
-    put(base.z, row0 + 15u, cols, acc[15]);
+    // A loop, not 16 unrolled calls: unrolled, llvmpipe's JIT took 10 s to compile this entry
+    // point, the loop about 1 s, at the same speed (BENCHMARKS.md).
+    for (var i = 0u; i < REG_ROWS; i++) {
+        put(base.z, row0 + i, cols, acc[i]);
+    }
 }
 
 struct SumParams {

@@ -169,40 +169,13 @@ fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x
     (*acc)[31] += b * subgroupBroadcast(a[3], 7u);
 }
 
-// The 32 rows of one tile, through put().
+// The 32 rows of one tile, through put(). A loop, not 32 unrolled calls: unrolled, llvmpipe's
+// JIT spent 13-18 s compiling each entry point (most of a first demo run's start), the loop
+// about 1 s, at the same speed (BENCHMARKS.md).
 fn store(base: u32, row0: u32, cols: vec4<u32>, acc: ptr<function, array<vec4<f32>, 32>>) {
-    put(base, row0 + 0u, cols, (*acc)[0]);
-    put(base, row0 + 1u, cols, (*acc)[1]);
-    put(base, row0 + 2u, cols, (*acc)[2]);
-    put(base, row0 + 3u, cols, (*acc)[3]);
-    put(base, row0 + 4u, cols, (*acc)[4]);
-    put(base, row0 + 5u, cols, (*acc)[5]);
-    put(base, row0 + 6u, cols, (*acc)[6]);
-    put(base, row0 + 7u, cols, (*acc)[7]);
-    put(base, row0 + 8u, cols, (*acc)[8]);
-    put(base, row0 + 9u, cols, (*acc)[9]);
-    put(base, row0 + 10u, cols, (*acc)[10]);
-    put(base, row0 + 11u, cols, (*acc)[11]);
-    put(base, row0 + 12u, cols, (*acc)[12]);
-    put(base, row0 + 13u, cols, (*acc)[13]);
-    put(base, row0 + 14u, cols, (*acc)[14]);
-    put(base, row0 + 15u, cols, (*acc)[15]);
-    put(base, row0 + 16u, cols, (*acc)[16]);
-    put(base, row0 + 17u, cols, (*acc)[17]);
-    put(base, row0 + 18u, cols, (*acc)[18]);
-    put(base, row0 + 19u, cols, (*acc)[19]);
-    put(base, row0 + 20u, cols, (*acc)[20]);
-    put(base, row0 + 21u, cols, (*acc)[21]);
-    put(base, row0 + 22u, cols, (*acc)[22]);
-    put(base, row0 + 23u, cols, (*acc)[23]);
-    put(base, row0 + 24u, cols, (*acc)[24]);
-    put(base, row0 + 25u, cols, (*acc)[25]);
-    put(base, row0 + 26u, cols, (*acc)[26]);
-    put(base, row0 + 27u, cols, (*acc)[27]);
-    put(base, row0 + 28u, cols, (*acc)[28]);
-    put(base, row0 + 29u, cols, (*acc)[29]);
-    put(base, row0 + 30u, cols, (*acc)[30]);
-    put(base, row0 + 31u, cols, (*acc)[31]);
+    for (var i = 0u; i < 32u; i++) {
+        put(base, row0 + i, cols, (*acc)[i]);
+    }
 }
 
 // C[row, cols] = v (+ bias) (+ beta * C) as one vec4 in the product at `base`: the host
@@ -233,40 +206,11 @@ fn put4(base: u32, row: u32, cols: vec4<u32>, v: vec4<f32>) {
     c4[i] = select(old, y, cols < vec4<u32>(params.n));
 }
 
-// The 32 rows of one tile, through put4().
+// The 32 rows of one tile, through put4(); a loop for the same reason as store().
 fn store4(base: u32, row0: u32, cols: vec4<u32>, acc: ptr<function, array<vec4<f32>, 32>>) {
-    put4(base, row0 + 0u, cols, (*acc)[0]);
-    put4(base, row0 + 1u, cols, (*acc)[1]);
-    put4(base, row0 + 2u, cols, (*acc)[2]);
-    put4(base, row0 + 3u, cols, (*acc)[3]);
-    put4(base, row0 + 4u, cols, (*acc)[4]);
-    put4(base, row0 + 5u, cols, (*acc)[5]);
-    put4(base, row0 + 6u, cols, (*acc)[6]);
-    put4(base, row0 + 7u, cols, (*acc)[7]);
-    put4(base, row0 + 8u, cols, (*acc)[8]);
-    put4(base, row0 + 9u, cols, (*acc)[9]);
-    put4(base, row0 + 10u, cols, (*acc)[10]);
-    put4(base, row0 + 11u, cols, (*acc)[11]);
-    put4(base, row0 + 12u, cols, (*acc)[12]);
-    put4(base, row0 + 13u, cols, (*acc)[13]);
-    put4(base, row0 + 14u, cols, (*acc)[14]);
-    put4(base, row0 + 15u, cols, (*acc)[15]);
-    put4(base, row0 + 16u, cols, (*acc)[16]);
-    put4(base, row0 + 17u, cols, (*acc)[17]);
-    put4(base, row0 + 18u, cols, (*acc)[18]);
-    put4(base, row0 + 19u, cols, (*acc)[19]);
-    put4(base, row0 + 20u, cols, (*acc)[20]);
-    put4(base, row0 + 21u, cols, (*acc)[21]);
-    put4(base, row0 + 22u, cols, (*acc)[22]);
-    put4(base, row0 + 23u, cols, (*acc)[23]);
-    put4(base, row0 + 24u, cols, (*acc)[24]);
-    put4(base, row0 + 25u, cols, (*acc)[25]);
-    put4(base, row0 + 26u, cols, (*acc)[26]);
-    put4(base, row0 + 27u, cols, (*acc)[27]);
-    put4(base, row0 + 28u, cols, (*acc)[28]);
-    put4(base, row0 + 29u, cols, (*acc)[29]);
-    put4(base, row0 + 30u, cols, (*acc)[30]);
-    put4(base, row0 + 31u, cols, (*acc)[31]);
+    for (var i = 0u; i < 32u; i++) {
+        put4(base, row0 + i, cols, (*acc)[i]);
+    }
 }
 
 // Where one lane works: its product's first elements in A, B and C, its tile's first row, its
