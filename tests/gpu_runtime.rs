@@ -138,6 +138,11 @@ fn the_profile_counts_every_dispatch_and_keeps_results() {
     assert!(gpu.profile_table().unwrap().contains("fill"));
     // 1000 floats in workgroups of 256 (elementwise kernels) are 4 workgroups a dispatch.
     assert_eq!(gpu.profile_workgroups("affine"), Some(4.0));
+    // The slowest of the three affine dispatches is one of them: positive, at most their sum.
+    let total = p.iter().find(|e| e.0 == "affine").unwrap().2;
+    let worst = gpu.profile_slowest("affine").unwrap();
+    assert!(worst > 0.0 && worst <= total, "{worst} of {total}");
+    assert_eq!(gpu.profile_slowest("no such kernel"), None);
     gpu.profile_reset();
     assert!(gpu.profile().is_empty());
     // Without the option (and without AEGIS_PROFILE) nothing is collected.

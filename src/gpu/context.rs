@@ -39,6 +39,9 @@ pub(crate) struct Profiled {
     pub seconds: f64,
     /// Workgroups over all its dispatches.
     pub workgroups: u64,
+    /// Its slowest single dispatch: on llvmpipe the first one of each variant, which includes
+    /// the JIT compile of the shader (unless Mesa's shader cache already held it).
+    pub slowest: f64,
 }
 
 /// Limits and optional features of an adapter (or of an opened device).
@@ -309,6 +312,13 @@ impl Gpu {
             .map(|e| e.workgroups as f64 / e.dispatches.max(1) as f64)
     }
 
+    /// The slowest single dispatch of `entry` so far, seconds (`None` unless profiled): on
+    /// llvmpipe the first of each variant, with its JIT compile.
+    pub fn profile_slowest(&self, entry: &str) -> Option<f64> {
+        let p = self.profile.as_ref()?.lock().expect("profile");
+        p.get(entry).map(|e| e.slowest)
+    }
+
     /// Whether dispatches are being profiled (`AEGIS_PROFILE=1`).
     pub fn profiling(&self) -> bool {
         self.profile.is_some()
@@ -346,13 +356,14 @@ impl Gpu {
         let rows = self.profile();
         let total: f64 = rows.iter().map(|r| r.2).sum();
         let mut out = format!(
-            "{:<28} {:>10} {:>10} {:>6} {:>12}\n",
-            "kernel", "dispatches", "seconds", "share", "workgroups"
+            "{:<28} {:>10} {:>10} {:>6} {:>12} {:>8}\n",
+            "kernel", "dispatches", "seconds", "share", "workgroups", "slowest"
         );
         for (k, n, s) in rows {
             let wg = self.profile_workgroups(k).unwrap_or(0.0);
+            let worst = self.profile_slowest(k).unwrap_or(0.0);
             out += &format!(
-                "{k:<28} {n:>10} {s:>10.3} {:>5.1}% {wg:>12.1}\n",
+                "{k:<28} {n:>10} {s:>10.3} {:>5.1}% {wg:>12.1} {worst:>8.3}\n",
                 100.0 * s / total.max(1e-12)
             );
         }

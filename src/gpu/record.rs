@@ -379,6 +379,7 @@ impl<'g> Recorder<'g> {
             let e = p.entry(kernel.entry).or_default();
             e.dispatches += 1;
             e.seconds += seconds;
+            e.slowest = e.slowest.max(seconds);
             e.workgroups += groups.iter().map(|&g| u64::from(g)).product::<u64>();
         }
         Ok(())
