@@ -40,6 +40,8 @@ pub struct DemoConfig {
     pub max_points: usize,
     /// Stage-2 hard-negative mining ([`Stage2Options::hard_negatives`]).
     pub hard_negatives: usize,
+    /// Stage-2 tuples per step ([`Stage2Options::tuple_batch`]).
+    pub tuple_batch: usize,
     /// Show progress bars.
     pub progress: bool,
 }
@@ -62,15 +64,18 @@ impl DemoConfig {
             // and 23.1 on seeds 0 and 1 against 40.0 and 32.7, so the budget goes no further.
             stage1_epochs: 8,
             stage2_epochs: 3,
-            // Stage-2 tuples are what the trained model is short of (360 took the attention
-            // head level with the histograms on unseen rooms), but each costs about 1.2 s on
-            // llvmpipe: 3 x 80 took the demo to 8 min 51 s, 3 x 120 would pass 10 minutes.
-            stage2_tuples: 40,
+            // Stage-2 tuples are what the trained model is short of. Alone, a tuple of the
+            // attention head costs 10 head passes (1.2-2.2 s on llvmpipe); in shared batches of
+            // 6 about 4 (0.6 s), so 3 x 120 cost less than the 3 x 40 single tuples did, and
+            // scored at least as well on unseen rooms (BENCHMARKS.md, "Recall at the demo's
+            // budget").
+            stage2_tuples: 120,
             // The tiny head in a budget of 120 tuples: at the paper's 1e-4 it barely moves, at
             // 1e-3 the post-norm attention head collapses every descriptor onto one point.
             stage2_lr: 3e-4,
             max_points: 600,
             hard_negatives: 0,
+            tuple_batch: 6,
             progress: true,
         }
     }
@@ -172,6 +177,7 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
         s2.max_tuples = Some(cfg.stage2_tuples);
         s2.lr = cfg.stage2_lr;
         s2.hard_negatives = cfg.hard_negatives;
+        s2.tuple_batch = cfg.tuple_batch;
         s2.progress = cfg.progress;
         runs.push(stage2::run_sharing_taps(gpu, &s2, &mut taps)?.model);
     }

@@ -16,7 +16,9 @@ use aegis::model::{head_keys, init_model, model_keys, ModelConfig, Preset, Weigh
 use aegis::model::{init_weights, DeviceParams};
 use aegis::ops::optim::AdamConfig;
 use aegis::rng::Rng;
-use aegis::train::stage2::{run, run_sharing_taps, train_step, Embedder, Stage2Options, TUPLE};
+use aegis::train::stage2::{
+    run, run_sharing_taps, train_step, train_step_shared, Embedder, Stage2Options, TUPLE,
+};
 use aegis::train::LOG_FILE;
 use std::path::{Path, PathBuf};
 
@@ -196,6 +198,46 @@ fn stage2_writes_its_run_describes_and_resumes() {
             k.name
         );
     }
+
+    // Shared batches resume the same way (on the taps above), and only with the batch they were
+    // written with.
+    let batched = |out: &Path, epochs: usize| {
+        let mut o = short(out, epochs);
+        o.max_tuples = Some(4);
+        o.tuple_batch = 2;
+        o
+    };
+    let whole = run_sharing_taps(&gpu, &batched(&dir.join("whole-batched"), 2), &mut taps).unwrap();
+    assert!(
+        whole.epochs.iter().all(|l| l.tuples == 4),
+        "{:?}",
+        whole.epochs
+    );
+    let resumed = dir.join("resumed-batched");
+    run_sharing_taps(&gpu, &batched(&resumed, 1), &mut taps).unwrap();
+    let mut o = batched(&resumed, 2);
+    o.resume = true;
+    o.tuple_batch = 1;
+    let e = run(&gpu, &o).unwrap_err().to_string();
+    assert!(e.contains("--tuple-batch 2, not 1"), "{e}");
+    o.tuple_batch = 2;
+    let again = run_sharing_taps(&gpu, &o, &mut taps).unwrap();
+    assert_eq!(again.epochs[1].loss, whole.epochs[1].loss);
+    let (a2, b2) = (
+        Weights::load(&whole.model).unwrap(),
+        Weights::load(&again.model).unwrap(),
+    );
+    for k in head_keys(&cfg) {
+        assert_eq!(
+            a2.get(&k.name).unwrap().data,
+            b2.get(&k.name).unwrap().data,
+            "{}: resumed batched run differs",
+            k.name
+        );
+    }
+    o.hard_negatives = 2;
+    let e = run(&gpu, &o).unwrap_err().to_string();
+    assert!(e.contains("use one of them"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -228,6 +270,93 @@ fn the_training_step_fits_a_fixed_tuple() {
     assert!(losses[0] > 0.5, "{losses:?}");
     let best = losses[8..].iter().fold(f32::INFINITY, |m, &l| m.min(l));
     assert!(best < 0.25 * losses[0], "the loss must fall: {losses:?}");
+}
+
+/// A step over tuples that share clouds follows their mean loss: its gradients are the mean of
+/// the gradients of the same tuples stepped alone (each cloud with the same dropout seed), and
+/// its loss the mean of theirs.
+#[test]
+fn a_shared_batch_steps_on_the_mean_of_its_tuples() {
+    let gpu = common::gpu();
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let head = Head::new(&cfg).unwrap();
+    let weights = init_weights(&head_keys(&cfg), 0);
+    let widths = cfg.tap_widths();
+    let mut rng = Rng::new(2);
+    let clouds = 14;
+    let taps: Vec<[Tensor; 3]> = (0..clouds)
+        .map(|c| {
+            let rows = [37 + 3 * c, 9 + c % 4, 3 + c % 3];
+            std::array::from_fn(|i| {
+                let v = common::uniform(&mut rng, rows[i] * widths[i], 0.0, 1.0);
+                gpu.upload(&v, &[rows[i], widths[i]]).unwrap()
+            })
+        })
+        .collect();
+    // The second tuple's negatives are the first one's; cloud 3 is a negative of both.
+    let tuples = [
+        [0, 1, 2, 3, 4, 5, 6, 7, 8, 9],
+        [10, 11, 12, 3, 4, 5, 6, 7, 8, 13],
+    ];
+    let seeds: Vec<u32> = (0..clouds as u32).map(|c| 1000 + 7 * c).collect();
+    let adam = AdamConfig::new(1e-3, 0.0);
+    let upload = || DeviceParams::upload(&gpu, &weights, &head.keys()).unwrap();
+    let grads = |p: &DeviceParams| -> Vec<Vec<f32>> {
+        p.names()
+            .iter()
+            .filter_map(|n| p.grad(n).ok())
+            .map(|g| gpu.read::<f32>(g).unwrap())
+            .collect()
+    };
+    let mut shared = upload();
+    let step = (1, &adam);
+    let loss = train_step_shared(&gpu, &head, &mut shared, &taps, &seeds, &tuples, step).unwrap();
+    let mut alone_losses = Vec::new();
+    let mut mean: Vec<Vec<f32>> = Vec::new();
+    for t in &tuples {
+        let mut p = upload();
+        let tt: Vec<[Tensor; 3]> = t.iter().map(|&c| taps[c].clone()).collect();
+        let s: [u32; TUPLE] = t.map(|c| seeds[c]);
+        alone_losses.push(train_step(&gpu, &head, &mut p, &tt, &s, step).unwrap());
+        let g = grads(&p);
+        if mean.is_empty() {
+            mean = g.iter().map(|v| vec![0.0; v.len()]).collect();
+        }
+
+        for (m, v) in mean.iter_mut().zip(&g) {
+            for (a, b) in m.iter_mut().zip(v) {
+                *a += 0.5 * b;
+            }
+        }
+    }
+    let expect = 0.5 * (alone_losses[0] + alone_losses[1]);
+    assert!(
+        expect > 0.1,
+        "the untrained head's tuples have a loss: {alone_losses:?}"
+    );
+    assert!(
+        (loss - expect).abs() <= 1e-5 * expect,
+        "{loss} against {expect}"
+    );
+    let got = grads(&shared);
+    assert_eq!(got.len(), mean.len());
+    let largest = mean.iter().flatten().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert!(
+        largest > 1e-4,
+        "the step has gradients to compare ({largest})"
+    );
+    for (k, (g, m)) in got.iter().zip(&mean).enumerate() {
+        for (i, (a, b)) in g.iter().zip(m).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * largest,
+                "gradient {k}[{i}]: shared {a}, mean of the tuples {b}"
+            );
+        }
+    }
+    // A tuple naming a cloud outside the batch is an error.
+    let bad = [[0, 1, 2, 3, 4, 5, 6, 7, 8, 14]];
+    let mut p = upload();
+    assert!(train_step_shared(&gpu, &head, &mut p, &taps, &seeds, &bad, step).is_err());
 }
 
 /// `netvlad_kmeans`: a fresh head's NetVLAD starts at k-means centres of its own tokens with the

@@ -11,6 +11,10 @@
 //!   tuple's other-room negatives are mined: the training clouds nearest the anchor under the
 //!   head as it stood at the epoch's start ([`Mining`]), as PointNetVLAD trains; a checkpoint
 //!   inside an epoch keeps those descriptors, so a resumed run mines the same negatives.
+//! - Optionally ([`Stage2Options::tuple_batch`], 1 by default as in the paper), a step trains
+//!   B tuples that share their clouds ([`TupleSampler::shared_batch`]): each anchor brings its
+//!   positives and same-scan negative, the other-room negatives and `n*` come from the other
+//!   anchors' clouds, each cloud goes through the head once and the step follows the mean loss.
 //! - Adam (lr 1e-4, L2 weight decay 1e-3 added to the gradient), lr x 0.9 per epoch; after every
 //!   epoch recall@1 on the validation split (`eval::evaluate`), one JSON line in
 //!   `RUN/log.jsonl` ([`EpochLog`]; epoch 0 is the untrained head), and
@@ -33,6 +37,7 @@ use crate::gpu::{DType, Gpu, Recorder, Tensor};
 use crate::model::head::{Head, Mode};
 use crate::model::kpfcnn::{input_features, Kpfcnn, Mode as EncoderMode};
 use crate::model::{head_keys, init_weights, DeviceParams, ModelConfig, Preset, Weights};
+use crate::ops::elementwise::axpy;
 use crate::ops::optim::AdamConfig;
 use crate::ops::pyramid::{build, level0, PyramidConfig};
 use crate::ops::quadruplet::{lazy_quadruplet, TupleShape};
@@ -88,6 +93,22 @@ pub struct TupleSampler {
 
 /// One tuple: frame indices in the order the loss expects.
 pub type Tuple = [usize; TUPLE];
+
+/// Tuples that share their clouds ([`TupleSampler::shared_batch`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SharedBatch {
+    /// The distinct frames of the batch.
+    pub clouds: Vec<usize>,
+    /// Each tuple as positions in `clouds`, in the order the loss expects.
+    pub tuples: Vec<[usize; TUPLE]>,
+}
+
+impl SharedBatch {
+    /// Tuple `k` as frame indices.
+    pub fn frames(&self, k: usize) -> Tuple {
+        self.tuples[k].map(|c| self.clouds[c])
+    }
+}
 
 /// Hard-negative mining (as PointNetVLAD's training does): descriptors of every frame of the
 /// training split under the head as it stood at the start of the epoch, and how many of a
@@ -263,6 +284,119 @@ impl TupleSampler {
         t.push(self.other_negative(rng, own, star_room, &t)?);
         t.try_into()
             .map_err(|_| Error::Invalid("stage 2: a tuple has 10 clouds".into()))
+    }
+
+    /// The tuples of `anchors`, one each, sharing their clouds: every anchor brings its group
+    /// (itself, 2 positives and, where it has one, its same-scan negative), and each tuple's
+    /// other-room negatives and `n*` are drawn from the other groups' clouds under the same
+    /// rules as [`TupleSampler::tuple`], topped up from the whole split only where the batch
+    /// is short of clouds the rules allow. A step over the batch then costs one head forward
+    /// and backward per distinct cloud (about 4 a tuple instead of 10).
+    pub fn shared_batch(&self, anchors: &[usize], rng: &mut Rng) -> Result<SharedBatch> {
+        let mut clouds: Vec<usize> = Vec::new();
+        let mut groups = Vec::with_capacity(anchors.len());
+        for &anchor in anchors {
+            let positives = &self.positives[anchor];
+            if positives.len() < POSITIVES {
+                return Err(Error::Invalid(format!(
+                    "stage 2: frame {anchor} has {} positives, a tuple needs {POSITIVES}",
+                    positives.len()
+                )));
+            }
+            let mut g = vec![anchor];
+            g.extend(
+                rng.sample_indices(positives.len(), POSITIVES)
+                    .into_iter()
+                    .map(|k| positives[k]),
+            );
+            let same = &self.same_scan_negatives[anchor];
+            if !same.is_empty() {
+                g.push(same[rng.below(same.len())]);
+            }
+            for &f in &g {
+                if !clouds.contains(&f) {
+                    clouds.push(f);
+                }
+            }
+            groups.push(g);
+        }
+        let mut frames = Vec::with_capacity(groups.len());
+        for mut t in groups {
+            let own = self.room[t[0]];
+            let batch_rooms: Vec<usize> = clouds
+                .iter()
+                .map(|&f| self.room[f])
+                .filter(|&r| r != own)
+                .collect();
+            let star_room = match self.rule {
+                OtherNegative::Paper if !batch_rooms.is_empty() => {
+                    Some(batch_rooms[rng.below(batch_rooms.len())])
+                }
+                OtherNegative::Paper => {
+                    let others: Vec<usize> = (0..self.rooms.len()).filter(|&r| r != own).collect();
+                    Some(others[rng.below(others.len())])
+                }
+                OtherNegative::Reference => None,
+            };
+            let avoid: Vec<usize> = std::iter::once(own).chain(star_room).collect();
+            let pool: Vec<usize> = clouds
+                .iter()
+                .copied()
+                .filter(|&f| !avoid.contains(&self.room[f]) && !t.contains(&f))
+                .collect();
+            let need = 1 + POSITIVES + NEGATIVES - t.len();
+            t.extend(
+                rng.sample_indices(pool.len(), need.min(pool.len()))
+                    .into_iter()
+                    .map(|k| pool[k]),
+            );
+            while t.len() < 1 + POSITIVES + NEGATIVES {
+                let f = self.draw_outside(rng, &avoid, &t).ok_or_else(|| {
+                    Error::Invalid("stage 2: too few clouds in other rooms for 6 negatives".into())
+                })?;
+                t.push(f);
+            }
+            // n* from the batch where the rule allows one there, else as a lone tuple draws it.
+            let star_pool: Vec<usize> = clouds
+                .iter()
+                .copied()
+                .filter(|&f| !t.contains(&f))
+                .filter(|&f| match star_room {
+                    Some(room) => self.room[f] == room,
+                    None => self.room[f] == own && !self.positives[t[0]].contains(&f),
+                })
+                .collect();
+            let star = if star_pool.is_empty() {
+                self.other_negative(rng, own, star_room, &t)?
+            } else {
+                star_pool[rng.below(star_pool.len())]
+            };
+            t.push(star);
+            for &f in &t {
+                if !clouds.contains(&f) {
+                    clouds.push(f);
+                }
+            }
+            frames.push(t);
+        }
+        let tuples = frames
+            .iter()
+            .map(|t| {
+                let slots: Vec<usize> = t
+                    .iter()
+                    .map(|f| {
+                        clouds
+                            .iter()
+                            .position(|c| c == f)
+                            .expect("cloud of the batch")
+                    })
+                    .collect();
+                slots
+                    .try_into()
+                    .map_err(|_| Error::Invalid("stage 2: a tuple has 10 clouds".into()))
+            })
+            .collect::<Result<Vec<[usize; TUPLE]>>>()?;
+        Ok(SharedBatch { clouds, tuples })
     }
 
     fn other_negative(
@@ -677,6 +811,11 @@ pub struct Stage2Options {
     /// descriptors of the whole training split are computed then; [`Mining`]); 0: every
     /// negative drawn at random, as SPEC.md 5.
     pub hard_negatives: usize,
+    /// Tuples per step. 1 (the paper's): each step is one tuple of 10 clouds drawn from the
+    /// whole split. B > 1: each step is B anchors whose tuples draw their other-room negatives
+    /// and `n*` from one another's clouds ([`TupleSampler::shared_batch`]) and whose mean loss
+    /// the step follows: about 4 head passes a tuple instead of 10. Not with `hard_negatives`.
+    pub tuple_batch: usize,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -705,6 +844,7 @@ impl Stage2Options {
             validate_initial: true,
             netvlad_kmeans: false,
             hard_negatives: 0,
+            tuple_batch: 1,
             progress: true,
         }
     }
@@ -742,6 +882,7 @@ const EXTRA_POSITION: &str = "stage2.position";
 const EXTRA_LOSS_SUM: &str = "stage2.loss_sum";
 const EXTRA_SECONDS: &str = "stage2.seconds";
 const EXTRA_HARD: &str = "stage2.hard_negatives";
+const EXTRA_TUPLE_BATCH: &str = "stage2.tuple_batch";
 /// Optimiser-state name of the mining descriptors of a checkpoint written inside an epoch.
 const MINING_TENSOR: &str = "stage2.mining.descriptors";
 
@@ -758,11 +899,20 @@ struct Trainer<'g> {
     seed: u64,
     /// [`Stage2Options::hard_negatives`].
     hard_negatives: usize,
+    /// [`Stage2Options::tuple_batch`].
+    tuple_batch: usize,
 }
 
 /// The dropout seed of cloud `slot` in global step `step`.
 fn dropout_seed(seed: u64, step: u64, slot: usize) -> u32 {
     let mut rng = Rng::new(seed ^ 0xD509_0A75).fork(step.wrapping_mul(16) + slot as u64);
+    rng.next_u64() as u32
+}
+
+/// The dropout seed of cloud `slot` of a shared batch in global step `step` (a stream apart
+/// from [`dropout_seed`]'s, whose slots stop at 16).
+fn shared_dropout_seed(seed: u64, step: u64, slot: usize) -> u32 {
+    let mut rng = Rng::new(seed ^ 0x5EED_BA7C).fork(step.wrapping_mul(1 << 16) + slot as u64);
     rng.next_u64() as u32
 }
 
@@ -782,6 +932,28 @@ impl<'g> Trainer<'g> {
             &mut self.params,
             &uploads,
             &seeds,
+            (step, adam),
+        )
+    }
+
+    /// One training step on a shared batch (taps from the cache); returns the mean loss.
+    fn step_shared(&mut self, batch: &SharedBatch, step: u64, adam: &AdamConfig) -> Result<f32> {
+        let gpu = self.gpu;
+        let mut uploads = Vec::with_capacity(batch.clouds.len());
+        for &f in &batch.clouds {
+            let taps = self.taps.train.get(gpu, &self.encoder, &self.pyramid, f)?;
+            uploads.push(taps.upload(gpu)?);
+        }
+        let seeds: Vec<u32> = (0..batch.clouds.len())
+            .map(|slot| shared_dropout_seed(self.seed, step, slot))
+            .collect();
+        train_step_shared(
+            gpu,
+            &self.head,
+            &mut self.params,
+            &uploads,
+            &seeds,
+            &batch.tuples,
             (step, adam),
         )
     }
@@ -943,6 +1115,7 @@ impl<'g> Trainer<'g> {
             (EXTRA_LOSS_SUM, format!("{:e}", at.loss_sum)),
             (EXTRA_SECONDS, format!("{:e}", at.seconds)),
             (EXTRA_HARD, self.hard_negatives.to_string()),
+            (EXTRA_TUPLE_BATCH, self.tuple_batch.to_string()),
         ];
         Ok(Checkpoint {
             model,
@@ -1002,28 +1175,78 @@ pub fn train_step(
             taps.len()
         )));
     }
+    let tuple: [usize; TUPLE] = std::array::from_fn(|slot| slot);
+    train_step_shared(gpu, head, params, taps, seeds, &[tuple], (step, adam))
+}
+
+/// One stage-2 step on tuples that share clouds ([`SharedBatch`]): `tuples` index `taps` (one
+/// entry per distinct cloud, dropout seeded by `seeds`, one per cloud). The head runs forward
+/// and backward once per cloud; a cloud's descriptor gradient is the sum of what every tuple
+/// holding it contributes, each tuple's loss weighted by 1 / `tuples.len()`, so the step
+/// follows the mean tuple loss. Adam step `step` (1-based); all in one submission. Returns the
+/// mean loss.
+pub fn train_step_shared(
+    gpu: &Gpu,
+    head: &Head,
+    params: &mut DeviceParams,
+    taps: &[[Tensor; 3]],
+    seeds: &[u32],
+    tuples: &[[usize; TUPLE]],
+    (step, adam): (u64, &AdamConfig),
+) -> Result<f32> {
+    if seeds.len() != taps.len() || tuples.is_empty() {
+        return Err(Error::Invalid(format!(
+            "stage 2: {} clouds with {} dropout seeds and {} tuples",
+            taps.len(),
+            seeds.len(),
+            tuples.len()
+        )));
+    }
+    if let Some(c) = tuples.iter().flatten().find(|&&c| c >= taps.len()) {
+        return Err(Error::Invalid(format!(
+            "stage 2: a tuple names cloud {c} of a batch of {}",
+            taps.len()
+        )));
+    }
     let dim = head.config().descriptor_dim;
     let mut r = gpu.recorder("stage 2 step");
     params.zero_grads(&mut r)?;
-    let desc = gpu.empty(&[TUPLE, dim], DType::F32)?;
-    let mut forwards = Vec::with_capacity(TUPLE);
+    let mut forwards = Vec::with_capacity(taps.len());
     for (slot, t) in taps.iter().enumerate() {
         let mode = Mode::Train { seed: seeds[slot] };
-        let fwd = head.forward(&mut r, params, [&t[0], &t[1], &t[2]], mode)?;
-        r.copy(&fwd.descriptor, 0, &desc, slot * dim, dim)?;
-        forwards.push(fwd);
+        forwards.push(head.forward(&mut r, params, [&t[0], &t[1], &t[2]], mode)?);
     }
-    let loss = gpu.empty(&[1], DType::F32)?;
-    let grad = gpu.empty(&[TUPLE, dim], DType::F32)?;
-    lazy_quadruplet(&mut r, &desc, TupleShape::PAPER, &loss, &grad, 1.0)?;
-    for (slot, fwd) in forwards.iter().enumerate() {
-        let d = gpu.empty(&[1, dim], DType::F32)?;
-        r.copy(&grad, slot * dim, &d, 0, dim)?;
-        head.backward(&mut r, params, fwd, &d)?;
+    let losses = gpu.empty(&[tuples.len()], DType::F32)?;
+    let mut grads: Vec<Option<Tensor>> = (0..taps.len()).map(|_| None).collect();
+    let scale = 1.0 / tuples.len() as f32;
+    for (k, tuple) in tuples.iter().enumerate() {
+        let desc = gpu.empty(&[TUPLE, dim], DType::F32)?;
+        for (slot, &c) in tuple.iter().enumerate() {
+            r.copy(&forwards[c].descriptor, 0, &desc, slot * dim, dim)?;
+        }
+        let loss = gpu.empty(&[1], DType::F32)?;
+        let grad = gpu.empty(&[TUPLE, dim], DType::F32)?;
+        lazy_quadruplet(&mut r, &desc, TupleShape::PAPER, &loss, &grad, scale)?;
+        r.copy(&loss, 0, &losses, k, 1)?;
+        for (slot, &c) in tuple.iter().enumerate() {
+            let d = gpu.empty(&[1, dim], DType::F32)?;
+            r.copy(&grad, slot * dim, &d, 0, dim)?;
+            match &grads[c] {
+                Some(sum) => axpy(&mut r, 1.0, &d, sum)?,
+                None => grads[c] = Some(d),
+            }
+        }
+    }
+    for (fwd, d) in forwards.iter().zip(&grads) {
+        // A cloud no tuple holds contributes nothing.
+        if let Some(d) = d {
+            head.backward(&mut r, params, fwd, d)?;
+        }
     }
     params.adam(&mut r, adam, step)?;
     r.submit()?;
-    Ok(gpu.read::<f32>(&loss)?[0])
+    let losses = gpu.read::<f32>(&losses)?;
+    Ok(losses.iter().sum::<f32>() / losses.len() as f32)
 }
 
 /// A head tensor of either variant (dropped from the init file: the trained head replaces it).
@@ -1131,6 +1354,18 @@ pub fn run_sharing_taps(
     opts: &Stage2Options,
     taps: &mut Option<SplitTaps>,
 ) -> Result<Stage2Report> {
+    if opts.tuple_batch == 0 {
+        return Err(Error::Invalid(
+            "stage 2: --tuple-batch must be at least 1".into(),
+        ));
+    }
+    if opts.tuple_batch > 1 && opts.hard_negatives > 0 {
+        return Err(Error::Invalid(
+            "stage 2: --tuple-batch draws negatives from the batch, --hard-negatives from the \
+             whole split; use one of them"
+                .into(),
+        ));
+    }
     let run = RunDir::create(&opts.out)?;
     let cfg = run_config(opts)?;
     let init = Weights::load(&opts.init)?;
@@ -1157,6 +1392,7 @@ pub fn run_sharing_taps(
         cfg,
         seed: opts.seed,
         hard_negatives: opts.hard_negatives,
+        tuple_batch: opts.tuple_batch,
     };
     let mut at = Position::default();
     let mut resumed = None;
@@ -1172,6 +1408,18 @@ pub fn run_sharing_taps(
                     "it was written with --hard-negatives {hard}, not {}; \
                      resume with the same setting or start a new run",
                     opts.hard_negatives
+                ),
+            ));
+        }
+        // Checkpoints from before shared batches trained one tuple a step.
+        let batch = c.extra.get(EXTRA_TUPLE_BATCH).map_or("1", String::as_str);
+        if batch != opts.tuple_batch.to_string() {
+            return Err(Error::checkpoint(
+                run.checkpoint_path(),
+                format!(
+                    "it was written with --tuple-batch {batch}, not {}; \
+                     resume with the same setting or start a new run",
+                    opts.tuple_batch
                 ),
             ));
         }
@@ -1278,9 +1526,17 @@ fn train_epoch(
     let bar = bar(order.len(), &label, opts.progress);
     bar.set_position(at.position as u64);
     let (start, before) = (at.position, at.seconds);
-    for k in at.position..order.len() {
-        let tuple = sampler.tuple_mined(order[k], &mut rng, mining.as_ref())?;
-        let loss = trainer.step(&tuple, at.step + 1, &adam)?;
+    let per_step = trainer.tuple_batch.max(1);
+    while at.position < order.len() {
+        let k = at.position;
+        let take = per_step.min(order.len() - k);
+        let loss = if per_step == 1 {
+            let tuple = sampler.tuple_mined(order[k], &mut rng, mining.as_ref())?;
+            trainer.step(&tuple, at.step + 1, &adam)?
+        } else {
+            let batch = sampler.shared_batch(&order[k..k + take], &mut rng)?;
+            trainer.step_shared(&batch, at.step + 1, &adam)?
+        };
         if !loss.is_finite() {
             return Err(Error::Invalid(format!(
                 "stage 2: the loss became {loss} at step {}; lower the learning rate",
@@ -1288,14 +1544,14 @@ fn train_epoch(
             )));
         }
         at.step += 1;
-        at.position = k + 1;
-        at.loss_sum += f64::from(loss);
+        at.position = k + take;
+        at.loss_sum += f64::from(loss) * take as f64;
         at.seconds = before + t.elapsed().as_secs_f64();
-        bar.inc(1);
-        let rate = (k + 1 - start) as f64 / t.elapsed().as_secs_f64().max(1e-9);
+        bar.inc(take as u64);
+        let rate = (at.position - start) as f64 / t.elapsed().as_secs_f64().max(1e-9);
         bar.set_message(format!(
             "loss {:.4} {rate:.1} tuples/s",
-            at.loss_sum / (k + 1) as f64
+            at.loss_sum / at.position as f64
         ));
         if checkpoint_due(at.step, opts.checkpoint_every) && at.position < order.len() {
             trainer
@@ -1396,6 +1652,44 @@ mod tests {
             for &a in &sampler.epoch_order(&mut rng) {
                 let t = sampler.tuple(a, &mut rng).unwrap();
                 check_tuple(&s, &t, rule);
+            }
+        }
+    }
+
+    #[test]
+    fn shared_batches_follow_the_rules_and_share_their_clouds() {
+        let s = set(8, 2, 8);
+        for rule in [OtherNegative::Paper, OtherNegative::Reference] {
+            let sampler = TupleSampler::new(&s, rule).unwrap();
+            let mut rng = Rng::new(11);
+            let order = sampler.epoch_order(&mut rng);
+            for b in [1, 2, 3, 6] {
+                let (mut clouds, mut tuples) = (0, 0);
+                for chunk in order.chunks(b) {
+                    let batch = sampler.shared_batch(chunk, &mut rng).unwrap();
+                    assert_eq!(batch.tuples.len(), chunk.len());
+                    let mut distinct = batch.clouds.clone();
+                    distinct.sort_unstable();
+                    distinct.dedup();
+                    assert_eq!(distinct.len(), batch.clouds.len(), "{batch:?}");
+                    for (k, &anchor) in chunk.iter().enumerate() {
+                        let t = batch.frames(k);
+                        assert_eq!(t[0], anchor);
+                        check_tuple(&s, &t, rule);
+                    }
+                    // Every cloud of the batch is in some tuple.
+                    for c in 0..batch.clouds.len() {
+                        assert!(batch.tuples.iter().flatten().any(|&x| x == c));
+                    }
+                    clouds += batch.clouds.len();
+                    tuples += chunk.len();
+                }
+                let per_tuple = clouds as f64 / tuples as f64;
+                if b == 1 {
+                    assert_eq!(per_tuple, TUPLE as f64);
+                } else if b == 6 {
+                    assert!(per_tuple < 5.5, "{per_tuple} clouds a tuple at batch {b}");
+                }
             }
         }
     }

@@ -29,7 +29,7 @@ pub struct Args {
     /// Stage-2 epochs of each head variant (default 3).
     #[arg(long, value_name = "N")]
     stage2_epochs: Option<usize>,
-    /// Stage-2 tuples per epoch at most (default 40).
+    /// Stage-2 tuples per epoch at most (default 120).
     #[arg(long, value_name = "N")]
     tuples: Option<usize>,
     /// Points per cloud at most, in both stages and in the evaluation (default 600; the
@@ -39,6 +39,10 @@ pub struct Args {
     /// Stage 2: hard-negative mining for both heads (`aegis train --hard-negatives`; default 0).
     #[arg(long, value_name = "N")]
     hard_negatives: Option<usize>,
+    /// Stage 2: tuples per step for both heads (`aegis train --tuple-batch`; default 6, their
+    /// clouds shared, or 1 with --hard-negatives; 1: independent tuples, as the paper trains).
+    #[arg(long, value_name = "B")]
+    tuple_batch: Option<usize>,
     #[command(flatten)]
     adapter: AdapterArgs,
 }
@@ -60,6 +64,13 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
     cfg.stage2_tuples = args.tuples.unwrap_or(cfg.stage2_tuples);
     cfg.max_points = args.max_points.unwrap_or(cfg.max_points);
     cfg.hard_negatives = args.hard_negatives.unwrap_or(cfg.hard_negatives);
+    // Mining draws negatives from the whole split, so it trains one tuple a step.
+    let batch = if cfg.hard_negatives > 0 {
+        1
+    } else {
+        cfg.tuple_batch
+    };
+    cfg.tuple_batch = args.tuple_batch.unwrap_or(batch);
     if cfg.rooms < 3 || cfg.stage1_epochs == 0 || cfg.stage2_epochs == 0 || cfg.stage2_tuples == 0 {
         anyhow::bail!(
             "the demo needs at least 3 rooms (one per split) and one epoch and tuple per stage"

@@ -85,6 +85,12 @@ pub struct Args {
     /// the paper.
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub hard_negatives: usize,
+    /// Stage 2: tuples per step. 1 (the paper's): a step is one tuple of 10 clouds. B > 1: a
+    /// step is B anchors whose tuples draw their other-room negatives and n* from one another's
+    /// clouds, each cloud through the head once, the step following the mean loss: about 4
+    /// head passes a tuple instead of 10. Not with --hard-negatives.
+    #[arg(long, value_name = "B", default_value_t = 1)]
+    pub tuple_batch: usize,
     #[command(flatten)]
     pub adapter: AdapterArgs,
 }
@@ -176,6 +182,7 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         max_tuples: args.max_tuples,
         netvlad_kmeans: args.netvlad_kmeans,
         hard_negatives: args.hard_negatives,
+        tuple_batch: args.tuple_batch,
         ..aegis::train::stage2::Stage2Options::new(args.data.clone(), init, args.out.clone())
     };
     let opts = aegis::train::stage2::Stage2Options {
