@@ -229,6 +229,29 @@ impl TupleSampler {
         (!pool.is_empty()).then(|| pool[rng.below(pool.len())])
     }
 
+    /// The start of `anchor`'s tuple: the anchor, 2 of its positives and, where it has one, a
+    /// same-scan negative, drawn in that order.
+    fn group(&self, anchor: usize, rng: &mut Rng) -> Result<Vec<usize>> {
+        let positives = &self.positives[anchor];
+        if positives.len() < POSITIVES {
+            return Err(Error::Invalid(format!(
+                "stage 2: frame {anchor} has {} positives, a tuple needs {POSITIVES}",
+                positives.len()
+            )));
+        }
+        let mut g = vec![anchor];
+        g.extend(
+            rng.sample_indices(positives.len(), POSITIVES)
+                .into_iter()
+                .map(|k| positives[k]),
+        );
+        let same = &self.same_scan_negatives[anchor];
+        if !same.is_empty() {
+            g.push(same[rng.below(same.len())]);
+        }
+        Ok(g)
+    }
+
     /// The tuple of `anchor`.
     pub fn tuple(&self, anchor: usize, rng: &mut Rng) -> Result<Tuple> {
         self.tuple_mined(anchor, rng, None)
@@ -244,23 +267,7 @@ impl TupleSampler {
         rng: &mut Rng,
         mining: Option<&Mining>,
     ) -> Result<Tuple> {
-        let positives = &self.positives[anchor];
-        if positives.len() < POSITIVES {
-            return Err(Error::Invalid(format!(
-                "stage 2: frame {anchor} has {} positives, a tuple needs {POSITIVES}",
-                positives.len()
-            )));
-        }
-        let mut t: Vec<usize> = vec![anchor];
-        t.extend(
-            rng.sample_indices(positives.len(), POSITIVES)
-                .into_iter()
-                .map(|k| positives[k]),
-        );
-        let same = &self.same_scan_negatives[anchor];
-        if !same.is_empty() {
-            t.push(same[rng.below(same.len())]);
-        }
+        let mut t = self.group(anchor, rng)?;
         let own = self.room[anchor];
         // The paper's n* room is fixed first, so the other-room negatives leave it free.
         let star_room = match self.rule {
@@ -296,23 +303,7 @@ impl TupleSampler {
         let mut clouds: Vec<usize> = Vec::new();
         let mut groups = Vec::with_capacity(anchors.len());
         for &anchor in anchors {
-            let positives = &self.positives[anchor];
-            if positives.len() < POSITIVES {
-                return Err(Error::Invalid(format!(
-                    "stage 2: frame {anchor} has {} positives, a tuple needs {POSITIVES}",
-                    positives.len()
-                )));
-            }
-            let mut g = vec![anchor];
-            g.extend(
-                rng.sample_indices(positives.len(), POSITIVES)
-                    .into_iter()
-                    .map(|k| positives[k]),
-            );
-            let same = &self.same_scan_negatives[anchor];
-            if !same.is_empty() {
-                g.push(same[rng.below(same.len())]);
-            }
+            let g = self.group(anchor, rng)?;
             for &f in &g {
                 if !clouds.contains(&f) {
                     clouds.push(f);
