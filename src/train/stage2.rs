@@ -1390,29 +1390,23 @@ pub fn run_sharing_taps(
     let mut log = Vec::new();
     if opts.resume && run.checkpoint_path().exists() {
         let c = Checkpoint::load(&run.checkpoint_path())?;
-        // Checkpoints from before mining drew every negative at random.
-        let hard = c.extra.get(EXTRA_HARD).map_or("0", String::as_str);
-        if hard != opts.hard_negatives.to_string() {
-            return Err(Error::checkpoint(
-                run.checkpoint_path(),
-                format!(
-                    "it was written with --hard-negatives {hard}, not {}; \
-                     resume with the same setting or start a new run",
-                    opts.hard_negatives
-                ),
-            ));
-        }
-        // Checkpoints from before shared batches trained one tuple a step.
-        let batch = c.extra.get(EXTRA_TUPLE_BATCH).map_or("1", String::as_str);
-        if batch != opts.tuple_batch.to_string() {
-            return Err(Error::checkpoint(
-                run.checkpoint_path(),
-                format!(
-                    "it was written with --tuple-batch {batch}, not {}; \
-                     resume with the same setting or start a new run",
-                    opts.tuple_batch
-                ),
-            ));
+        // Checkpoints from before mining drew every negative at random, and those from before
+        // shared batches trained one tuple a step.
+        let setting = [
+            (EXTRA_HARD, "0", "--hard-negatives", opts.hard_negatives),
+            (EXTRA_TUPLE_BATCH, "1", "--tuple-batch", opts.tuple_batch),
+        ];
+        for (key, before, flag, value) in setting {
+            let written = c.extra.get(key).map_or(before, String::as_str);
+            if written != value.to_string() {
+                return Err(Error::checkpoint(
+                    run.checkpoint_path(),
+                    format!(
+                        "it was written with {flag} {written}, not {value}; \
+                         resume with the same setting or start a new run"
+                    ),
+                ));
+            }
         }
         trainer.params = DeviceParams::upload(gpu, &c.model, &trainer.head.keys())?;
         trainer.params.upload_state(gpu, &c.optimizer)?;
