@@ -87,6 +87,18 @@ fn median_distance(gpu: &aegis::Gpu, model: &Weights, clouds: &[aegis::data::Clo
     dist[dist.len() / 2]
 }
 
+/// Every head tensor of `a` and `b` is bit-identical (`what` names the comparison).
+fn assert_same_head(cfg: &ModelConfig, a: &Weights, b: &Weights, what: &str) {
+    for k in head_keys(cfg) {
+        assert_eq!(
+            a.get(&k.name).unwrap().data,
+            b.get(&k.name).unwrap().data,
+            "{}: {what}",
+            k.name
+        );
+    }
+}
+
 #[test]
 fn stage2_writes_its_run_describes_and_resumes() {
     let gpu = common::gpu();
@@ -173,14 +185,7 @@ fn stage2_writes_its_run_describes_and_resumes() {
     assert!(e.contains("more than a tuple's 6"), "{e}");
     let a = Weights::load(&whole.model).unwrap();
     let b = Weights::load(&again.model).unwrap();
-    for k in head_keys(&cfg) {
-        assert_eq!(
-            a.get(&k.name).unwrap().data,
-            b.get(&k.name).unwrap().data,
-            "{}: resumed run differs",
-            k.name
-        );
-    }
+    assert_same_head(&cfg, &a, &b, "resumed run differs");
 
     // Taps handed on from an earlier run on the same encoder train to the same weights.
     let mut taps = None;
@@ -190,14 +195,7 @@ fn stage2_writes_its_run_describes_and_resumes() {
     let shared = run_sharing_taps(&gpu, &short(&dir.join("shared"), 2), &mut taps).unwrap();
     assert!(taps.as_ref().unwrap().filled() >= filled);
     let c = Weights::load(&shared.model).unwrap();
-    for k in head_keys(&cfg) {
-        assert_eq!(
-            a.get(&k.name).unwrap().data,
-            c.get(&k.name).unwrap().data,
-            "{}: the run on shared taps differs",
-            k.name
-        );
-    }
+    assert_same_head(&cfg, &a, &c, "the run on shared taps differs");
 
     // Shared batches resume the same way (on the taps above), and only with the batch they were
     // written with.
@@ -227,14 +225,7 @@ fn stage2_writes_its_run_describes_and_resumes() {
         Weights::load(&whole.model).unwrap(),
         Weights::load(&again.model).unwrap(),
     );
-    for k in head_keys(&cfg) {
-        assert_eq!(
-            a2.get(&k.name).unwrap().data,
-            b2.get(&k.name).unwrap().data,
-            "{}: resumed batched run differs",
-            k.name
-        );
-    }
+    assert_same_head(&cfg, &a2, &b2, "resumed batched run differs");
     o.hard_negatives = 2;
     let e = run(&gpu, &o).unwrap_err().to_string();
     assert!(e.contains("use one of them"), "{e}");

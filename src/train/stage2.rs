@@ -148,6 +148,15 @@ impl Mining {
     }
 }
 
+/// Append the frames of `new` that `clouds` does not hold yet, in order.
+fn add_distinct(clouds: &mut Vec<usize>, new: &[usize]) {
+    for &f in new {
+        if !clouds.contains(&f) {
+            clouds.push(f);
+        }
+    }
+}
+
 impl TupleSampler {
     /// The sampler of `set` (its positives and negatives are computed here, once).
     pub fn new(set: &SceneSet, rule: OtherNegative) -> Result<TupleSampler> {
@@ -304,11 +313,7 @@ impl TupleSampler {
         let mut groups = Vec::with_capacity(anchors.len());
         for &anchor in anchors {
             let g = self.group(anchor, rng)?;
-            for &f in &g {
-                if !clouds.contains(&f) {
-                    clouds.push(f);
-                }
-            }
+            add_distinct(&mut clouds, &g);
             groups.push(g);
         }
         let mut frames = Vec::with_capacity(groups.len());
@@ -363,11 +368,7 @@ impl TupleSampler {
                 star_pool[rng.below(star_pool.len())]
             };
             t.push(star);
-            for &f in &t {
-                if !clouds.contains(&f) {
-                    clouds.push(f);
-                }
-            }
+            add_distinct(&mut clouds, &t);
             frames.push(t);
         }
         let tuples = frames
