@@ -15,6 +15,10 @@ use crate::train::stage1::{self, Stage1Config};
 use crate::train::stage2::{self, Embedder, Stage2Options, META_MAX_POINTS};
 use crate::Result;
 
+/// Val clouds stage 1 validates on after each epoch. That mIoU is progress shown to the user,
+/// not a number of the table, and a third of the val split costs a third of the time.
+const STAGE1_VAL_CLOUDS: usize = 24;
+
 /// How big the demo is. The defaults fit in a few minutes on two CPU cores with lavapipe.
 #[derive(Clone, Debug)]
 pub struct DemoConfig {
@@ -58,23 +62,26 @@ impl DemoConfig {
             rooms: 60,
             scans_per_room: 1,
             keyframes_per_scan: 6,
-            // 8 epochs of 216 clouds are 432 SGD steps (val mIoU about 8%). A head on an
-            // untrained encoder learns little; one on 432 or 810 steps about the same
-            // (BENCHMARKS.md, "Recall at the demo's budget"), and 10 epochs scored test R@1 40.0
-            // and 23.1 on seeds 0 and 1 against 40.0 and 32.7, so the budget goes no further.
-            stage1_epochs: 8,
+            // 6 epochs of 216 clouds are 324 SGD steps. Val mIoU is 7.7% after 2 epochs and
+            // 7.9-8.0% after 6 to 10. A head on an untrained encoder learns little, one on 432 or
+            // 810 steps about the same (BENCHMARKS.md, "Recall at the demo's budget"); the two
+            // epochs the demo trained before pay for stage 2's mining.
+            stage1_epochs: 6,
             stage2_epochs: 3,
-            // Stage-2 tuples are what the trained model is short of. Alone, a tuple of the
-            // attention head costs 10 head passes (1.2-2.2 s on llvmpipe); in shared batches of
-            // 6 about 4 (0.6 s), so 3 x 120 cost less than the 3 x 40 single tuples did, and
-            // scored at least as well on unseen rooms (BENCHMARKS.md, "Recall at the demo's
-            // budget").
-            stage2_tuples: 120,
+            // Alone, a tuple of the attention head costs 10 head passes (1.2-2.2 s on
+            // llvmpipe); in shared batches of 6 about 4 (0.5-0.6 s).
+            stage2_tuples: 100,
             // The tiny head in a budget of 120 tuples: at the paper's 1e-4 it barely moves, at
             // 1e-3 the post-norm attention head collapses every descriptor onto one point.
             stage2_lr: 3e-4,
             max_points: 600,
-            hard_negatives: 0,
+            // Random negatives are soon too easy: a head trained on them fit its tuples but
+            // ranked its own training rooms below the histograms. Mined batches (anchors near
+            // one another, each tuple's negatives the batch's nearest) took the attention head
+            // from 14.9 / 24.8 to 25.4 / 32.8 R@1 on 60 unseen rooms at the same 360 tuples
+            // (BENCHMARKS.md, "Recall at the demo's budget"), for one inference pass over the
+            // training split an epoch.
+            hard_negatives: 6,
             tuple_batch: 6,
             progress: true,
         }
@@ -156,6 +163,7 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     say(cfg, "stage 1: semantic segmentation (tiny KP-FCNN)");
     let mut s1 = Stage1Config::new(&data, Preset::Tiny, cfg.out.join("stage1"));
     s1.epochs = cfg.stage1_epochs;
+    s1.val_clouds = Some(STAGE1_VAL_CLOUDS);
     s1.max_points = Some(cfg.max_points);
     s1.seed = cfg.seed;
     s1.progress = cfg.progress;

@@ -639,8 +639,23 @@ fn a_training_run_killed_with_sigkill_resumes_to_the_same_weights() {
 /// it resumes with.
 #[test]
 fn a_stage2_run_with_mining_killed_with_sigkill_resumes_to_the_same_weights() {
-    let data = synth("kill9-s2", 10, 4);
+    stage2_killed_and_resumed("kill9-s2", "1");
+}
+
+/// The same with shared batches: the epoch's batches are composed from the mined descriptors,
+/// so the resumed run must compose the same ones from the checkpoint's.
+#[test]
+fn a_stage2_run_with_mined_batches_killed_with_sigkill_resumes_to_the_same_weights() {
+    stage2_killed_and_resumed("kill9-s2-batched", "2");
+}
+
+/// A mining stage-2 run of `tuple_batch` tuples a step, killed after its first checkpoint
+/// (inside the first epoch) and resumed.
+fn stage2_killed_and_resumed(name: &str, tuple_batch: &str) {
+    let data = synth(name, 10, 4);
     let args: Vec<String> = [
+        "--tuple-batch",
+        tuple_batch,
         "--stage",
         "2",
         "--preset",

@@ -226,9 +226,10 @@ fn stage2_writes_its_run_describes_and_resumes() {
         Weights::load(&again.model).unwrap(),
     );
     assert_same_head(&cfg, &a2, &b2, "resumed batched run differs");
+    // Nor does it resume as a mining run.
     o.hard_negatives = 2;
     let e = run(&gpu, &o).unwrap_err().to_string();
-    assert!(e.contains("use one of them"), "{e}");
+    assert!(e.contains("--hard-negatives 0, not 2"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

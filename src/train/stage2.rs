@@ -15,6 +15,9 @@
 //!   B tuples that share their clouds ([`TupleSampler::shared_batch`]): each anchor brings its
 //!   positives and same-scan negative, the other-room negatives and `n*` come from the other
 //!   anchors' clouds, each cloud goes through the head once and the step follows the mean loss.
+//!   With mining too, the epoch's anchors are grouped into batches of anchors near one another
+//!   ([`TupleSampler::mined_batches`]) and each tuple's mined negatives are the batch's clouds
+//!   nearest its anchor, so the negatives are hard and still shared.
 //! - Adam (lr 1e-4, L2 weight decay 1e-3 added to the gradient), lr x 0.9 per epoch; after every
 //!   epoch recall@1 on the validation split (`eval::evaluate`), one JSON line in
 //!   `RUN/log.jsonl` ([`EpochLog`]; epoch 0 is the untrained head), and
@@ -309,6 +312,20 @@ impl TupleSampler {
     /// is short of clouds the rules allow. A step over the batch then costs one head forward
     /// and backward per distinct cloud (about 4 a tuple instead of 10).
     pub fn shared_batch(&self, anchors: &[usize], rng: &mut Rng) -> Result<SharedBatch> {
+        self.shared_batch_mined(anchors, rng, None)
+    }
+
+    /// [`TupleSampler::shared_batch`], with the first `mining.hard` of each tuple's other-room
+    /// negatives the batch's clouds nearest its anchor in `mining`'s descriptors among those
+    /// the rules allow (the rest drawn at random from the batch as without mining). Batches
+    /// composed by [`TupleSampler::mined_batches`] hold anchors near one another, so these
+    /// negatives are hard without costing extra head passes.
+    pub fn shared_batch_mined(
+        &self,
+        anchors: &[usize],
+        rng: &mut Rng,
+        mining: Option<&Mining>,
+    ) -> Result<SharedBatch> {
         let mut clouds: Vec<usize> = Vec::new();
         let mut groups = Vec::with_capacity(anchors.len());
         for &anchor in anchors {
@@ -340,6 +357,13 @@ impl TupleSampler {
                 .copied()
                 .filter(|&f| !avoid.contains(&self.room[f]) && !t.contains(&f))
                 .collect();
+            let need = 1 + POSITIVES + NEGATIVES - t.len();
+            let mut pool = pool;
+            if let Some(m) = mining {
+                let hard = m.nearest(t[0], pool.clone(), m.hard.min(need))?;
+                pool.retain(|f| !hard.contains(f));
+                t.extend(hard);
+            }
             let need = 1 + POSITIVES + NEGATIVES - t.len();
             t.extend(
                 rng.sample_indices(pool.len(), need.min(pool.len()))
@@ -389,6 +413,57 @@ impl TupleSampler {
             })
             .collect::<Result<Vec<[usize; TUPLE]>>>()?;
         Ok(SharedBatch { clouds, tuples })
+    }
+
+    /// The anchors of `order` rearranged into consecutive batches of `batch` that are hard for
+    /// one another: each batch starts with the first anchor of `order` not placed yet, then
+    /// takes the anchors not placed yet nearest it in `mining`'s descriptors, one a room while
+    /// rooms last (then any room but the first anchor's, then any). Deterministic: it draws
+    /// nothing, so a run resumed inside an epoch rebuilds the same batches from the
+    /// checkpoint's descriptors. Every anchor of `order` appears once; only the last batch
+    /// may be short.
+    pub fn mined_batches(
+        &self,
+        order: &[usize],
+        mining: &Mining,
+        batch: usize,
+    ) -> Result<Vec<usize>> {
+        let mut placed = vec![false; order.len()];
+        let position: HashMap<usize, usize> =
+            order.iter().enumerate().map(|(k, &a)| (a, k)).collect();
+        let mut out = Vec::with_capacity(order.len());
+        for first in 0..order.len() {
+            if placed[first] {
+                continue;
+            }
+            placed[first] = true;
+            let seed = order[first];
+            let mut members = vec![seed];
+            let open: Vec<usize> = (0..order.len())
+                .filter(|&k| !placed[k])
+                .map(|k| order[k])
+                .collect();
+            let ranked = mining.nearest(seed, open, usize::MAX)?;
+            // Pass 0 admits a new room, pass 1 any room but the seed's, pass 2 any anchor.
+            for pass in 0..3 {
+                for &a in &ranked {
+                    if members.len() == batch {
+                        break;
+                    }
+                    let admits = match pass {
+                        0 => members.iter().all(|&b| self.room[b] != self.room[a]),
+                        1 => self.room[a] != self.room[seed],
+                        _ => true,
+                    };
+                    if !placed[position[&a]] && admits {
+                        placed[position[&a]] = true;
+                        members.push(a);
+                    }
+                }
+            }
+            out.extend(members);
+        }
+        Ok(out)
     }
 
     fn other_negative(
@@ -801,12 +876,14 @@ pub struct Stage2Options {
     /// Hard-negative mining: this many of each tuple's other-room negatives are the anchor's
     /// nearest training clouds under the head as it stood at the start of the epoch (its
     /// descriptors of the whole training split are computed then; [`Mining`]); 0: every
-    /// negative drawn at random, as SPEC.md 5.
+    /// negative drawn at random, as SPEC.md 5. With `tuple_batch` > 1 the batches gather
+    /// anchors near one another and the mined negatives are the batch's nearest clouds
+    /// ([`TupleSampler::mined_batches`]).
     pub hard_negatives: usize,
     /// Tuples per step. 1 (the paper's): each step is one tuple of 10 clouds drawn from the
     /// whole split. B > 1: each step is B anchors whose tuples draw their other-room negatives
     /// and `n*` from one another's clouds ([`TupleSampler::shared_batch`]) and whose mean loss
-    /// the step follows: about 4 head passes a tuple instead of 10. Not with `hard_negatives`.
+    /// the step follows: about 4 head passes a tuple instead of 10.
     pub tuple_batch: usize,
     /// Show a progress bar.
     pub progress: bool,
@@ -1351,13 +1428,6 @@ pub fn run_sharing_taps(
             "stage 2: --tuple-batch must be at least 1".into(),
         ));
     }
-    if opts.tuple_batch > 1 && opts.hard_negatives > 0 {
-        return Err(Error::Invalid(
-            "stage 2: --tuple-batch draws negatives from the batch, --hard-negatives from the \
-             whole split; use one of them"
-                .into(),
-        ));
-    }
     let run = RunDir::create(&opts.out)?;
     let cfg = run_config(opts)?;
     let init = Weights::load(&opts.init)?;
@@ -1505,6 +1575,10 @@ fn train_epoch(
             })
         }
     };
+    let per_step = trainer.tuple_batch.max(1);
+    if let (Some(m), true) = (mining.as_ref(), per_step > 1) {
+        order = sampler.mined_batches(&order, m, per_step)?;
+    }
     if let Some(cap) = opts.max_tuples {
         order.truncate(cap);
     }
@@ -1512,7 +1586,6 @@ fn train_epoch(
     let bar = bar(order.len(), &label, opts.progress);
     bar.set_position(at.position as u64);
     let (start, before) = (at.position, at.seconds);
-    let per_step = trainer.tuple_batch.max(1);
     while at.position < order.len() {
         let k = at.position;
         let take = per_step.min(order.len() - k);
@@ -1520,7 +1593,8 @@ fn train_epoch(
             let tuple = sampler.tuple_mined(order[k], &mut rng, mining.as_ref())?;
             trainer.step(&tuple, at.step + 1, &adam)?
         } else {
-            let batch = sampler.shared_batch(&order[k..k + take], &mut rng)?;
+            let batch =
+                sampler.shared_batch_mined(&order[k..k + take], &mut rng, mining.as_ref())?;
             trainer.step_shared(&batch, at.step + 1, &adam)?
         };
         if !loss.is_finite() {
@@ -1728,6 +1802,85 @@ mod tests {
             .tuple_mined(sampler.anchors()[0], &mut Rng::new(1), Some(&short))
             .unwrap_err();
         assert!(e.to_string().contains("no descriptor"), "{e}");
+    }
+
+    #[test]
+    fn mined_batches_gather_near_anchors_and_mine_inside_the_batch() {
+        let s = set(8, 2, 8);
+        let n = s.frames.len();
+        let descriptors: Vec<f32> = (0..n as u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 8) as f32 / (1u32 << 24) as f32)
+            .collect();
+        let d = |a: usize, b: usize| (descriptors[a] - descriptors[b]).abs();
+        let room = |i: usize| s.frames[i].room();
+        for rule in [OtherNegative::Paper, OtherNegative::Reference] {
+            let sampler = TupleSampler::new(&s, rule).unwrap();
+            let mining = Mining {
+                descriptors: descriptors.clone(),
+                dim: 1,
+                hard: 3,
+            };
+            let mut rng = Rng::new(5);
+            let order = sampler.epoch_order(&mut rng);
+            for b in [2, 3, 6] {
+                let batches = sampler.mined_batches(&order, &mining, b).unwrap();
+                // A permutation of the order, drawn without randomness.
+                let mut sorted = batches.clone();
+                sorted.sort_unstable();
+                let mut expected = order.clone();
+                expected.sort_unstable();
+                assert_eq!(sorted, expected);
+                assert_eq!(batches, sampler.mined_batches(&order, &mining, b).unwrap());
+                let mut placed: Vec<usize> = Vec::new();
+                for chunk in batches.chunks(b) {
+                    // The first is the earliest anchor of the order not placed before.
+                    let seed = chunk[0];
+                    let first_open = *order.iter().find(|a| !placed.contains(a)).unwrap();
+                    assert_eq!(seed, first_open);
+                    placed.extend_from_slice(chunk);
+                    // One anchor a room, and no open anchor of a new room nearer the first
+                    // than a member.
+                    let rooms: Vec<_> = chunk.iter().map(|&a| room(a)).collect();
+                    let mut distinct = rooms.clone();
+                    distinct.sort_unstable();
+                    distinct.dedup();
+                    if distinct.len() == chunk.len() && chunk.len() == b {
+                        let worst = chunk[1..].iter().map(|&a| d(a, seed)).fold(0.0, f32::max);
+                        for &a in &order {
+                            if !placed.contains(&a) && !rooms.contains(&room(a)) {
+                                assert!(d(a, seed) >= worst, "{a} is nearer {seed}: {chunk:?}");
+                            }
+                        }
+                    }
+                    // Inside the batch, the first mined negatives are its nearest allowed clouds.
+                    let batch = sampler
+                        .shared_batch_mined(chunk, &mut rng, Some(&mining))
+                        .unwrap();
+                    let group_end =
+                        |a: usize| 1 + POSITIVES + usize::from(!s.negatives(a).is_empty());
+                    // The anchors' own clouds, which every tuple of the batch can draw from (the
+                    // clouds a tuple adds are there only for the tuples after it).
+                    let groups: Vec<usize> = (0..chunk.len())
+                        .flat_map(|k| batch.frames(k)[..group_end(chunk[k])].to_vec())
+                        .collect();
+                    for (k, &anchor) in chunk.iter().enumerate() {
+                        let t = batch.frames(k);
+                        check_tuple(&s, &t, rule);
+                        let first = group_end(anchor);
+                        let mined = &t[first..first + 3];
+                        let worst = mined.iter().map(|&m| d(m, anchor)).fold(0.0, f32::max);
+                        let star = room(t[TUPLE - 1]);
+                        for &f in &groups {
+                            let allowed = room(f) != room(anchor)
+                                && (rule == OtherNegative::Reference || room(f) != star);
+                            if allowed && !t.contains(&f) {
+                                assert!(d(f, anchor) >= worst, "{f} nearer {anchor}: {t:?}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

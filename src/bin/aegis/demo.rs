@@ -36,11 +36,12 @@ pub struct Args {
     /// attention head's cost grows with the square of the tokens).
     #[arg(long, value_name = "N")]
     max_points: Option<usize>,
-    /// Stage 2: hard-negative mining for both heads (`aegis train --hard-negatives`; default 0).
+    /// Stage 2: hard-negative mining for both heads (`aegis train --hard-negatives`; default 6,
+    /// in batches of anchors near one another; 0: random negatives, as the paper).
     #[arg(long, value_name = "N")]
     hard_negatives: Option<usize>,
     /// Stage 2: tuples per step for both heads (`aegis train --tuple-batch`; default 6, their
-    /// clouds shared, or 1 with --hard-negatives; 1: independent tuples, as the paper trains).
+    /// clouds shared; 1: independent tuples, as the paper trains).
     #[arg(long, value_name = "B")]
     tuple_batch: Option<usize>,
     #[command(flatten)]
@@ -64,13 +65,7 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
     cfg.stage2_tuples = args.tuples.unwrap_or(cfg.stage2_tuples);
     cfg.max_points = args.max_points.unwrap_or(cfg.max_points);
     cfg.hard_negatives = args.hard_negatives.unwrap_or(cfg.hard_negatives);
-    // Mining draws negatives from the whole split, so it trains one tuple a step.
-    let batch = if cfg.hard_negatives > 0 {
-        1
-    } else {
-        cfg.tuple_batch
-    };
-    cfg.tuple_batch = args.tuple_batch.unwrap_or(batch);
+    cfg.tuple_batch = args.tuple_batch.unwrap_or(cfg.tuple_batch);
     if cfg.rooms < 3 || cfg.stage1_epochs == 0 || cfg.stage2_epochs == 0 || cfg.stage2_tuples == 0 {
         anyhow::bail!(
             "the demo needs at least 3 rooms (one per split) and one epoch and tuple per stage"

@@ -81,14 +81,16 @@ pub struct Args {
     /// Stage 2: hard-negative mining. N of each tuple's 6 other-room negatives (at most 6) are
     /// the training clouds nearest the anchor under the head as it stood at the start of the
     /// epoch, whose descriptors of the whole training split are computed then (one inference
-    /// pass per cloud and epoch); the rest are drawn at random. Default 0: all at random, as
-    /// the paper.
+    /// pass per cloud and epoch); the rest are drawn at random. With --tuple-batch B > 1 they
+    /// are the batch's clouds nearest the anchor, each batch gathering anchors near one
+    /// another. Default 0: all at random, as the paper.
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub hard_negatives: usize,
     /// Stage 2: tuples per step. 1 (the paper's): a step is one tuple of 10 clouds. B > 1: a
     /// step is B anchors whose tuples draw their other-room negatives and n* from one another's
     /// clouds, each cloud through the head once, the step following the mean loss: about 4
-    /// head passes a tuple instead of 10. Not with --hard-negatives.
+    /// head passes a tuple instead of 10. With --hard-negatives, each batch gathers anchors
+    /// near one another and the mined negatives are the batch's nearest clouds.
     #[arg(long, value_name = "B", default_value_t = 1)]
     pub tuple_batch: usize,
     #[command(flatten)]
