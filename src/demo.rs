@@ -62,17 +62,18 @@ impl DemoConfig {
             rooms: 60,
             scans_per_room: 1,
             keyframes_per_scan: 6,
-            // 6 epochs of 216 clouds are 324 SGD steps. Val mIoU is 7.7% after 2 epochs and
-            // 7.9-8.0% after 6 to 10. A head on an untrained encoder learns little, one on 432 or
-            // 810 steps about the same (BENCHMARKS.md, "Recall at the demo's budget"); the two
-            // epochs the demo trained before pay for stage 2's mining.
-            stage1_epochs: 6,
+            // 5 epochs of 216 clouds are 270 SGD steps. Val mIoU is 7.7% after 2 epochs and
+            // 7.8-8.0% after 5 to 10. A head on an untrained encoder learns little, one on 432
+            // or 810 steps about the same (BENCHMARKS.md, "Recall at the demo's budget"); the
+            // three epochs the demo trained before pay for stage 2's mining.
+            stage1_epochs: 5,
             stage2_epochs: 3,
             // Alone, a tuple of the attention head costs 10 head passes (1.2-2.2 s on
             // llvmpipe); in shared batches of 6 about 4 (0.5-0.6 s).
-            stage2_tuples: 100,
-            // The tiny head in a budget of 120 tuples: at the paper's 1e-4 it barely moves, at
-            // 1e-3 the post-norm attention head collapses every descriptor onto one point.
+            stage2_tuples: 80,
+            // The tiny head in the demo's few hundred tuples: at the paper's 1e-4 it barely
+            // moves, at 1e-3 (lone tuples) the post-norm attention head collapses every
+            // descriptor onto one point.
             stage2_lr: 3e-4,
             max_points: 600,
             // Random negatives are soon too easy: a head trained on them fit its tuples but

@@ -23,13 +23,13 @@ pub struct Args {
     /// give the head more to learn from, at a cost in time.
     #[arg(long, value_name = "N")]
     rooms: Option<usize>,
-    /// Stage-1 epochs (default 8).
+    /// Stage-1 epochs (default 5).
     #[arg(long, value_name = "N")]
     stage1_epochs: Option<u64>,
     /// Stage-2 epochs of each head variant (default 3).
     #[arg(long, value_name = "N")]
     stage2_epochs: Option<usize>,
-    /// Stage-2 tuples per epoch at most (default 120).
+    /// Stage-2 tuples per epoch at most (default 80).
     #[arg(long, value_name = "N")]
     tuples: Option<usize>,
     /// Points per cloud at most, in both stages and in the evaluation (default 600; the
