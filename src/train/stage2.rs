@@ -1754,14 +1754,19 @@ mod tests {
         }
     }
 
+    /// One-dimensional descriptors of `n` frames scattered by a hash: nearness has nothing to do
+    /// with rooms.
+    fn scattered_descriptors(n: usize) -> Vec<f32> {
+        (0..n as u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 8) as f32 / (1u32 << 24) as f32)
+            .collect()
+    }
+
     #[test]
     fn mined_negatives_are_the_anchors_nearest_the_rules_allow() {
         let s = set(5, 2, 8);
         let n = s.frames.len();
-        // One-dimensional descriptors scattered by a hash: nearness has nothing to do with rooms.
-        let descriptors: Vec<f32> = (0..n as u32)
-            .map(|i| (i.wrapping_mul(2_654_435_761) >> 8) as f32 / (1u32 << 24) as f32)
-            .collect();
+        let descriptors = scattered_descriptors(n);
         for rule in [OtherNegative::Paper, OtherNegative::Reference] {
             let sampler = TupleSampler::new(&s, rule).unwrap();
             for hard in [1, 3, NEGATIVES] {
@@ -1807,10 +1812,7 @@ mod tests {
     #[test]
     fn mined_batches_gather_near_anchors_and_mine_inside_the_batch() {
         let s = set(8, 2, 8);
-        let n = s.frames.len();
-        let descriptors: Vec<f32> = (0..n as u32)
-            .map(|i| (i.wrapping_mul(2_654_435_761) >> 8) as f32 / (1u32 << 24) as f32)
-            .collect();
+        let descriptors = scattered_descriptors(s.frames.len());
         let d = |a: usize, b: usize| (descriptors[a] - descriptors[b]).abs();
         let room = |i: usize| s.frames[i].room();
         for rule in [OtherNegative::Paper, OtherNegative::Reference] {
