@@ -28,7 +28,7 @@
 //!   by `e`, dropout masks from the global step and the cloud's slot, so a run resumed at an
 //!   epoch boundary repeats the uninterrupted one.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -352,15 +352,14 @@ impl TupleSampler {
                 OtherNegative::Reference => None,
             };
             let avoid: Vec<usize> = std::iter::once(own).chain(star_room).collect();
-            let pool: Vec<usize> = clouds
+            let mut pool: Vec<usize> = clouds
                 .iter()
                 .copied()
                 .filter(|&f| !avoid.contains(&self.room[f]) && !t.contains(&f))
                 .collect();
-            let need = 1 + POSITIVES + NEGATIVES - t.len();
-            let mut pool = pool;
             if let Some(m) = mining {
-                let hard = m.nearest(t[0], pool.clone(), m.hard.min(need))?;
+                let count = m.hard.min(1 + POSITIVES + NEGATIVES - t.len());
+                let hard = m.nearest(t[0], pool.clone(), count)?;
                 pool.retain(|f| !hard.contains(f));
                 t.extend(hard);
             }
@@ -428,20 +427,17 @@ impl TupleSampler {
         mining: &Mining,
         batch: usize,
     ) -> Result<Vec<usize>> {
-        let mut placed = vec![false; order.len()];
-        let position: HashMap<usize, usize> =
-            order.iter().enumerate().map(|(k, &a)| (a, k)).collect();
+        let mut placed: HashSet<usize> = HashSet::with_capacity(order.len());
         let mut out = Vec::with_capacity(order.len());
-        for first in 0..order.len() {
-            if placed[first] {
+        for &seed in order {
+            if !placed.insert(seed) {
                 continue;
             }
-            placed[first] = true;
-            let seed = order[first];
             let mut members = vec![seed];
-            let open: Vec<usize> = (0..order.len())
-                .filter(|&k| !placed[k])
-                .map(|k| order[k])
+            let open: Vec<usize> = order
+                .iter()
+                .copied()
+                .filter(|a| !placed.contains(a))
                 .collect();
             let ranked = mining.nearest(seed, open, usize::MAX)?;
             // Pass 0 admits a new room, pass 1 any room but the seed's, pass 2 any anchor.
@@ -455,8 +451,7 @@ impl TupleSampler {
                         1 => self.room[a] != self.room[seed],
                         _ => true,
                     };
-                    if !placed[position[&a]] && admits {
-                        placed[position[&a]] = true;
+                    if admits && placed.insert(a) {
                         members.push(a);
                     }
                 }
@@ -1575,7 +1570,7 @@ fn train_epoch(
             })
         }
     };
-    let per_step = trainer.tuple_batch.max(1);
+    let per_step = trainer.tuple_batch;
     if let (Some(m), true) = (mining.as_ref(), per_step > 1) {
         order = sampler.mined_batches(&order, m, per_step)?;
     }
