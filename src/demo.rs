@@ -8,12 +8,14 @@ use std::time::Instant;
 
 use crate::data::scannetpr::{ScanNetPR, SceneSet, Split};
 use crate::data::synth::{generate, SynthConfig};
-use crate::eval::{describe_split, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
+use crate::eval::{
+    describe_split, describe_split_each, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM,
+};
 use crate::gpu::Gpu;
 use crate::model::{init_model, ModelConfig, Preset, Weights};
 use crate::train::stage1::{self, Stage1Config};
 use crate::train::stage2::{self, Embedder, Stage2Options, META_MAX_POINTS};
-use crate::Result;
+use crate::{Error, Result};
 
 /// Val clouds stage 1 validates on after each epoch. That mIoU is progress shown to the user,
 /// not a number of the table, and a third of the val split costs a third of the time.
@@ -28,6 +30,10 @@ pub struct DemoConfig {
     pub seed: u64,
     /// Synthetic rooms.
     pub rooms: usize,
+    /// Val rooms (`None`: a sixth of the rooms, at least one).
+    pub val_rooms: Option<usize>,
+    /// Test rooms (`None`: a third of the rooms, at least one).
+    pub test_rooms: Option<usize>,
     /// Scans per train room (val and test rooms are scanned once).
     pub scans_per_room: usize,
     /// Keyframes per scan at most.
@@ -56,10 +62,14 @@ impl DemoConfig {
         DemoConfig {
             out: out.into(),
             seed: 0,
-            // 36 train, 12 val and 12 test rooms, one scan each: 216 + 72 + 72 clouds. Many
+            // 36 train, 12 val and 24 test rooms, one scan each: 216 + 72 + 144 clouds. Many
             // rooms scanned once, not few scanned often: a head trained on 9 rooms of two scans
-            // learnt those rooms and did not generalise to new ones.
-            rooms: 60,
+            // learnt those rooms and did not generalise to new ones. The test split is the
+            // table's: on 12 rooms (50 queries) one query was 2 points of recall, and a head's
+            // rank against the histograms there disagreed with its rank on 60 unseen rooms.
+            rooms: 72,
+            val_rooms: None,
+            test_rooms: None,
             scans_per_room: 1,
             keyframes_per_scan: 6,
             // 5 epochs of 216 clouds are 270 SGD steps. Val mIoU is 7.7% after 2 epochs and
@@ -112,36 +122,45 @@ pub struct DemoReport {
     pub database: usize,
 }
 
+/// `rooms / parts`, rounded, at least one.
+fn share(rooms: usize, parts: usize) -> usize {
+    ((rooms + parts / 2) / parts).max(1)
+}
+
 fn say(cfg: &DemoConfig, msg: &str) {
     if cfg.progress {
         eprintln!("demo: {msg}");
     }
 }
 
-/// Descriptors of every frame of `set` by `describe`, evaluated under the protocol.
-fn evaluate_with(
-    set: &SceneSet,
-    dim: usize,
-    progress: bool,
-    describe: impl FnMut(&crate::data::Cloud) -> Result<Vec<f32>>,
-) -> Result<Recall> {
-    evaluate(
-        &set.keyframes(),
-        &describe_split(set, dim, progress, describe)?,
-        dim,
-    )
-}
+/// Test clouds a model describes per submission: the same bits as one at a time (the weights
+/// carry their neighbour limits), in about 0.65x the time for the demo's small clouds.
+const EVAL_BATCH: usize = 16;
 
 fn evaluate_weights(gpu: &Gpu, set: &SceneSet, weights: &Path, progress: bool) -> Result<Recall> {
     let w = Weights::load(weights)?;
     let embedder = Embedder::new(gpu, &w, Some(Preset::Tiny), None)?;
     let dim = embedder.config().descriptor_dim;
-    evaluate_with(set, dim, progress, |c| embedder.describe(gpu, c))
+    let desc = describe_split(set, dim, progress, EVAL_BATCH, |c| {
+        embedder.describe_batch(gpu, c)
+    })?;
+    evaluate(&set.keyframes(), &desc, dim)
 }
 
 /// Run the whole demo.
 pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     let t0 = Instant::now();
+    let val_rooms = cfg.val_rooms.unwrap_or(share(cfg.rooms, 6));
+    let test_rooms = cfg.test_rooms.unwrap_or(share(cfg.rooms, 3));
+    // Stage 2's tuples draw n* from a third room (SPEC.md 5).
+    if cfg.rooms < val_rooms + test_rooms + 3 {
+        return Err(Error::Invalid(format!(
+            "demo: {} rooms leave {} train rooms beside {val_rooms} val and {test_rooms} test \
+             rooms; stage 2 needs at least 3 (more --rooms, or fewer --val-rooms/--test-rooms)",
+            cfg.rooms,
+            cfg.rooms.saturating_sub(val_rooms + test_rooms)
+        )));
+    }
     let data = cfg.out.join("data");
     say(
         cfg,
@@ -158,6 +177,8 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
             scans_per_room: cfg.scans_per_room,
             keyframes_per_scan: cfg.keyframes_per_scan,
             seed: cfg.seed,
+            val_rooms: Some(val_rooms),
+            test_rooms: Some(test_rooms),
         },
     )?;
 
@@ -216,9 +237,10 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
         let recall = evaluate_weights(gpu, &set, path, cfg.progress)?;
         methods.push(MethodRecall { name, recall });
     }
-    let recall = evaluate_with(&set, HANDCRAFTED_DIM, cfg.progress, |c| {
+    let desc = describe_split_each(&set, HANDCRAFTED_DIM, cfg.progress, |c| {
         Ok(handcrafted_descriptor(c))
     })?;
+    let recall = evaluate(&set.keyframes(), &desc, HANDCRAFTED_DIM)?;
     methods.push(MethodRecall {
         name: "handcrafted",
         recall,

@@ -242,11 +242,15 @@ pub fn align_descriptors(
 
 /// Descriptors of every frame of `set` by `describe`, in frame order (the order
 /// [`evaluate`] expects with `set.keyframes()`), with a progress bar when `progress`.
+/// `describe` gets up to `batch` clouds at a time (read in frame order) and returns one
+/// `dim`-wide descriptor per cloud; when a batch fails, its clouds are described one at a time
+/// so that the error names the file at fault.
 pub fn describe_split(
     set: &crate::data::scannetpr::SceneSet,
     dim: usize,
     progress: bool,
-    mut describe: impl FnMut(&Cloud) -> Result<Vec<f32>>,
+    batch: usize,
+    mut describe: impl FnMut(&[Cloud]) -> Result<Vec<Vec<f32>>>,
 ) -> Result<Vec<f32>> {
     let bar = if progress {
         indicatif::ProgressBar::new(set.frames.len() as u64)
@@ -254,12 +258,51 @@ pub fn describe_split(
         indicatif::ProgressBar::hidden()
     };
     let mut out = Vec::with_capacity(set.frames.len() * dim);
-    for f in &set.frames {
-        let cloud =
-            crate::data::ply::read_ply(&f.cloud, &crate::data::ply::ReadOptions::default())?;
-        out.extend(describe(&cloud)?);
-        bar.inc(1);
+    for frames in set.frames.chunks(batch.max(1)) {
+        let clouds = frames
+            .iter()
+            .map(|f| {
+                crate::data::ply::read_ply(&f.cloud, &crate::data::ply::ReadOptions::default())
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let named = |f: &crate::data::scannetpr::Frame, e: Error| Error::Dataset {
+            path: f.cloud.clone(),
+            problem: e.to_string(),
+        };
+        let rows = match describe(&clouds) {
+            Ok(rows) => rows,
+            Err(e) if clouds.len() == 1 => return Err(named(&frames[0], e)),
+            Err(_) => {
+                let mut rows = Vec::with_capacity(clouds.len());
+                for (f, c) in frames.iter().zip(&clouds) {
+                    rows.extend(describe(std::slice::from_ref(c)).map_err(|e| named(f, e))?);
+                }
+                rows
+            }
+        };
+        if rows.len() != clouds.len() || rows.iter().any(|r| r.len() != dim) {
+            return Err(Error::Invalid(format!(
+                "describing {} clouds gave {} descriptors (widths {:?}, expected {dim})",
+                clouds.len(),
+                rows.len(),
+                rows.iter().map(Vec::len).collect::<Vec<_>>()
+            )));
+        }
+        out.extend(rows.into_iter().flatten());
+        bar.inc(clouds.len() as u64);
     }
     bar.finish_and_clear();
     Ok(out)
+}
+
+/// [`describe_split`] for a method that describes one cloud at a time.
+pub fn describe_split_each(
+    set: &crate::data::scannetpr::SceneSet,
+    dim: usize,
+    progress: bool,
+    mut describe: impl FnMut(&Cloud) -> Result<Vec<f32>>,
+) -> Result<Vec<f32>> {
+    describe_split(set, dim, progress, 1, |clouds| {
+        clouds.iter().map(&mut describe).collect()
+    })
 }

@@ -260,6 +260,24 @@ fn eval_with_weights_runs_the_whole_model() {
     }
     // Recall is cumulative.
     assert!(v["recall"]["1"].as_f64() <= v["recall"]["3"].as_f64());
+    // With neighbour limits the clouds are described in batches, to the same result at any
+    // batch size (batches of 3 leave a short last one for the split of 4 keyframes).
+    let with = |batch: &str| {
+        let out = aegis_ok(&[
+            "eval",
+            "--data",
+            d,
+            "--weights",
+            w.to_str().unwrap(),
+            "--limits",
+            "8,15,60,60,60",
+            "--batch",
+            batch,
+            "--json",
+        ]);
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    assert_eq!(with("1"), with("3"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -536,6 +554,8 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
         "demo",
         "--rooms",
         "5",
+        "--test-rooms",
+        "1",
         "--stage1-epochs",
         "1",
         "--stage2-epochs",
@@ -585,6 +605,13 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     ] {
         assert!(out.join(p).exists(), "{p} missing");
     }
+    let test_list = out.join("data/views/Tasks/Benchmark/scannetv2_test.txt");
+    let test_rooms = std::fs::read_to_string(test_list).unwrap();
+    assert_eq!(
+        test_rooms.lines().count(),
+        1,
+        "--test-rooms 1: {test_rooms}"
+    );
     // The point cap and the mining reach both stages' runs.
     for run in ["aegis", "aegis-no-attention"] {
         let w = aegis::model::Weights::load(&out.join(run).join("model.safetensors")).unwrap();
@@ -599,10 +626,15 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
             "{run}"
         );
     }
-    // A demo too small to split is refused with a usage error.
+    // A demo too small to split is refused with a usage error, one that leaves too few train
+    // rooms for stage 2 with an error that says so, before any work.
     let o = aegis(&["demo", "--rooms", "2"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("at least 3 rooms"));
+    let o = aegis(&["demo", "--rooms", "5"]);
+    assert!(!o.status.success());
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("leave 2 train rooms"), "{stderr}");
     std::fs::remove_dir_all(out).unwrap();
 }
 

@@ -224,6 +224,7 @@ fn synthetic_data_reads_back_consistently() {
         scans_per_room: 2,
         keyframes_per_scan: 6,
         seed: 5,
+        ..Default::default()
     };
     let summary = generate(&root, &cfg).unwrap();
     let ds = ScanNetPR::open(&root).unwrap();

@@ -42,6 +42,7 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
         scans_per_room: 1,
         keyframes_per_scan: 4,
         seed: 42,
+        ..Default::default()
     };
     let (a, b, c) = (scratch("det-a"), scratch("det-b"), scratch("det-c"));
     generate(&a, &cfg).unwrap();
@@ -82,6 +83,37 @@ fn bad_configs_are_refused() {
     ] {
         assert!(generate(&d, &cfg).is_err());
     }
+    // Split sizes that leave no train room, or an empty split, are refused by name.
+    for (val, test) in [(Some(2), Some(2)), (Some(0), None), (None, Some(4))] {
+        let cfg = SynthConfig {
+            rooms: 4,
+            val_rooms: val,
+            test_rooms: test,
+            ..Default::default()
+        };
+        let e = generate(&d, &cfg).unwrap_err().to_string();
+        assert!(e.contains("cannot hold"), "{e}");
+    }
+}
+
+#[test]
+fn split_sizes_can_be_asked_for() {
+    let root = scratch("split-sizes");
+    let cfg = SynthConfig {
+        rooms: 7,
+        scans_per_room: 2,
+        keyframes_per_scan: 2,
+        seed: 9,
+        val_rooms: Some(1),
+        test_rooms: Some(3),
+    };
+    let summary = generate(&root, &cfg).unwrap();
+    assert_eq!(
+        summary.scenes.iter().map(Vec::len).collect::<Vec<_>>(),
+        // 3 train rooms of 2 scans each; val and test rooms are scanned once.
+        vec![6, 1, 3]
+    );
+    std::fs::remove_dir_all(root).unwrap();
 }
 
 #[test]
@@ -92,6 +124,7 @@ fn layout_labels_positives_and_recall_mean_something() {
         scans_per_room: 1,
         keyframes_per_scan: 14,
         seed: 7,
+        ..Default::default()
     };
     let summary = generate(&root, &cfg).unwrap();
     // 60/20/20 by room, every split non-empty, each room in exactly one split.
@@ -176,6 +209,7 @@ fn train_rooms_are_rescanned_and_val_and_test_rooms_scanned_once() {
         scans_per_room: 2,
         keyframes_per_scan: 2,
         seed: 3,
+        ..Default::default()
     };
     let summary = generate(&root, &cfg).unwrap();
     // 3 train rooms x 2 scans; 1 val and 1 test room, one scan each (the protocol's "same scan"

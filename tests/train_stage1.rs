@@ -50,6 +50,7 @@ fn synth(dir: &Path, rooms: usize, keyframes: usize, seed: u64) -> PathBuf {
         scans_per_room: 1,
         keyframes_per_scan: keyframes,
         seed,
+        ..Default::default()
     };
     generate(&root, &cfg).expect("synthetic rooms");
     root

@@ -51,6 +51,7 @@ fn synth(data: &Path, rooms: usize, scans: usize, keyframes: usize, seed: u64) {
         scans_per_room: scans,
         keyframes_per_scan: keyframes,
         seed,
+        ..Default::default()
     };
     generate(data, &cfg).unwrap();
 }

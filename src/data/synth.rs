@@ -17,8 +17,8 @@
 //!   is no longer a near-exact place signature), cropped to a 2 m sphere around their centroid,
 //!   grid-subsampled at 0.04 m; a frame is kept when its world centroid or the camera moved more
 //!   than 0.7 m since the last keyframe.
-//! - Rooms are split about 60/20/20 into train/val/test (each split gets at least one room when
-//!   there are 3 or more; with fewer, every room is in train and the last one is also val and
+//! - Rooms are split about 60/20/20 into train/val/test, or into as many val and test rooms as
+//!   asked for (each split gets at least one room when there are 3 or more; with fewer, every room is in train and the last one is also val and
 //!   test). Train rooms are scanned `scans_per_room` times along different trajectories (with
 //!   small furniture moves and exposure changes between scans, as when a real room is rescanned);
 //!   val and test rooms are scanned once, as in ScanNet v2's benchmark test split, where the
@@ -93,6 +93,10 @@ pub struct SynthConfig {
     pub keyframes_per_scan: usize,
     /// Seed of everything.
     pub seed: u64,
+    /// Val rooms (`None`: 20% of the rooms, at least one).
+    pub val_rooms: Option<usize>,
+    /// Test rooms (`None`: 20% of the rooms, at least one).
+    pub test_rooms: Option<usize>,
 }
 
 impl Default for SynthConfig {
@@ -102,6 +106,8 @@ impl Default for SynthConfig {
             scans_per_room: 3,
             keyframes_per_scan: 20,
             seed: 0,
+            val_rooms: None,
+            test_rooms: None,
         }
     }
 }
@@ -1085,8 +1091,20 @@ fn run_job(out: &Path, cfg: &SynthConfig, root: &Rng, r: usize, k: usize) -> Res
 /// A finished scan: its job index and what it wrote.
 type JobOutput = (usize, Vec<Written>);
 
-/// Which split each room goes to (train, val, test), shuffled by the seed.
-fn assign_splits(rooms: usize, rng: &mut Rng) -> Vec<Vec<Split>> {
+/// The default val (and test) rooms of `rooms`: 20%, at least one.
+fn fifth_of(rooms: usize) -> usize {
+    ((rooms as f64 * 0.2).round() as usize).max(1)
+}
+
+/// Which split each room goes to (train, val, test), shuffled by the seed: `val` and `test`
+/// rooms where given (checked by [`generate_with_progress`] to leave a train room), else 20%
+/// each.
+fn assign_splits(
+    rooms: usize,
+    val: Option<usize>,
+    test: Option<usize>,
+    rng: &mut Rng,
+) -> Vec<Vec<Split>> {
     if rooms < 3 {
         return (0..rooms)
             .map(|r| {
@@ -1098,8 +1116,8 @@ fn assign_splits(rooms: usize, rng: &mut Rng) -> Vec<Vec<Split>> {
             })
             .collect();
     }
-    let n_test = ((rooms as f64 * 0.2).round() as usize).max(1);
-    let n_val = ((rooms as f64 * 0.2).round() as usize).max(1);
+    let n_test = test.unwrap_or(fifth_of(rooms));
+    let n_val = val.unwrap_or(fifth_of(rooms));
     let mut order: Vec<usize> = (0..rooms).collect();
     rng.shuffle(&mut order);
     let mut out = vec![Vec::new(); rooms];
@@ -1137,8 +1155,26 @@ pub fn generate_with_progress(
                 .into(),
         ));
     }
+    if cfg.val_rooms.is_some() || cfg.test_rooms.is_some() {
+        let fifth = fifth_of(cfg.rooms);
+        let (val, test) = (
+            cfg.val_rooms.unwrap_or(fifth),
+            cfg.test_rooms.unwrap_or(fifth),
+        );
+        if val == 0 || test == 0 || val + test >= cfg.rooms {
+            return Err(Error::Invalid(format!(
+                "synth: {} rooms cannot hold {} val rooms, {} test rooms and a train room",
+                cfg.rooms, val, test
+            )));
+        }
+    }
     let root_rng = Rng::new(cfg.seed);
-    let splits = assign_splits(cfg.rooms, &mut root_rng.fork(u64::MAX));
+    let splits = assign_splits(
+        cfg.rooms,
+        cfg.val_rooms,
+        cfg.test_rooms,
+        &mut root_rng.fork(u64::MAX),
+    );
     // Jobs: (room, scan, splits the scan is listed in).
     let mut jobs: Vec<(usize, usize, Vec<Split>)> = Vec::new();
     for (r, s) in splits.iter().enumerate() {

@@ -19,10 +19,16 @@ pub struct Args {
     /// Print JSON: {"seconds", "methods": [{"name", "recall": {"1", "2", "3"}}, ...]}.
     #[arg(long)]
     json: bool,
-    /// Synthetic rooms (split 60/20/20 into train/val/test; default 60). More rooms and tuples
-    /// give the head more to learn from, at a cost in time.
+    /// Synthetic rooms (default 72: a sixth val rooms, a third test rooms, the rest train
+    /// rooms). More rooms and tuples give the head more to learn from, at a cost in time.
     #[arg(long, value_name = "N")]
     rooms: Option<usize>,
+    /// Val rooms (stage 2's progress; default a sixth of the rooms).
+    #[arg(long, value_name = "N")]
+    val_rooms: Option<usize>,
+    /// Test rooms (the table's queries and database; default a third of the rooms).
+    #[arg(long, value_name = "N")]
+    test_rooms: Option<usize>,
     /// Stage-1 epochs (default 5).
     #[arg(long, value_name = "N")]
     stage1_epochs: Option<u64>,
@@ -60,6 +66,8 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
     let mut cfg = DemoConfig::new(&out);
     cfg.seed = args.seed;
     cfg.rooms = args.rooms.unwrap_or(cfg.rooms);
+    cfg.val_rooms = args.val_rooms;
+    cfg.test_rooms = args.test_rooms;
     cfg.stage1_epochs = args.stage1_epochs.unwrap_or(cfg.stage1_epochs);
     cfg.stage2_epochs = args.stage2_epochs.unwrap_or(cfg.stage2_epochs);
     cfg.stage2_tuples = args.tuples.unwrap_or(cfg.stage2_tuples);

@@ -28,6 +28,14 @@ pub struct Args {
     /// Compute the descriptors with the whole model from these weights.
     #[arg(long, value_name = "W", conflicts_with = "descriptors")]
     weights: Option<PathBuf>,
+    /// With --weights: clouds described per device submission (the same descriptors at any
+    /// batch when the weights carry neighbour limits; memory grows with the batch).
+    #[arg(long, value_name = "B", default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
+    batch: u64,
+    /// With --weights: neighbour limits per level, e.g. 40,40,60,60,60 (default: the weights'
+    /// own, else none, and then clouds go one at a time).
+    #[arg(long, value_delimiter = ',', requires = "weights")]
+    limits: Option<Vec<usize>>,
     #[command(flatten)]
     adapter: crate::device::AdapterArgs,
     /// Print JSON: {"queries", "database", "recall": {"1", "2", "3"}} (percentages).
@@ -64,9 +72,13 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     if let Some(w) = &args.weights {
         let gpu = args.adapter.open()?;
         let weights = aegis::model::Weights::load(w)?;
-        let embedder = aegis::train::stage2::Embedder::new(&gpu, &weights, None, None)?;
+        let limits = crate::pyramid::limits_arg(args.limits.as_deref())?;
+        let embedder = aegis::train::stage2::Embedder::new(&gpu, &weights, None, limits)?;
         let dim = embedder.config().descriptor_dim;
-        let desc = describe_all(&set, dim, |c| embedder.describe(&gpu, c))?;
+        let batch = args.batch as usize;
+        let desc = aegis::eval::describe_split(&set, dim, true, batch, |c| {
+            embedder.describe_batch(&gpu, c)
+        })?;
         return report(args, "aegis", &evaluate(&set.keyframes(), &desc, dim)?);
     }
     let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
@@ -91,22 +103,15 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         (None, None, Some(_)) => (
             "handcrafted",
             HANDCRAFTED_DIM,
-            describe_all(&set, HANDCRAFTED_DIM, |c| Ok(handcrafted_descriptor(c)))?,
+            aegis::eval::describe_split_each(&set, HANDCRAFTED_DIM, true, |c| {
+                Ok(handcrafted_descriptor(c))
+            })?,
         ),
         _ => anyhow::bail!(
             "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
         ),
     };
     report(args, name, &evaluate(&set.keyframes(), &desc, dim)?)
-}
-
-/// Descriptors of every frame of the split, in frame order, with a progress bar.
-fn describe_all(
-    set: &aegis::data::scannetpr::SceneSet,
-    dim: usize,
-    describe: impl FnMut(&aegis::data::Cloud) -> aegis::Result<Vec<f32>>,
-) -> anyhow::Result<Vec<f32>> {
-    Ok(aegis::eval::describe_split(set, dim, true, describe)?)
 }
 
 fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {

@@ -12,9 +12,16 @@ pub struct Args {
     /// Output folder (the ScanNetPR root: scans/ and views/ are written inside).
     #[arg(long)]
     pub out: PathBuf,
-    /// Number of rooms (split about 60/20/20 into train/val/test).
+    /// Number of rooms (split about 60/20/20 into train/val/test, unless --val-rooms or
+    /// --test-rooms says otherwise).
     #[arg(long, default_value_t = 8)]
     pub rooms: usize,
+    /// Val rooms (default 20% of the rooms, at least one).
+    #[arg(long, value_name = "N")]
+    pub val_rooms: Option<usize>,
+    /// Test rooms (default 20% of the rooms, at least one).
+    #[arg(long, value_name = "N")]
+    pub test_rooms: Option<usize>,
     /// Scans of each train room along different trajectories (val and test rooms are scanned once).
     #[arg(long, default_value_t = 3)]
     pub scans_per_room: usize,
@@ -33,6 +40,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         scans_per_room: args.scans_per_room,
         keyframes_per_scan: args.keyframes_per_scan,
         seed: args.seed,
+        val_rooms: args.val_rooms,
+        test_rooms: args.test_rooms,
     };
     let start = Instant::now();
     eprintln!(
