@@ -180,6 +180,21 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
     let d = dir.to_str().unwrap();
     let builtin = aegis_ok(&["eval", "--data", d, "--method", "handcrafted", "--json"]);
     let builtin: serde_json::Value = serde_json::from_slice(&builtin.stdout).unwrap();
+    // Neighbour limits are for the model only.
+    let o = aegis(&[
+        "eval",
+        "--data",
+        d,
+        "--method",
+        "handcrafted",
+        "--limits",
+        "8,8,8,8,8",
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "--limits without --weights is a usage error"
+    );
 
     // The same descriptors written by "another method", rows in reverse order.
     let set = ScanNetPR::open(&dir)

@@ -34,7 +34,7 @@ pub struct Args {
     batch: u64,
     /// With --weights: neighbour limits per level, e.g. 40,40,60,60,60 (default: the weights'
     /// own, else none, and then clouds go one at a time).
-    #[arg(long, value_delimiter = ',', requires = "weights")]
+    #[arg(long, value_delimiter = ',', requires = "weights", conflicts_with_all = ["method", "descriptors"])]
     limits: Option<Vec<usize>>,
     #[command(flatten)]
     adapter: crate::device::AdapterArgs,
