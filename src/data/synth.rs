@@ -18,13 +18,14 @@
 //!   grid-subsampled at 0.04 m; a frame is kept when its world centroid or the camera moved more
 //!   than 0.7 m since the last keyframe.
 //! - Rooms are split about 60/20/20 into train/val/test, or into as many val and test rooms as
-//!   asked for (each split gets at least one room when there are 3 or more; with fewer, every room is in train and the last one is also val and
-//!   test). Train rooms are scanned `scans_per_room` times along different trajectories (with
-//!   small furniture moves and exposure changes between scans, as when a real room is rescanned);
-//!   val and test rooms are scanned once, as in ScanNet v2's benchmark test split, where the
-//!   "same scan" rule of the protocol would otherwise count revisits of the room as errors (with
-//!   two scans per val room, half the correct-looking answers would be the other scan, and the
-//!   val recall that training reports would not predict the test recall).
+//!   asked for (each split gets at least one room when there are 3 or more; with fewer, every
+//!   room is in train and the last one is also val and test). Train rooms are scanned
+//!   `scans_per_room` times along different trajectories (with small furniture moves and
+//!   exposure changes between scans, as when a real room is rescanned); val and test rooms are
+//!   scanned once, as in ScanNet v2's benchmark test split, where the "same scan" rule of the
+//!   protocol would otherwise count revisits of the room as errors (with two scans per val
+//!   room, half the correct-looking answers would be the other scan, and the val recall that
+//!   training reports would not predict the test recall).
 //! - Deterministic: one seed gives the same bytes on every machine (each scan draws from its own
 //!   forked generator, so threads do not change the output).
 
