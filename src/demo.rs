@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::data::scannetpr::{ScanNetPR, SceneSet, Split};
-use crate::data::synth::{generate, SynthConfig};
+use crate::data::synth::{generate, rooms_share, SynthConfig};
 use crate::eval::{
     describe_split, describe_split_each, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM,
 };
@@ -122,11 +122,6 @@ pub struct DemoReport {
     pub database: usize,
 }
 
-/// `rooms / parts`, rounded, at least one.
-fn share(rooms: usize, parts: usize) -> usize {
-    ((rooms + parts / 2) / parts).max(1)
-}
-
 fn say(cfg: &DemoConfig, msg: &str) {
     if cfg.progress {
         eprintln!("demo: {msg}");
@@ -150,8 +145,8 @@ fn evaluate_weights(gpu: &Gpu, set: &SceneSet, weights: &Path, progress: bool) -
 /// Run the whole demo.
 pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     let t0 = Instant::now();
-    let val_rooms = cfg.val_rooms.unwrap_or(share(cfg.rooms, 6));
-    let test_rooms = cfg.test_rooms.unwrap_or(share(cfg.rooms, 3));
+    let val_rooms = cfg.val_rooms.unwrap_or(rooms_share(cfg.rooms, 6));
+    let test_rooms = cfg.test_rooms.unwrap_or(rooms_share(cfg.rooms, 3));
     // Stage 2's tuples draw n* from a third room (SPEC.md 5).
     if cfg.rooms < val_rooms + test_rooms + 3 {
         return Err(Error::Invalid(format!(

@@ -1092,20 +1092,15 @@ fn run_job(out: &Path, cfg: &SynthConfig, root: &Rng, r: usize, k: usize) -> Res
 /// A finished scan: its job index and what it wrote.
 type JobOutput = (usize, Vec<Written>);
 
-/// The default val (and test) rooms of `rooms`: 20%, at least one.
-fn fifth_of(rooms: usize) -> usize {
-    ((rooms as f64 * 0.2).round() as usize).max(1)
+/// `rooms / parts`, rounded to the nearest, at least one: the default val and test rooms
+/// (`parts` 5 here; the demo takes other shares).
+pub fn rooms_share(rooms: usize, parts: usize) -> usize {
+    ((rooms + parts / 2) / parts.max(1)).max(1)
 }
 
 /// Which split each room goes to (train, val, test), shuffled by the seed: `val` and `test`
-/// rooms where given (checked by [`generate_with_progress`] to leave a train room), else 20%
-/// each.
-fn assign_splits(
-    rooms: usize,
-    val: Option<usize>,
-    test: Option<usize>,
-    rng: &mut Rng,
-) -> Vec<Vec<Split>> {
+/// rooms (checked by [`generate_with_progress`] to leave a train room) from 3 rooms on.
+fn assign_splits(rooms: usize, val: usize, test: usize, rng: &mut Rng) -> Vec<Vec<Split>> {
     if rooms < 3 {
         return (0..rooms)
             .map(|r| {
@@ -1117,8 +1112,7 @@ fn assign_splits(
             })
             .collect();
     }
-    let n_test = test.unwrap_or(fifth_of(rooms));
-    let n_val = val.unwrap_or(fifth_of(rooms));
+    let (n_val, n_test) = (val, test);
     let mut order: Vec<usize> = (0..rooms).collect();
     rng.shuffle(&mut order);
     let mut out = vec![Vec::new(); rooms];
@@ -1156,26 +1150,18 @@ pub fn generate_with_progress(
                 .into(),
         ));
     }
-    if cfg.val_rooms.is_some() || cfg.test_rooms.is_some() {
-        let fifth = fifth_of(cfg.rooms);
-        let (val, test) = (
-            cfg.val_rooms.unwrap_or(fifth),
-            cfg.test_rooms.unwrap_or(fifth),
-        );
-        if val == 0 || test == 0 || val + test >= cfg.rooms {
-            return Err(Error::Invalid(format!(
-                "synth: {} rooms cannot hold {} val rooms, {} test rooms and a train room",
-                cfg.rooms, val, test
-            )));
-        }
+    let val = cfg.val_rooms.unwrap_or(rooms_share(cfg.rooms, 5));
+    let test = cfg.test_rooms.unwrap_or(rooms_share(cfg.rooms, 5));
+    // Tiny sets of default sizes put their last room in every split (assign_splits).
+    let asked = cfg.val_rooms.is_some() || cfg.test_rooms.is_some();
+    if asked && (val == 0 || test == 0 || val + test >= cfg.rooms) {
+        return Err(Error::Invalid(format!(
+            "synth: {} rooms cannot hold {} val rooms, {} test rooms and a train room",
+            cfg.rooms, val, test
+        )));
     }
     let root_rng = Rng::new(cfg.seed);
-    let splits = assign_splits(
-        cfg.rooms,
-        cfg.val_rooms,
-        cfg.test_rooms,
-        &mut root_rng.fork(u64::MAX),
-    );
+    let splits = assign_splits(cfg.rooms, val, test, &mut root_rng.fork(u64::MAX));
     // Jobs: (room, scan, splits the scan is listed in).
     let mut jobs: Vec<(usize, usize, Vec<Split>)> = Vec::new();
     for (r, s) in splits.iter().enumerate() {
