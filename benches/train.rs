@@ -50,8 +50,7 @@ fn setup(gpu: &Gpu, preset: Preset, attention: bool, rows: [usize; 3]) -> Setup 
 
 fn step(gpu: &Gpu, s: &mut Setup, k: u64) -> f32 {
     let adam = AdamConfig::new(1e-4, 1e-3);
-    let seeds = std::array::from_fn(|i| i as u32 + 7);
-    train_step(gpu, &s.head, &mut s.params, &s.taps, &seeds, (k, &adam)).unwrap()
+    train_step(gpu, &s.head, &mut s.params, &s.taps, 7, (k, &adam)).unwrap()
 }
 
 fn bench(c: &mut Criterion) {

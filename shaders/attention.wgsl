@@ -25,8 +25,10 @@ struct Params {
     // 1 / sqrt(head width)
     scale: f32,
     keep_scale: f32,
-    _pad0: u32,
-    _pad1: u32,
+    // softmax_rows / softmax_bwd: the logsumexp and D of (head h, segment row q) are at
+    // h * lse_stride + lse_off + q (the segment's first row in the batch of N rows)
+    lse_stride: u32,
+    lse_off: u32,
 }
 
 const WG: u32 = 64u;
@@ -64,9 +66,10 @@ fn drop_scale(h: u32, i: u32, j: u32) -> f32 {
 }
 
 // One invocation turns one score row of the block (raw Q_i . K_j; row t = h * rows + i of the
-// [heads * rows, N] block in dst, rows u4 apart) into attention weights times the dropout mask, and stores the
-// row's logsumexp of the scaled scores in out[h * N + row0 + i]. Two passes: an online max and
-// sum, then the write.
+// [heads * rows, N] block in dst, rows u4 apart, N the segment's keys) into attention weights
+// times the dropout mask, and stores the row's logsumexp of the scaled scores at lse_at(h, q),
+// q = row0 + i the query's row within its segment. Two passes: an online max and sum, then the
+// write.
 @compute @workgroup_size(WG)
 fn softmax_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let t = linear_id(gid, nwg);
@@ -95,7 +98,11 @@ fn softmax_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
         let p = exp(dst[base + j] * params.scale - m) * inv;
         dst[base + j] = p * drop_scale(h, q, j);
     }
-    out[h * n + q] = m + log(l);
+    out[lse_at(h, q)] = m + log(l);
+}
+
+fn lse_at(h: u32, q: u32) -> u32 {
+    return h * params.lse_stride + params.lse_off + q;
 }
 
 // One invocation per (token i, head h): dst[h * N + i] = sum_c dO[i, h hd + c] O[i, h hd + c],
@@ -121,8 +128,7 @@ fn delta_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 
 // One invocation per (head h, query row i) of a block, row t = h * rows + i: with the
 // recomputed raw scores s in dst and dA' = dO_i . V_j in out, both [heads * rows, N] with rows
-// u4 apart, logsumexp
-// in src and D in aux (both [heads, N]), for every key j:
+// u4 apart, logsumexp in src and D in aux (both at lse_at), for every key j:
 //   p = exp(s scale - lse_i), m = dropout scale,
 //   dst <- p m                       (the weights the forward applied, for dV = (P m)^T dO),
 //   out <- scale p (m dA' - D_i)     (dS of the raw scores, for dQ = dS K and dK = dS^T Q).
@@ -137,8 +143,8 @@ fn softmax_bwd(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     }
     let h = t / rows;
     let q = params.u2 + t % rows;
-    let lse = src[h * n + q];
-    let delta = aux[h * n + q];
+    let lse = src[lse_at(h, q)];
+    let delta = aux[lse_at(h, q)];
     let base = t * params.u4;
     for (var j = 0u; j < n; j++) {
         let p = exp(dst[base + j] * params.scale - lse);

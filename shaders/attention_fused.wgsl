@@ -8,6 +8,14 @@
 // is the head, so all lanes of a subgroup work on one head; each invocation owns one query row
 // (forward, dQ) or one key row (dK, dV).
 //
+// Segments: the N rows are several clouds stacked, and a row attends only to the rows of its
+// own segment. Workgroup x is entry x of the host's table `segs` (4 u32 each: the segment's
+// first row, its length, the entry's first row within it, the segment's index), so a workgroup
+// never straddles two segments and every row walks its own segment's keys from its first one,
+// exactly as a lone cloud does: a cloud's result does not depend on its batch-mates. Rows and
+// keys are numbered within their segment for the dropout hash, whose seed is the call's seed
+// xor (segment index x 0x9e3779b9), so a segment-0 mask is a lone cloud's.
+//
 // Why it is fast on llvmpipe (SPEC.md section 9): a storage load costs one lane and one
 // component at a time, even when all lanes read the same address. So the rows every lane needs
 // are loaded 8 at a time, one DIFFERENT row per lane, and travel to the other lanes by
@@ -23,7 +31,7 @@
 // and the host mask (ops::attention::AttnDropout) agree bit for bit on which weights drop.
 
 struct Params {
-    // tokens N
+    // tokens N (all segments)
     n: u32,
     // model width d = heads * HD
     d: u32,
@@ -52,9 +60,28 @@ override HD: u32 = 16u;
 // Logsumexp [heads, N]: written by the forward, read by the backward.
 @group(0) @binding(2) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(3) var<storage, read> qkv: array<f32>;
+// The workgroup table: (first row, length, first row of the entry within it, index) per entry.
+@group(0) @binding(4) var<storage, read> segs: array<u32>;
 // Backward only: dO [N, d] and D [heads, N].
-@group(0) @binding(4) var<storage, read> dheads: array<f32>;
-@group(0) @binding(5) var<storage, read> delta: array<f32>;
+@group(0) @binding(5) var<storage, read> dheads: array<f32>;
+@group(0) @binding(6) var<storage, read> delta: array<f32>;
+
+// The segment workgroup x works in.
+struct Seg {
+    // first row (global)
+    start: u32,
+    // rows
+    n: u32,
+    // this invocation's row within the segment (may be >= n: a padding lane)
+    i: u32,
+    // hash seed of the segment
+    seed: u32,
+}
+
+fn segment(x: u32, li: u32) -> Seg {
+    let e = 4u * x;
+    return Seg(segs[e], segs[e + 1u], segs[e + 2u] + li, params.seed ^ (segs[e + 3u] * 0x9e3779b9u));
+}
 
 // "lowbias32" integer mixer (Wellons), as in attention.wgsl.
 fn mix32(v: u32) -> u32 {
@@ -67,9 +94,9 @@ fn mix32(v: u32) -> u32 {
     return x;
 }
 
-// The part of the dropout hash that depends on (head, query row) only.
-fn row_key(h: u32, i: u32) -> u32 {
-    return mix32(i ^ mix32(h ^ mix32(params.seed)));
+// The part of the dropout hash that depends on (segment seed, head, query row) only.
+fn row_key(seed: u32, h: u32, i: u32) -> u32 {
+    return mix32(i ^ mix32(h ^ mix32(seed)));
 }
 
 // Dropout scale of weight (h, i, j) given row_key(h, i): 0 or keep_scale, 1 when off.
@@ -110,19 +137,20 @@ fn attend_fused(
     @builtin(local_invocation_index) li: u32,
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
-    let n = params.n;
+    let sg = segment(wid.x, li);
+    let n = sg.n;
     let h = wid.y;
-    let i = wid.x * WG + li;
+    let i = sg.i;
     // Rows past the end still load (a valid row) and shuffle with their subgroup.
     let row = min(i, n - 1u);
-    let q = head_row(row, 0u, h, params.scale);
-    let key = row_key(h, row);
+    let q = head_row(sg.start + row, 0u, h, params.scale);
+    let key = row_key(sg.seed, h, row);
     var acc: array<f32, MAX_HD>;
     var m = -3.0e38;
     var l = 0.0;
     for (var j0 = 0u; j0 < n; j0 += LANES) {
         // This lane loads key row j0 + lane; the subgroup then has 8 keys.
-        let mine = min(j0 + lane, n - 1u);
+        let mine = sg.start + min(j0 + lane, n - 1u);
         let k = head_row(mine, 1u, h, 1.0);
         let v = head_row(mine, 2u, h, 1.0);
         var s: array<f32, LANES>;
@@ -151,11 +179,12 @@ fn attend_fused(
         m = cm;
     }
     if i < n {
+        let g = sg.start + i;
         let inv = 1.0 / l;
         for (var c = 0u; c < HD; c++) {
-            outp[i * params.d + h * HD + c] = acc[c] * inv;
+            outp[g * params.d + h * HD + c] = acc[c] * inv;
         }
-        lse[h * n + i] = m + log(l);
+        lse[h * params.n + g] = m + log(l);
     }
 }
 
@@ -166,18 +195,19 @@ fn attend_fused_dq(
     @builtin(local_invocation_index) li: u32,
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
-    let n = params.n;
+    let sg = segment(wid.x, li);
+    let n = sg.n;
     let h = wid.y;
-    let i = wid.x * WG + li;
-    let row = min(i, n - 1u);
+    let i = sg.i;
+    let row = sg.start + min(i, n - 1u);
     let q = head_row(row, 0u, h, params.scale);
     let dout = dout_row(row, h);
-    let lse_i = lse[h * n + row];
-    let d_i = delta[h * n + row];
-    let key = row_key(h, row);
+    let lse_i = lse[h * params.n + row];
+    let d_i = delta[h * params.n + row];
+    let key = row_key(sg.seed, h, row - sg.start);
     var dq: array<f32, MAX_HD>;
     for (var j0 = 0u; j0 < n; j0 += LANES) {
-        let mine = min(j0 + lane, n - 1u);
+        let mine = sg.start + min(j0 + lane, n - 1u);
         let k = head_row(mine, 1u, h, 1.0);
         let v = head_row(mine, 2u, h, 1.0);
         for (var t = 0u; t < LANES; t++) {
@@ -199,7 +229,7 @@ fn attend_fused_dq(
     }
     if i < n {
         for (var c = 0u; c < HD; c++) {
-            outp[at(i, 0u, h) + c] = dq[c];
+            outp[at(sg.start + i, 0u, h) + c] = dq[c];
         }
     }
 }
@@ -212,22 +242,24 @@ fn attend_fused_dkv(
     @builtin(local_invocation_index) li: u32,
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
-    let n = params.n;
+    let sg = segment(wid.x, li);
+    let n = sg.n;
     let h = wid.y;
-    let j = wid.x * WG + li;
+    let j = sg.i;
     let col = min(j, n - 1u);
-    let k = head_row(col, 1u, h, 1.0);
-    let v = head_row(col, 2u, h, 1.0);
+    let k = head_row(sg.start + col, 1u, h, 1.0);
+    let v = head_row(sg.start + col, 2u, h, 1.0);
     var dk: array<f32, MAX_HD>;
     var dv: array<f32, MAX_HD>;
     for (var i0 = 0u; i0 < n; i0 += LANES) {
         // This lane loads query row i0 + lane with its dO, lse, D and hash key.
-        let mine = min(i0 + lane, n - 1u);
+        let local = min(i0 + lane, n - 1u);
+        let mine = sg.start + local;
         let q = head_row(mine, 0u, h, 1.0);
         let dout = dout_row(mine, h);
-        let lse_m = lse[h * n + mine];
-        let d_m = delta[h * n + mine];
-        let key_m = row_key(h, mine);
+        let lse_m = lse[h * params.n + mine];
+        let d_m = delta[h * params.n + mine];
+        let key_m = row_key(sg.seed, h, local);
         for (var t = 0u; t < LANES; t++) {
             var qt: array<f32, MAX_HD>;
             var ot: array<f32, MAX_HD>;
@@ -251,9 +283,10 @@ fn attend_fused_dkv(
         }
     }
     if j < n {
+        let g = sg.start + j;
         for (var c = 0u; c < HD; c++) {
-            outp[at(j, 1u, h) + c] = dk[c];
-            outp[at(j, 2u, h) + c] = dv[c];
+            outp[at(g, 1u, h) + c] = dk[c];
+            outp[at(g, 2u, h) + c] = dv[c];
         }
     }
 }

@@ -2,7 +2,8 @@
 //! output and every gradient (dX, in_proj weight and bias, out_proj weight and bias) at awkward
 //! token counts and widths, several query blocks with a ragged last one, the streaming path at
 //! 2,000 tokens, the attention-weight dropout mask shared with the host, every matrix-product
-//! kernel, accumulation and bit-exact reproducibility. Outputs are poisoned with NaN first.
+//! kernel, accumulation, bit-exact reproducibility, and stacked clouds (segments) against each
+//! cloud alone. Outputs are poisoned with NaN first.
 
 mod common;
 
@@ -347,4 +348,100 @@ fn bad_shapes_and_dropout_are_errors() {
     };
     assert!(mha::mha_forward(&mut r, &w, &x, &y, &bad).is_err());
     assert!(mha::mha_forward(&mut r, &w, &x, &y, &opts).is_ok());
+}
+
+/// Stacked clouds (`mha_forward_segments`): each segment attends only to itself and matches
+/// the reference of that segment alone (its dropout mask from `for_segment`), its forward
+/// rows are bit for bit those of the segment run alone (segment 0 with the call's own
+/// dropout), and the weight gradients are the sums over the segments. Segments of 1, 7, 64,
+/// 65 and 9 rows straddle the fused kernel's 64-row workgroups and the blocked kernel's
+/// query blocks.
+#[test]
+fn stacked_segments_attend_only_within_themselves() {
+    let gpu = common::gpu();
+    let segments = [1usize, 7, 64, 65, 9];
+    let total: usize = segments.iter().sum();
+    for (d, kernel, drop) in [
+        (12, AttnKernel::Blocked, None),
+        (12, AttnKernel::Fused, None),
+        (32, AttnKernel::Blocked, Some(0.25)),
+        (16, AttnKernel::Fused, Some(0.25)),
+    ] {
+        if !kernel.available(&gpu, d / HEADS) {
+            continue;
+        }
+        let dropout = drop.map(|p| AttnDropout { p, seed: 77 });
+        let opts = MhaOptions {
+            dropout,
+            block_rows: Some(10),
+            kernel: Some(kernel),
+            ..MhaOptions::default()
+        };
+        let case = Case::new(91, total, d, None);
+        let w = MhaWeights::upload(&gpu, &case.w).unwrap();
+        let x = gpu.upload(&f32s(&case.x), &[total, d]).unwrap();
+        let dy = gpu.upload(&f32s(&case.dy), &[total, d]).unwrap();
+        let g = MhaWeights::zeros(&gpu, d, HEADS).unwrap();
+        let dx = gpu.empty(&[total, d], DType::F32).unwrap();
+        let mut r = gpu.recorder("mha segments");
+        let y = poisoned(&gpu, &mut r, &[total, d]);
+        let cache = mha::mha_forward_segments(&mut r, &w, &x, &segments, &y, &opts).unwrap();
+        let grads = MhaGradients {
+            dx: Some(&dx),
+            weights: &g,
+            accumulate: false,
+        };
+        mha::mha_backward_segments(&mut r, &w, &x, &segments, &cache, &dy, &grads, &opts).unwrap();
+        r.submit().unwrap();
+        let got_y = gpu.read::<f32>(&y).unwrap();
+        let got_dx = gpu.read::<f32>(&dx).unwrap();
+        let mut got_g = g.download(&gpu).unwrap();
+        let mut want_g = reference::MhaWeights::zeros(d, HEADS);
+        let mut start = 0;
+        for (s, &n) in segments.iter().enumerate() {
+            let rows = start * d..(start + n) * d;
+            let xs = &case.x[rows.clone()];
+            let mask = dropout.map(|p| p.for_segment(s).mask(HEADS, n));
+            let (ys, c) = reference::mha_fwd(&case.w, xs, n, mask.as_deref());
+            let (dxs, mut gs) =
+                reference::mha_bwd(&case.w, xs, n, mask.as_deref(), &c, &case.dy[rows.clone()]);
+            let label = format!("segment {s} of {segments:?}, d {d}, {kernel:?}, {drop:?}");
+            common::assert_close(&got_y[rows.clone()], &f32s(&ys), REL, ABS, &label);
+            common::assert_close(&got_dx[rows.clone()], &f32s(&dxs), REL, ABS, &label);
+            for ((_, acc), (_, t)) in want_g.tensors_mut().into_iter().zip(gs.tensors_mut()) {
+                for (a, v) in acc.iter_mut().zip(t) {
+                    *a += *v;
+                }
+            }
+            // The segment alone, with the dropout segment s uses.
+            let alone_opts = MhaOptions {
+                dropout: dropout.map(|p| p.for_segment(s)),
+                ..opts
+            };
+            let xa = gpu.upload(&f32s(xs), &[n, d]).unwrap();
+            let mut r = gpu.recorder("mha alone");
+            let ya = gpu.empty(&[n, d], DType::F32).unwrap();
+            mha::mha_forward(&mut r, &w, &xa, &ya, &alone_opts).unwrap();
+            r.submit().unwrap();
+            assert_eq!(
+                gpu.read::<f32>(&ya).unwrap(),
+                got_y[rows].to_vec(),
+                "{label}: alone"
+            );
+            start += n;
+        }
+        for ((name, want), (_, got)) in want_g.tensors_mut().into_iter().zip(got_g.tensors_mut()) {
+            let label = format!("{name} over {segments:?}, d {d}, {kernel:?}, {drop:?}");
+            common::assert_close(&f32s(got), &f32s(want), REL, ABS, &label);
+        }
+    }
+    let case = Case::new(3, 10, 12, None);
+    let w = MhaWeights::upload(&gpu, &case.w).unwrap();
+    let x = gpu.upload(&f32s(&case.x), &[10, 12]).unwrap();
+    let y = gpu.empty(&[10, 12], DType::F32).unwrap();
+    let mut r = gpu.recorder("mha bad segments");
+    for bad in [&[4usize, 5][..], &[10, 0], &[]] {
+        let opts = MhaOptions::default();
+        assert!(mha::mha_forward_segments(&mut r, &w, &x, bad, &y, &opts).is_err());
+    }
 }

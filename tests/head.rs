@@ -2,8 +2,8 @@
 //! f64 CPU references (`cpu::attention` blocks, `cpu::netvlad`, `cpu::linear`): the descriptor
 //! and every weight gradient, for the `tiny` preset on random taps of awkward token counts,
 //! with attention (dropout off and on, the masks rebuilt on the host from the same seeds) and
-//! without; then determinism (bit-identical reruns), accumulation of the backward and the
-//! effect of the dropout seed.
+//! without; then determinism (bit-identical reruns), accumulation of the backward, the effect
+//! of the dropout seed, and a batch of clouds against each cloud alone.
 
 mod common;
 
@@ -401,4 +401,127 @@ fn head_is_deterministic_and_accumulates() {
         (norm - 1.0).abs() < 1e-4,
         "descriptor is L2-normalised: {norm}"
     );
+}
+
+/// Random taps of `rows` tokens (ReLU-like, as the encoder's).
+fn taps_of(cfg: &ModelConfig, rows: [usize; 3], seed: u64) -> [Vec<f32>; 3] {
+    let mut rng = Rng::new(seed);
+    let widths = cfg.tap_widths();
+    std::array::from_fn(|i| {
+        (0..rows[i] * widths[i])
+            .map(|_| (2.0 * rng.f32() - 1.0).max(0.0))
+            .collect()
+    })
+}
+
+/// Descriptors and gradients of `clouds` (taps and rows) through `forward_batch` with one
+/// upstream row per cloud.
+fn batch_run(
+    gpu: &Gpu,
+    cfg: &ModelConfig,
+    w: &Weights,
+    clouds: &[([Vec<f32>; 3], [usize; 3])],
+    dy: &[f32],
+) -> Got {
+    let head = Head::new(cfg).unwrap();
+    let params = DeviceParams::upload(gpu, w, &head.keys()).unwrap();
+    let widths = cfg.tap_widths();
+    let rows: Vec<[usize; 3]> = clouds.iter().map(|c| c.1).collect();
+    let taps: Vec<Tensor> = (0..3)
+        .map(|i| {
+            let data: Vec<f32> = clouds.iter().flat_map(|c| c.0[i].clone()).collect();
+            let n = rows.iter().map(|r| r[i]).sum();
+            gpu.upload(&data, &[n, widths[i]]).unwrap()
+        })
+        .collect();
+    let dy_t = gpu.upload(dy, &[clouds.len(), cfg.descriptor_dim]).unwrap();
+    let mut r = gpu.recorder("head batch test");
+    params.zero_grads(&mut r).unwrap();
+    let fwd = head
+        .forward_batch(
+            &mut r,
+            &params,
+            [&taps[0], &taps[1], &taps[2]],
+            &rows,
+            Mode::Eval,
+        )
+        .unwrap();
+    head.backward(&mut r, &params, &fwd, &dy_t).unwrap();
+    r.submit().unwrap();
+    let grads = params
+        .names()
+        .iter()
+        .map(|n| (n.clone(), gpu.read::<f32>(params.grad(n).unwrap()).unwrap()))
+        .collect();
+    Got {
+        descriptor: gpu.read(&fwd.descriptor).unwrap(),
+        grads,
+    }
+}
+
+/// A batch of clouds through the head at once: in inference each descriptor is bit for bit
+/// the cloud's alone, and the gradients of one backward are the sums of the clouds' own, for
+/// both variants. The clouds' token counts differ (one has a single F5 token), so the tap
+/// segments, the regrouping before the layer and NetVLAD's segments are all exercised.
+#[test]
+fn a_batch_of_clouds_matches_each_cloud_alone() {
+    let gpu = common::gpu();
+    let shapes = [[37usize, 13, 5], [8, 3, 1], [70, 20, 9]];
+    for attention in [true, false] {
+        let cfg = ModelConfig::new(Preset::Tiny).with_attention(attention);
+        let w = weights(&cfg, 21);
+        let o = cfg.descriptor_dim;
+        let clouds: Vec<([Vec<f32>; 3], [usize; 3])> = shapes
+            .iter()
+            .enumerate()
+            .map(|(b, &rows)| (taps_of(&cfg, rows, 30 + b as u64), rows))
+            .collect();
+        let mut rng = Rng::new(40);
+        let dy: Vec<f32> = (0..shapes.len() * o)
+            .map(|_| 2.0 * rng.f32() - 1.0)
+            .collect();
+        let batch = batch_run(&gpu, &cfg, &w, &clouds, &dy);
+        let mut sums: BTreeMap<String, Vec<f32>> = BTreeMap::new();
+        for (b, cloud) in clouds.iter().enumerate() {
+            let alone = batch_run(&gpu, &cfg, &w, &clouds[b..=b], &dy[b * o..(b + 1) * o]);
+            assert_eq!(
+                batch.descriptor[b * o..(b + 1) * o],
+                alone.descriptor[..],
+                "attention {attention}: cloud {b} ({:?}) in the batch and alone",
+                cloud.1
+            );
+            for (name, g) in alone.grads {
+                let acc = sums.entry(name).or_insert_with(|| vec![0.0; g.len()]);
+                acc.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
+            }
+        }
+        for (name, want) in &sums {
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            common::assert_close(
+                &batch.grads[name],
+                want,
+                1e-3,
+                1e-5_f32.max(1e-4 * scale),
+                &format!("attention {attention}: d {name} of the batch"),
+            );
+        }
+    }
+    // Rows that do not add up to the taps, or a cloud without rows in a tap, are errors.
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let head = Head::new(&cfg).unwrap();
+    let params = DeviceParams::upload(&gpu, &weights(&cfg, 1), &head.keys()).unwrap();
+    let widths = cfg.tap_widths();
+    let taps: Vec<Tensor> = (0..3)
+        .map(|i| gpu.zeros(&[6, widths[i]], aegis::gpu::DType::F32).unwrap())
+        .collect();
+    let t = [&taps[0], &taps[1], &taps[2]];
+    let mut r = gpu.recorder("head batch errors");
+    for bad in [&[[3usize, 3, 3], [3, 3, 2]][..], &[[6, 6, 0]], &[]] {
+        assert!(head
+            .forward_batch(&mut r, &params, t, bad, Mode::Eval)
+            .is_err());
+    }
+    assert!(head
+        .forward_batch(&mut r, &params, t, &[[2, 3, 1], [4, 3, 5]], Mode::Eval)
+        .is_ok());
 }

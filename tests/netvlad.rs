@@ -1,7 +1,8 @@
 //! NetVLAD on the GPU against the f64 reference of `cpu::netvlad`: the descriptor and every
 //! gradient (dx, cluster centres, FC1 weight and bias, FC2 weight and bias) at awkward token
 //! counts, widths and cluster counts, the paper's 1024 x 64 -> 256 layer (the 64 MB FC2), both
-//! portable and subgroup matrix kernels, a clamped (all-zero) cluster column, and accumulation.
+//! portable and subgroup matrix kernels, a clamped (all-zero) cluster column, accumulation, and
+//! stacked clouds (segments) against each cloud alone.
 //! Outputs are poisoned with NaN first.
 
 mod common;
@@ -214,4 +215,78 @@ fn wrong_shapes_are_errors() {
     let short = gpu.zeros(&[4], DType::F32).unwrap();
     assert!(vlad::netvlad_forward(&mut r, &w, &x, &short, None).is_err());
     assert!(vlad::netvlad_forward(&mut r, &w, &x, &y, None).is_ok());
+}
+
+/// Stacked clouds (`netvlad_forward_segments`): one descriptor per segment, each matching the
+/// reference of that segment alone and bit for bit the GPU's descriptor of it alone; dx per
+/// segment and the weight gradients summed over the segments, from one gradient per cloud.
+/// Segments of 1, 40, 7 and 130 rows, at the tiny head's sizes and a wider one.
+#[test]
+fn stacked_clouds_give_each_its_own_descriptor() {
+    let gpu = common::gpu();
+    let segments = [1usize, 40, 7, 130];
+    let total: usize = segments.iter().sum();
+    for (seed, dims @ (d, k, o)) in [(5u64, (128usize, 8usize, 32usize)), (6, (12, 64, 7))] {
+        let case = Case::new(seed, total, dims);
+        let b = segments.len();
+        let mut rng = Rng::new(seed + 100);
+        let dy_all = uniform64(&mut rng, b * o, 1.0);
+        let wt = NetVladWeights::upload(&gpu, &case.w).unwrap();
+        let g = NetVladWeights::zeros(&gpu, d, k, o).unwrap();
+        let x = gpu.upload(&f32s(&case.x), &[total, d]).unwrap();
+        let dy = gpu.upload(&f32s(&dy_all), &[b, o]).unwrap();
+        let y = gpu.empty(&[b, o], DType::F32).unwrap();
+        let dx = gpu.empty(&[total, d], DType::F32).unwrap();
+        let mut r = gpu.recorder("netvlad segments");
+        for t in [&y, &dx] {
+            elementwise::fill(&mut r, t, f32::NAN).unwrap();
+        }
+        let cache = vlad::netvlad_forward_segments(&mut r, &wt, &x, &segments, &y, None).unwrap();
+        let grads = NetVladGradients {
+            dx: Some(&dx),
+            weights: &g,
+            accumulate: false,
+        };
+        vlad::netvlad_backward(&mut r, &wt, &x, &cache, &dy, &grads, None).unwrap();
+        r.submit().unwrap();
+        let got_y = gpu.read::<f32>(&y).unwrap();
+        let got_dx = gpu.read::<f32>(&dx).unwrap();
+        let mut got_g = g.download(&gpu).unwrap();
+        let mut want_g = reference::NetVladWeights::zeros(d, k, o);
+        let mut start = 0;
+        for (s, &n) in segments.iter().enumerate() {
+            let label = format!("segment {s} ({n} rows) of D={d} K={k} O={o}");
+            let xs = &case.x[start * d..(start + n) * d];
+            let (ys, c) = reference::netvlad_fwd(&case.w, xs, n);
+            let (dxs, mut gs) =
+                reference::netvlad_bwd(&case.w, xs, n, &c, &dy_all[s * o..(s + 1) * o]);
+            let mine = &got_y[s * o..(s + 1) * o];
+            common::assert_close(mine, &f32s(&ys), REL, ABS, &label);
+            let dx_rows = &got_dx[start * d..(start + n) * d];
+            common::assert_close(dx_rows, &f32s(&dxs), REL, ABS, &label);
+            for ((_, acc), (_, t)) in want_g.tensors_mut().into_iter().zip(gs.tensors_mut()) {
+                for (a, v) in acc.iter_mut().zip(t.iter()) {
+                    *a += *v;
+                }
+            }
+            let xa = gpu.upload(&f32s(xs), &[n, d]).unwrap();
+            let ya = gpu.empty(&[o], DType::F32).unwrap();
+            let mut r = gpu.recorder("netvlad alone");
+            vlad::netvlad_forward(&mut r, &wt, &xa, &ya, None).unwrap();
+            r.submit().unwrap();
+            assert_eq!(gpu.read::<f32>(&ya).unwrap(), mine, "{label}: alone");
+            start += n;
+        }
+        for ((name, want), (_, got)) in want_g.tensors_mut().into_iter().zip(got_g.tensors_mut()) {
+            let label = format!("{name} summed over {segments:?}, D={d} K={k} O={o}");
+            common::assert_close(&f32s(got), &f32s(want), REL, ABS, &label);
+        }
+    }
+    let w = NetVladWeights::zeros(&gpu, 8, 4, 5).unwrap();
+    let x = gpu.zeros(&[6, 8], DType::F32).unwrap();
+    let y = gpu.zeros(&[2, 5], DType::F32).unwrap();
+    let mut r = gpu.recorder("netvlad bad segments");
+    assert!(vlad::netvlad_forward_segments(&mut r, &w, &x, &[2, 3], &y, None).is_err());
+    assert!(vlad::netvlad_forward_segments(&mut r, &w, &x, &[3, 3, 0], &y, None).is_err());
+    assert!(vlad::netvlad_forward_segments(&mut r, &w, &x, &[3, 3], &y, None).is_ok());
 }

@@ -255,8 +255,7 @@ fn the_training_step_fits_a_fixed_tuple() {
     let adam = AdamConfig::new(1e-3, 1e-3);
     let losses: Vec<f32> = (1..=12u64)
         .map(|step| {
-            let seeds = std::array::from_fn(|slot| (step * 16) as u32 + slot as u32);
-            train_step(&gpu, &head, &mut params, &taps, &seeds, (step, &adam)).unwrap()
+            train_step(&gpu, &head, &mut params, &taps, step as u32, (step, &adam)).unwrap()
         })
         .collect();
     // Margins 0.5 + 0.2: the untrained head's descriptors are close together.
@@ -266,12 +265,13 @@ fn the_training_step_fits_a_fixed_tuple() {
 }
 
 /// A step over tuples that share clouds follows their mean loss: its gradients are the mean of
-/// the gradients of the same tuples stepped alone (each cloud with the same dropout seed), and
-/// its loss the mean of theirs.
+/// the gradients of the same tuples stepped alone, and its loss the mean of theirs. Dropout is
+/// off here (p = 0 in training mode), since a cloud's masks depend on its place in the batch.
 #[test]
 fn a_shared_batch_steps_on_the_mean_of_its_tuples() {
     let gpu = common::gpu();
-    let cfg = ModelConfig::new(Preset::Tiny);
+    let mut cfg = ModelConfig::new(Preset::Tiny);
+    cfg.dropout = 0.0;
     let head = Head::new(&cfg).unwrap();
     let weights = init_weights(&head_keys(&cfg), 0);
     let widths = cfg.tap_widths();
@@ -291,7 +291,6 @@ fn a_shared_batch_steps_on_the_mean_of_its_tuples() {
         [0, 1, 2, 3, 4, 5, 6, 7, 8, 9],
         [10, 11, 12, 3, 4, 5, 6, 7, 8, 13],
     ];
-    let seeds: Vec<u32> = (0..clouds as u32).map(|c| 1000 + 7 * c).collect();
     let adam = AdamConfig::new(1e-3, 0.0);
     let upload = || DeviceParams::upload(&gpu, &weights, &head.keys()).unwrap();
     let grads = |p: &DeviceParams| -> Vec<Vec<f32>> {
@@ -303,14 +302,13 @@ fn a_shared_batch_steps_on_the_mean_of_its_tuples() {
     };
     let mut shared = upload();
     let step = (1, &adam);
-    let loss = train_step_shared(&gpu, &head, &mut shared, &taps, &seeds, &tuples, step).unwrap();
+    let loss = train_step_shared(&gpu, &head, &mut shared, &taps, 1000, &tuples, step).unwrap();
     let mut alone_losses = Vec::new();
     let mut mean: Vec<Vec<f32>> = Vec::new();
     for t in &tuples {
         let mut p = upload();
         let tt: Vec<[Tensor; 3]> = t.iter().map(|&c| taps[c].clone()).collect();
-        let s: [u32; TUPLE] = t.map(|c| seeds[c]);
-        alone_losses.push(train_step(&gpu, &head, &mut p, &tt, &s, step).unwrap());
+        alone_losses.push(train_step(&gpu, &head, &mut p, &tt, 1007, step).unwrap());
         let g = grads(&p);
         if mean.is_empty() {
             mean = g.iter().map(|v| vec![0.0; v.len()]).collect();
@@ -349,7 +347,7 @@ fn a_shared_batch_steps_on_the_mean_of_its_tuples() {
     // A tuple naming a cloud outside the batch is an error.
     let bad = [[0, 1, 2, 3, 4, 5, 6, 7, 8, 14]];
     let mut p = upload();
-    assert!(train_step_shared(&gpu, &head, &mut p, &taps, &seeds, &bad, step).is_err());
+    assert!(train_step_shared(&gpu, &head, &mut p, &taps, 1000, &bad, step).is_err());
 }
 
 /// `netvlad_kmeans`: a fresh head's NetVLAD starts at k-means centres of its own tokens with the

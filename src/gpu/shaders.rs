@@ -47,6 +47,8 @@ pub enum Shader {
     AttentionFused,
     /// NetVLAD: assignment softmax, residual and L2 normalisations, the split-k FC2 product.
     NetVlad,
+    /// NetVLAD's per-cloud steps over stacked clouds: aggregation, the token backward products.
+    NetVladSegments,
     /// Lazy quadruplet loss of one tuple and its gradient.
     Quadruplet,
 }
@@ -115,6 +117,7 @@ shader_table! {
     Attention => "attention.wgsl", PLAIN;
     AttentionFused => "attention_fused.wgsl", Needs { subgroups: true, ..PLAIN };
     NetVlad => "netvlad.wgsl", PLAIN;
+    NetVladSegments => "netvlad_segments.wgsl", PLAIN;
     Quadruplet => "quadruplet.wgsl", PLAIN;
 }
 

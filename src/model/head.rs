@@ -1,5 +1,6 @@
 //! The attention-guided embedding head (SPEC.md 4, KEYS.md 2) on the device, forward and
-//! backward, for one cloud at a time (unbatched, tokens = points).
+//! backward, for one cloud (tokens = points) or a batch of clouds stacked along the tokens
+//! ([`Head::forward_batch`]).
 //!
 //! With attention (TransPRNet): each tap `F2`, `F4`, `F5` (`[N_i, d_i]`) goes through its own
 //! post-norm block `x = LN(x + Drop(MHA(x)))`, `y = LN(Drop(Linear(Drop(ReLU(Linear(x))))))`
@@ -20,17 +21,28 @@
 //! Dropout (training only): every dropout site draws its mask from a counter-based hash seeded
 //! by [`dropout_seeds`] of the step's seed and the block, so the backward regenerates the masks
 //! and a CPU reference can rebuild them.
+//!
+//! Batches: every step of the head but attention and NetVLAD's aggregation is row by row, so
+//! a batch stacks each tap of all its clouds (`[sum_b N_i,b, d_i]`) and runs each kernel once
+//! for all of them; attention and NetVLAD take the clouds' row counts as segments and never
+//! mix clouds. Before the transformer layer the taps are regrouped cloud by cloud (one row
+//! gather, `[F2_b; F4_b; F5_b]` for each cloud `b`), and the backward gathers the gradient back.
+//! A step then costs the same few hundred dispatches for one cloud or sixty, which is what
+//! pays on lavapipe, where a dispatch costs about as much as the tiny head's work on a cloud.
+//! In inference each cloud's descriptor is bit for bit the one it gets alone; in training the
+//! dropout masks of a cloud depend on its place in the batch.
 
 use crate::gpu::{DType, Recorder, Tensor};
 use crate::model::{head_keys, DeviceParams, KeySpec, ModelConfig};
 use crate::ops::activation::{self, Dropout};
-use crate::ops::attention::{mha_backward, mha_forward, AttnDropout, MhaCache, MhaGradients};
-use crate::ops::attention::{MhaOptions, MhaWeights};
+use crate::ops::attention::{mha_backward_segments, mha_forward_segments, AttnDropout};
+use crate::ops::attention::{MhaCache, MhaGradients, MhaOptions, MhaWeights};
 use crate::ops::matmul::{self, MatmulSpec, Trans};
+use crate::ops::netvlad::NetVladGradients;
 use crate::ops::netvlad::NetVladWeights;
-use crate::ops::netvlad::{netvlad_backward, netvlad_forward, NetVladCache, NetVladGradients};
+use crate::ops::netvlad::{netvlad_backward, netvlad_forward_segments, NetVladCache};
 use crate::ops::norm::{layer_norm_backward, layer_norm_forward, NormGradients};
-use crate::ops::pool::concat_rows;
+use crate::ops::pool::{concat_rows, nearest_upsample};
 use crate::{Error, Result};
 
 /// Inference (dropout off) or training (dropout on, masks from `seed`).
@@ -98,15 +110,17 @@ pub struct Head {
     cfg: ModelConfig,
 }
 
-/// What one forward produced: the descriptor and what the backward needs.
+/// What one forward produced: the descriptors and what the backward needs.
 #[derive(Debug)]
 pub struct HeadForward {
-    /// The L2-normalised descriptor, `[1, descriptor_dim]`.
+    /// The L2-normalised descriptors, `[B, descriptor_dim]` (`B` = 1 for [`Head::forward`]).
     pub descriptor: Tensor,
-    /// NetVLAD's input tokens, `[N2 + N4 + N5, head_width]`.
+    /// NetVLAD's input tokens, cloud after cloud, each cloud's `[N2; N4; N5]`:
+    /// `[sum of N2 + N4 + N5, head_width]`.
     pub tokens: Tensor,
     netvlad: NetVladCache,
     body: Body,
+    layout: Layout,
 }
 
 /// The variant-specific part of a forward.
@@ -116,7 +130,6 @@ enum Body {
     Plain {
         taps: [Tensor; 2],
         outputs: [Tensor; 2],
-        rows: [usize; 3],
     },
 }
 
@@ -125,7 +138,87 @@ enum Body {
 struct AttentionCache {
     taps: [BlockCache; 3],
     layer: BlockCache,
-    rows: [usize; 3],
+}
+
+/// Where a batch's rows are: each tap's rows per cloud, and the gathers between the tap-major
+/// concatenation `[all F2; all F4; all F5]` and the cloud-major tokens.
+#[derive(Debug)]
+struct Layout {
+    /// Rows of each tap, per cloud.
+    rows: [Vec<usize>; 3],
+    /// Tokens per cloud (`N2 + N4 + N5`).
+    tokens: Vec<usize>,
+    /// Cloud-major row `t` is tap-major row `to_clouds[t]` (u32), and back with `to_taps`;
+    /// `None` for one cloud, where both orders agree.
+    gathers: Option<(Tensor, Tensor)>,
+}
+
+impl Layout {
+    fn new(gpu: &crate::gpu::Gpu, rows: &[[usize; 3]]) -> Result<Layout> {
+        let per_tap: [Vec<usize>; 3] = std::array::from_fn(|i| rows.iter().map(|r| r[i]).collect());
+        let tokens: Vec<usize> = rows.iter().map(|r| r.iter().sum()).collect();
+        let gathers = if rows.len() > 1 {
+            // First tap-major row of tap i, cloud b.
+            let mut first = [0usize; 3];
+            for i in 1..3 {
+                first[i] = first[i - 1] + per_tap[i - 1].iter().sum::<usize>();
+            }
+            let total: usize = tokens.iter().sum();
+            let mut to_clouds = Vec::with_capacity(total);
+            for r in rows {
+                for i in 0..3 {
+                    to_clouds.extend((first[i]..first[i] + r[i]).map(|t| t as u32));
+                    first[i] += r[i];
+                }
+            }
+            let mut to_taps = vec![0u32; total];
+            for (t, &src) in to_clouds.iter().enumerate() {
+                to_taps[src as usize] = t as u32;
+            }
+            Some((
+                gpu.upload(&to_clouds, &[total])?,
+                gpu.upload(&to_taps, &[total])?,
+            ))
+        } else {
+            None
+        };
+        Ok(Layout {
+            rows: per_tap,
+            tokens,
+            gathers,
+        })
+    }
+
+    /// Rows of tap `i` over the whole batch.
+    fn tap_total(&self, i: usize) -> usize {
+        self.rows[i].iter().sum()
+    }
+
+    /// `x` (tap-major, `[N, C]`) in cloud-major order (itself for one cloud).
+    fn to_clouds(&self, r: &mut Recorder<'_>, x: Tensor) -> Result<Tensor> {
+        self.gather(r, x, |g| &g.0)
+    }
+
+    /// `x` (cloud-major) back in tap-major order.
+    fn to_taps(&self, r: &mut Recorder<'_>, x: Tensor) -> Result<Tensor> {
+        self.gather(r, x, |g| &g.1)
+    }
+
+    fn gather(
+        &self,
+        r: &mut Recorder<'_>,
+        x: Tensor,
+        pick: impl Fn(&(Tensor, Tensor)) -> &Tensor,
+    ) -> Result<Tensor> {
+        match &self.gathers {
+            None => Ok(x),
+            Some(g) => {
+                let y = r.gpu().empty(x.shape(), DType::F32)?;
+                nearest_upsample(r, &x, pick(g), 1, &y)?;
+                Ok(y)
+            }
+        }
+    }
 }
 
 /// A block's weights (or, with [`Slot::Grad`], its gradients), shaped as PyTorch's.
@@ -276,7 +369,7 @@ fn dropped_copy(r: &mut Recorder<'_>, dy: &Tensor, p: f32, seed: Option<u32>) ->
 fn block_forward(
     r: &mut Recorder<'_>,
     w: &BlockParams,
-    kind: Block,
+    (kind, segments): (Block, &[usize]),
     x: &Tensor,
     drop: Option<(f32, DropoutSeeds)>,
 ) -> Result<(Tensor, BlockCache)> {
@@ -286,7 +379,7 @@ fn block_forward(
     let p = drop.map_or(0.0, |(p, _)| p);
     let seeds = drop.map(|(_, s)| s);
     let att = gpu.empty(&[n, d], DType::F32)?;
-    let mha = mha_forward(r, &w.attn, x, &att, &mha_options(drop))?;
+    let mha = mha_forward_segments(r, &w.attn, x, segments, &att, &mha_options(drop))?;
     maybe_dropout(r, &att, p, seeds.map(|s| s.attn_out))?;
     let r1 = gpu.empty(&[n, d], DType::F32)?;
     activation::add(r, x, &att, &r1)?;
@@ -325,9 +418,8 @@ fn block_forward(
 /// `want_dx`.
 fn block_backward(
     r: &mut Recorder<'_>,
-    w: &BlockParams,
-    g: &BlockParams,
-    c: &BlockCache,
+    (w, g): (&BlockParams, &BlockParams),
+    (c, segments): (&BlockCache, &[usize]),
     dy: &Tensor,
     want_dx: bool,
 ) -> Result<Option<Tensor>> {
@@ -392,10 +484,11 @@ fn block_backward(
         weights: &g.attn,
         accumulate: true,
     };
-    mha_backward(
+    mha_backward_segments(
         r,
         &w.attn,
         &c.x,
+        segments,
         &c.mha,
         &datt,
         &grads,
@@ -429,24 +522,30 @@ impl Head {
         head_keys(&self.cfg)
     }
 
-    /// Checks the taps' shapes: `[N_i, w_i]` f32 with `N_i > 0` and the widths of
-    /// [`ModelConfig::tap_widths`].
-    fn check_taps(&self, taps: [&Tensor; 3]) -> Result<[usize; 3]> {
+    /// Checks the taps' shapes: tap `i` is `[N_i, w_i]` f32 with `N_i` the sum of the clouds'
+    /// rows (each above 0) and `w_i` the widths of [`ModelConfig::tap_widths`].
+    fn check_taps(&self, taps: [&Tensor; 3], rows: &[[usize; 3]]) -> Result<()> {
+        if rows.is_empty() {
+            return Err(Error::Invalid("head: a batch of no clouds".into()));
+        }
         let widths = self.cfg.tap_widths();
-        let mut rows = [0; 3];
         for (i, (t, w)) in taps.iter().zip(widths).enumerate() {
+            let n: usize = rows.iter().map(|r| r[i]).sum();
+            let empty = rows.iter().any(|r| r[i] == 0);
             match t.shape() {
-                &[n, c] if c == w && n > 0 && t.dtype() == DType::F32 => rows[i] = n,
+                &[m, c] if m == n && c == w && !empty && t.dtype() == DType::F32 => {}
                 s => {
                     return Err(Error::Invalid(format!(
-                        "head: tap {} is {s:?} {:?}, expected [N > 0, {w}] f32",
+                        "head: tap {} is {s:?} {:?}, expected [{n}, {w}] f32 of {} clouds \
+                         with rows in each",
                         ["F2", "F4", "F5"][i],
-                        t.dtype()
+                        t.dtype(),
+                        rows.len()
                     )))
                 }
             }
         }
-        Ok(rows)
+        Ok(())
     }
 
     /// Record the forward of one cloud's taps `[F2, F4, F5]`.
@@ -457,22 +556,53 @@ impl Head {
         taps: [&Tensor; 3],
         mode: Mode,
     ) -> Result<HeadForward> {
-        let rows = self.check_taps(taps)?;
+        let rows = taps.map(|t| t.shape().first().copied().unwrap_or(0));
+        self.forward_batch(r, params, taps, &[rows], mode)
+    }
+
+    /// Record the forward of a batch: tap `i` holds every cloud's rows of `F_i`, cloud after
+    /// cloud, `rows[b]` the row counts of cloud `b`'s three taps. The descriptors come out as
+    /// `[B, descriptor_dim]`; in [`Mode::Eval`] each is bit for bit the cloud's
+    /// [`Head::forward`].
+    pub fn forward_batch(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        taps: [&Tensor; 3],
+        rows: &[[usize; 3]],
+        mode: Mode,
+    ) -> Result<HeadForward> {
+        self.check_taps(taps, rows)?;
         let gpu = r.gpu();
+        let layout = Layout::new(gpu, rows)?;
         let (body, tokens) = if self.cfg.attention {
-            self.attention_forward(r, params, taps, mode, rows)?
+            self.attention_forward(r, params, taps, mode, &layout)?
         } else {
-            self.plain_forward(r, params, taps, rows)?
+            self.plain_forward(r, params, taps, &layout)?
         };
         let nv = netvlad_params(params, &self.cfg, Slot::Value)?;
-        let descriptor = gpu.empty(&[1, self.cfg.descriptor_dim], DType::F32)?;
-        let netvlad = netvlad_forward(r, &nv, &tokens, &descriptor, None)?;
+        let descriptor = gpu.empty(&[rows.len(), self.cfg.descriptor_dim], DType::F32)?;
+        let netvlad = netvlad_forward_segments(r, &nv, &tokens, &layout.tokens, &descriptor, None)?;
         Ok(HeadForward {
             descriptor,
             tokens,
             netvlad,
             body,
+            layout,
         })
+    }
+
+    /// The taps' outputs `[all F2; all F4; all F5]` regrouped cloud by cloud.
+    fn cloud_tokens(
+        &self,
+        r: &mut Recorder<'_>,
+        parts: [&Tensor; 3],
+        layout: &Layout,
+    ) -> Result<Tensor> {
+        let total: usize = layout.tokens.iter().sum();
+        let concat = r.gpu().empty(&[total, self.cfg.head_width], DType::F32)?;
+        concat_rows(r, &parts, &concat)?;
+        layout.to_clouds(r, concat)
     }
 
     fn attention_forward(
@@ -481,7 +611,7 @@ impl Head {
         params: &DeviceParams,
         taps: [&Tensor; 3],
         mode: Mode,
-        rows: [usize; 3],
+        layout: &Layout,
     ) -> Result<(Body, Tensor)> {
         let drop = |block: usize| match mode {
             Mode::Eval => None,
@@ -491,19 +621,18 @@ impl Head {
         let mut caches = Vec::with_capacity(3);
         for (i, x) in taps.iter().enumerate() {
             let w = block_params(params, BLOCK_PREFIXES[i], self.cfg.heads, Slot::Value)?;
-            let (y, c) = block_forward(r, &w, Block::Tap, x, drop(i))?;
+            let (y, c) = block_forward(r, &w, (Block::Tap, &layout.rows[i]), x, drop(i))?;
             outs.push(y);
             caches.push(c);
         }
-        let total: usize = rows.iter().sum();
-        let concat = r.gpu().empty(&[total, self.cfg.head_width], DType::F32)?;
-        concat_rows(r, &[&outs[0], &outs[1], &outs[2]], &concat)?;
+        let concat = self.cloud_tokens(r, [&outs[0], &outs[1], &outs[2]], layout)?;
         let w = block_params(params, BLOCK_PREFIXES[3], self.cfg.heads, Slot::Value)?;
-        let (tokens, layer) = block_forward(r, &w, Block::Layer, &concat, drop(3))?;
+        let (tokens, layer) =
+            block_forward(r, &w, (Block::Layer, &layout.tokens), &concat, drop(3))?;
         let taps: [BlockCache; 3] = caches
             .try_into()
             .map_err(|_| Error::Invalid("head: three tap blocks expected".into()))?;
-        let body = Body::Attention(Box::new(AttentionCache { taps, layer, rows }));
+        let body = Body::Attention(Box::new(AttentionCache { taps, layer }));
         Ok((body, tokens))
     }
 
@@ -512,7 +641,7 @@ impl Head {
         r: &mut Recorder<'_>,
         params: &DeviceParams,
         taps: [&Tensor; 3],
-        rows: [usize; 3],
+        layout: &Layout,
     ) -> Result<(Body, Tensor)> {
         let gpu = r.gpu();
         let d = self.cfg.head_width;
@@ -525,20 +654,18 @@ impl Head {
             activation::leaky_relu_inplace(r, &y, self.cfg.leaky_slope)?;
             outputs.push(y);
         }
-        let total: usize = rows.iter().sum();
-        let tokens = gpu.empty(&[total, d], DType::F32)?;
-        concat_rows(r, &[&outputs[0], &outputs[1], taps[2]], &tokens)?;
+        let tokens = self.cloud_tokens(r, [&outputs[0], &outputs[1], taps[2]], layout)?;
         let body = Body::Plain {
             taps: [taps[0].clone(), taps[1].clone()],
             outputs: [outputs[0].clone(), outputs[1].clone()],
-            rows,
         };
         Ok((body, tokens))
     }
 
-    /// Record the backward of one forward from `d_descriptor` (`dL/d descriptor`, `[1, O]`):
-    /// ADDS every weight gradient to `params`' gradients (the taps get none: the encoder is
-    /// frozen). `params` must be the forward's.
+    /// Record the backward of one forward from `d_descriptor` (`dL/d descriptor`, `[B, O]`, one
+    /// row per cloud of the forward): ADDS every weight gradient, summed over the clouds, to
+    /// `params`' gradients (the taps get none: the encoder is frozen). `params` must be the
+    /// forward's.
     pub fn backward(
         &self,
         r: &mut Recorder<'_>,
@@ -567,13 +694,11 @@ impl Head {
         )?;
         match &fwd.body {
             Body::Attention(c) => {
-                self.attention_backward(r, params, (&c.taps, &c.layer), c.rows, &dtokens)
+                self.attention_backward(r, params, (&c.taps, &c.layer), &fwd.layout, &dtokens)
             }
-            Body::Plain {
-                taps,
-                outputs,
-                rows,
-            } => self.plain_backward(r, params, (taps, outputs), *rows, &dtokens),
+            Body::Plain { taps, outputs } => {
+                self.plain_backward(r, params, (taps, outputs), &fwd.layout, dtokens)
+            }
         }
     }
 
@@ -582,21 +707,23 @@ impl Head {
         r: &mut Recorder<'_>,
         params: &DeviceParams,
         (taps, layer): (&[BlockCache; 3], &BlockCache),
-        rows: [usize; 3],
+        layout: &Layout,
         dtokens: &Tensor,
     ) -> Result<()> {
         let heads = self.cfg.heads;
         let w = block_params(params, BLOCK_PREFIXES[3], heads, Slot::Value)?;
         let g = block_params(params, BLOCK_PREFIXES[3], heads, Slot::Grad)?;
-        let dconcat = block_backward(r, &w, &g, layer, dtokens, true)?
+        let dconcat = block_backward(r, (&w, &g), (layer, &layout.tokens), dtokens, true)?
             .ok_or_else(|| Error::Invalid("head: the layer returned no input gradient".into()))?;
+        let dconcat = layout.to_taps(r, dconcat)?;
         let mut start = 0;
         for (i, c) in taps.iter().enumerate() {
-            let dy = rows_of(r, &dconcat, start, rows[i])?;
-            start += rows[i];
+            let rows = layout.tap_total(i);
+            let dy = rows_of(r, &dconcat, start, rows)?;
+            start += rows;
             let w = block_params(params, BLOCK_PREFIXES[i], heads, Slot::Value)?;
             let g = block_params(params, BLOCK_PREFIXES[i], heads, Slot::Grad)?;
-            block_backward(r, &w, &g, c, &dy, false)?;
+            block_backward(r, (&w, &g), (c, &layout.rows[i]), &dy, false)?;
         }
         Ok(())
     }
@@ -606,13 +733,15 @@ impl Head {
         r: &mut Recorder<'_>,
         params: &DeviceParams,
         (taps, outputs): (&[Tensor; 2], &[Tensor; 2]),
-        rows: [usize; 3],
-        dtokens: &Tensor,
+        layout: &Layout,
+        dtokens: Tensor,
     ) -> Result<()> {
+        let dtokens = layout.to_taps(r, dtokens)?;
         let mut start = 0;
         for (i, prefix) in ["FC_2", "FC_4"].iter().enumerate() {
-            let dy = rows_of(r, dtokens, start, rows[i])?;
-            start += rows[i];
+            let rows = layout.tap_total(i);
+            let dy = rows_of(r, &dtokens, start, rows)?;
+            start += rows;
             // LeakyReLU with a positive slope: the output has the input's sign.
             activation::activation_backward_inplace(r, &outputs[i], &dy, self.cfg.leaky_slope)?;
             let w = tensor(params, &format!("{prefix}.mlp.weight"), Slot::Value)?;

@@ -32,6 +32,14 @@
 //! Dropout on the attention weights is a counter-based hash of `(seed, head, i, j)`
 //! ([`AttnDropout`]), so the backward regenerates the mask and [`AttnDropout::mask`] gives the CPU
 //! reference the identical mask.
+//!
+//! Segments ([`mha_forward_segments`]): several clouds stacked along the rows, each attending
+//! only to its own rows, in one call. The fused kernels take a table of 64-row workgroups,
+//! each inside one segment, so all segments go in one dispatch; the blocked path walks the
+//! query blocks of each segment on views of the stacked tensors. Either way a segment's rows
+//! are computed exactly as for that cloud alone (`i`, `j` of the dropout hash counted within
+//! the segment, the seed varied per segment by [`AttnDropout::for_segment`]). The projections
+//! run once over all the rows.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -55,7 +63,8 @@ struct Params {
     seed: u32,
     scale: f32,
     keep_scale: f32,
-    _pad: [u32; 2],
+    lse_stride: u32,
+    lse_off: u32,
 }
 
 const SOFTMAX: Kernel = Kernel {
@@ -89,11 +98,13 @@ const FUSED_BINDINGS: &[Access] = &[
     Access::ReadWrite,
     Access::ReadWrite,
     Access::Read,
+    Access::Read,
 ];
 const FUSED_BWD_BINDINGS: &[Access] = &[
     Access::Uniform,
     Access::ReadWrite,
     Access::ReadWrite,
+    Access::Read,
     Access::Read,
     Access::Read,
     Access::Read,
@@ -230,6 +241,15 @@ impl AttnDropout {
             self.keep_scale()
         } else {
             0.0
+        }
+    }
+
+    /// The dropout of segment `index` of a batch ([`mha_forward_segments`]): the seed xor
+    /// `index * 0x9e3779b9`, so segment 0 drops what a lone cloud drops.
+    pub fn for_segment(&self, index: usize) -> AttnDropout {
+        AttnDropout {
+            p: self.p,
+            seed: self.seed ^ (index as u32).wrapping_mul(0x9e37_79b9),
         }
     }
 
@@ -381,9 +401,14 @@ pub fn backward_flops(n: usize, d: usize) -> f64 {
     16.0 * n * d * d + 10.0 * n * n * d
 }
 
-/// Shapes and per-call constants shared by the forward and the backward.
+/// Shapes and per-call constants shared by the forward and the backward. A plan covers the
+/// `total` rows of `x`; [`Plan::segment`] narrows it to one segment's `n` rows from `start`.
+#[derive(Clone)]
 struct Plan {
     n: usize,
+    start: usize,
+    total: usize,
+    segments: Vec<usize>,
     d: usize,
     heads: usize,
     hd: usize,
@@ -394,10 +419,16 @@ struct Plan {
 }
 
 impl Plan {
-    fn new(gpu: &Gpu, w: &MhaWeights, x: &Tensor, opts: &MhaOptions) -> Result<Plan> {
+    fn new(
+        gpu: &Gpu,
+        w: &MhaWeights,
+        x: &Tensor,
+        segments: &[usize],
+        opts: &MhaOptions,
+    ) -> Result<Plan> {
         w.check()?;
         let d = w.d;
-        let n = match x.shape() {
+        let total = match x.shape() {
             &[n, c] if c == d && x.dtype() == DType::F32 => n,
             s => {
                 return Err(Error::Invalid(format!(
@@ -406,6 +437,11 @@ impl Plan {
                 )))
             }
         };
+        if segments.iter().sum::<usize>() != total || segments.contains(&0) {
+            return Err(Error::Invalid(format!(
+                "mha: segments {segments:?} do not split {total} rows into non-empty parts"
+            )));
+        }
         if let Some(drop) = &opts.dropout {
             drop.check()?;
         }
@@ -415,13 +451,14 @@ impl Plan {
             GPU_SCRATCH
         }
         .min(gpu.caps().max_storage_binding as usize);
-        // One block holds the scores of every head: `heads x rows` rows of N floats, padded
-        // to whole vec4s ([`Plan::score_stride`]).
-        let row_bytes = 4 * n.max(1).next_multiple_of(4) * w.heads;
+        // One block holds the scores of every head: `heads x rows` rows of the longest
+        // segment's keys, padded to whole vec4s ([`Plan::score_stride`]).
+        let longest = segments.iter().copied().max().unwrap_or(0);
+        let row_bytes = 4 * longest.max(1).next_multiple_of(4) * w.heads;
         let block = opts
             .block_rows
             .unwrap_or(budget / row_bytes)
-            .clamp(1, n.max(1));
+            .clamp(1, longest.max(1));
         let hd = d / w.heads;
         let kernel = match opts.kernel {
             Some(k) if !k.available(gpu, hd) => {
@@ -431,9 +468,9 @@ impl Plan {
                 )))
             }
             Some(k) => k,
-            // One fused dispatch covers at most max_workgroups_per_dim x 64 tokens; past that
-            // (millions of tokens) the blocked kernel streams query blocks instead.
-            None if n.div_ceil(FUSED.workgroup as usize)
+            // One fused dispatch covers at most max_workgroups_per_dim workgroups of 64 rows;
+            // past that (millions of tokens) the blocked kernel streams query blocks instead.
+            None if fused_entries(segments, FUSED.workgroup as usize)
                 > gpu.caps().max_workgroups_per_dim as usize =>
             {
                 AttnKernel::Blocked
@@ -441,7 +478,10 @@ impl Plan {
             None => AttnKernel::pick(gpu, hd),
         };
         Ok(Plan {
-            n,
+            n: longest,
+            start: 0,
+            total,
+            segments: segments.to_vec(),
             d,
             heads: w.heads,
             hd,
@@ -452,7 +492,30 @@ impl Plan {
         })
     }
 
-    /// `(first row, rows)` of every query block.
+    /// The plan of segment `index` (rows `[start, start + n)`), its dropout seeded for it.
+    fn segment(&self, index: usize, start: usize) -> Plan {
+        Plan {
+            n: self.segments[index],
+            start,
+            segments: Vec::new(),
+            dropout: self.dropout.map(|d| d.for_segment(index)),
+            ..self.clone()
+        }
+    }
+
+    /// Every segment's plan, in order.
+    fn segment_plans(&self) -> Vec<Plan> {
+        let mut start = 0;
+        (0..self.segments.len())
+            .map(|i| {
+                let p = self.segment(i, start);
+                start += self.segments[i];
+                p
+            })
+            .collect()
+    }
+
+    /// `(first row, rows)` of every query block, rows counted within the segment.
     fn blocks(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
         (0..self.n)
             .step_by(self.block)
@@ -467,14 +530,15 @@ impl Plan {
             seed: drop.seed,
             scale: 1.0 / (self.hd as f32).sqrt(),
             keep_scale: drop.keep_scale(),
-            _pad: [0; 2],
+            lse_stride: self.total as u32,
+            lse_off: self.start as u32,
         }
     }
 
     fn fused_params(&self) -> FusedParams {
         let drop = self.dropout.unwrap_or(AttnDropout { p: 0.0, seed: 0 });
         FusedParams {
-            n: self.n as u32,
+            n: self.total as u32,
             d: self.d as u32,
             threshold: drop.threshold(),
             seed: drop.seed,
@@ -484,24 +548,44 @@ impl Plan {
         }
     }
 
-    /// Record a fused kernel over every (row, head): workgroup x covers 64 rows, y the head.
+    /// The fused kernels' workgroup table: per block of 64 rows of a segment, the segment's
+    /// first row, its length, the block's first row within it and the segment's index.
+    fn fused_table(&self, r: &Recorder<'_>, per_group: usize) -> Result<Tensor> {
+        let mut table = Vec::with_capacity(4 * fused_entries(&self.segments, per_group));
+        let mut start = 0u32;
+        for (index, &n) in self.segments.iter().enumerate() {
+            for row0 in (0..n).step_by(per_group) {
+                table.extend([start, n as u32, row0 as u32, index as u32]);
+            }
+            start += n as u32;
+        }
+        r.gpu().upload(&table, &[table.len()])
+    }
+
+    /// Record a fused kernel over every (row, head): workgroup x covers 64 rows of one
+    /// segment, y the head. `binds` are the kernel's, the table going in as the fourth.
     fn fused(&self, r: &mut Recorder<'_>, kernel: &Kernel, binds: &[Bind<'_>]) -> Result<()> {
-        if self.n == 0 {
+        if self.total == 0 {
             return Ok(());
         }
-        let groups = u32_of(self.n.div_ceil(kernel.workgroup as usize), "token blocks")?;
+        let per_group = kernel.workgroup as usize;
+        let groups = u32_of(fused_entries(&self.segments, per_group), "token blocks")?;
         if groups > r.gpu().caps().max_workgroups_per_dim {
             return Err(Error::Invalid(format!(
                 "mha: {} tokens exceed one fused dispatch; use the blocked kernel",
-                self.n
+                self.total
             )));
         }
+        let table = self.fused_table(r, per_group)?;
+        let mut all = binds[..3].to_vec();
+        all.push(table.bind());
+        all.extend_from_slice(&binds[3..]);
         let constants = [("HD", self.hd as u32)];
         r.dispatch_groups(
             kernel,
             &constants,
             &self.fused_params(),
-            binds,
+            &all,
             [groups, self.heads as u32, 1],
         )
     }
@@ -523,8 +607,9 @@ impl Plan {
     }
 
     /// Head `h`'s part `part` (0 Q, 1 K, 2 V) of the packed projection for `rows` tokens from
-    /// `row0`, as a batch over the heads (`width` 3d), or of a `[N, d]` matrix (`width` d,
-    /// part 0): `rows x hd` with row stride `width`, the next head `hd` columns on.
+    /// the segment's row `row0`, as a batch over the heads (`width` 3d), or of a `[N, d]`
+    /// matrix (`width` d, part 0): `rows x hd` with row stride `width`, the next head `hd`
+    /// columns on.
     fn heads_view<'t>(
         &self,
         t: &'t Tensor,
@@ -532,17 +617,19 @@ impl Plan {
         part: usize,
         (row0, rows): (usize, usize),
     ) -> View<'t> {
-        View::strided(t, rows, self.hd, width, row0 * width + part * self.d).batched(self.hd)
+        let offset = (self.start + row0) * width + part * self.d;
+        View::strided(t, rows, self.hd, width, offset).batched(self.hd)
     }
 
-    /// Row stride of the score blocks: `N` rounded up to whole vec4s, so that every product
-    /// that reads or writes them takes the matmul's vec4 kernel whatever `N` is (the padding
-    /// columns are never read by the softmax kernels and zeroed where a product reads them).
+    /// Row stride of the score blocks: the segment's `n` rounded up to whole vec4s, so that
+    /// every product that reads or writes them takes the matmul's vec4 kernel whatever `n` is
+    /// (the padding columns are never read by the softmax kernels and zeroed where a product
+    /// reads them).
     fn score_stride(&self) -> usize {
         self.n.next_multiple_of(4)
     }
 
-    /// The `[heads, rows, N]` score block in a scratch tensor, one head after the other.
+    /// The `[heads, rows, n]` score block in a scratch tensor, one head after the other.
     fn scores_view<'t>(&self, t: &'t Tensor, rows: usize) -> View<'t> {
         let stride = self.score_stride();
         View::strided(t, rows, self.n, stride, 0).batched(rows * stride)
@@ -578,6 +665,11 @@ impl Plan {
     }
 }
 
+/// Workgroups of `per_group` rows the fused kernels run over `segments`.
+fn fused_entries(segments: &[usize], per_group: usize) -> usize {
+    segments.iter().map(|n| n.div_ceil(per_group)).sum()
+}
+
 fn u32_of(x: usize, what: &str) -> Result<u32> {
     u32::try_from(x).map_err(|_| Error::Invalid(format!("mha: {what} = {x} exceeds 32 bits")))
 }
@@ -602,6 +694,14 @@ impl Scratch {
     }
 }
 
+/// One segment of all `x`'s rows (none for an empty `x`).
+fn lone(x: &Tensor) -> Vec<usize> {
+    match x.shape().first() {
+        Some(&n) if n > 0 => vec![n],
+        _ => Vec::new(),
+    }
+}
+
 /// Record the self-attention forward `y = MHA(x)` (`x`, `y` `[N, d]`) and return what the
 /// backward needs. With `opts.dropout` the attention weights are dropped as [`AttnDropout`] says.
 pub fn mha_forward(
@@ -611,9 +711,24 @@ pub fn mha_forward(
     y: &Tensor,
     opts: &MhaOptions,
 ) -> Result<MhaCache> {
+    mha_forward_segments(r, w, x, &lone(x), y, opts)
+}
+
+/// [`mha_forward`] of several clouds stacked in `x`: `segments` are their row counts (each
+/// above 0, summing to `N`), and a row attends only to the rows of its own segment. Each
+/// segment's rows come out bit for bit as they do for that cloud alone, except that segment
+/// `s` drops attention weights with [`AttnDropout::for_segment`]`(s)`.
+pub fn mha_forward_segments(
+    r: &mut Recorder<'_>,
+    w: &MhaWeights,
+    x: &Tensor,
+    segments: &[usize],
+    y: &Tensor,
+    opts: &MhaOptions,
+) -> Result<MhaCache> {
     let gpu = r.gpu();
-    let plan = Plan::new(gpu, w, x, opts)?;
-    let (n, d) = (plan.n, plan.d);
+    let plan = Plan::new(gpu, w, x, segments, opts)?;
+    let (n, d) = (plan.total, plan.d);
     let qkv = gpu.empty(&[n, 3 * d], DType::F32)?;
     let spec = plan.spec(Trans::No, Trans::Yes, Some(&w.in_proj_bias), 0.0);
     matmul::matmul(r, x, &w.in_proj_weight, &qkv, spec)?;
@@ -638,8 +753,15 @@ pub fn mha_forward(
 /// `O = [softmax(Q_h K_h^T scale) m V_h]_h` block by block, with the logsumexp of every row:
 /// per block one batched product for the scores, one softmax over every head's rows and one
 /// batched product writing each head's columns of `O`.
-fn attend(r: &mut Recorder<'_>, plan: &Plan, cache: &MhaCache) -> Result<()> {
-    let s = Scratch::new(r.gpu(), plan, false)?;
+fn attend(r: &mut Recorder<'_>, whole: &Plan, cache: &MhaCache) -> Result<()> {
+    let s = Scratch::new(r.gpu(), whole, false)?;
+    for plan in whole.segment_plans() {
+        attend_segment(r, &plan, &s, cache)?;
+    }
+    Ok(())
+}
+
+fn attend_segment(r: &mut Recorder<'_>, plan: &Plan, s: &Scratch, cache: &MhaCache) -> Result<()> {
     let (n, d) = (plan.n, plan.d);
     for blk @ (_, rows) in plan.blocks() {
         let q = plan.heads_view(&cache.qkv, 3 * d, 0, blk);
@@ -671,8 +793,24 @@ pub fn mha_backward(
     grads: &MhaGradients<'_>,
     opts: &MhaOptions,
 ) -> Result<()> {
+    mha_backward_segments(r, w, x, &lone(x), cache, dy, grads, opts)
+}
+
+/// The backward of [`mha_forward_segments`]: `segments`, `x`, `opts` and `cache` must be the
+/// forward's; the weight gradients sum over every segment.
+#[allow(clippy::too_many_arguments)]
+pub fn mha_backward_segments(
+    r: &mut Recorder<'_>,
+    w: &MhaWeights,
+    x: &Tensor,
+    segments: &[usize],
+    cache: &MhaCache,
+    dy: &Tensor,
+    grads: &MhaGradients<'_>,
+    opts: &MhaOptions,
+) -> Result<()> {
     let gpu = r.gpu();
-    let plan = Plan::new(gpu, w, x, opts)?;
+    let plan = Plan::new(gpu, w, x, segments, opts)?;
     grads.weights.check()?;
     if grads.weights.d != plan.d {
         return Err(Error::Invalid(format!(
@@ -680,7 +818,7 @@ pub fn mha_backward(
             grads.weights.d, plan.d
         )));
     }
-    let (n, d) = (plan.n, plan.d);
+    let (n, d) = (plan.total, plan.d);
     let g = grads.weights;
     let beta = if grads.accumulate { 1.0 } else { 0.0 };
     // Out projection: dO = dy W_o, dW_o (+)= dy^T O, db_o (+)= column sums of dy.
@@ -713,7 +851,7 @@ fn attend_backward(
     dqkv: &Tensor,
 ) -> Result<()> {
     let gpu = r.gpu();
-    let (n, d, hd) = (plan.n, plan.d, plan.hd);
+    let (n, d, hd) = (plan.total, plan.d, plan.hd);
     // D_i = rowsum(dO_i * O_i) per head.
     let delta = gpu.empty(&[plan.heads, n], DType::F32)?;
     let params = plan.params([n as u32, d as u32, hd as u32, plan.heads as u32, 0, 0]);
@@ -742,13 +880,15 @@ fn attend_backward(
         return plan.fused(r, &FUSED_DKV, &binds);
     }
     let s = Scratch::new(gpu, plan, true)?;
-    for blk in plan.blocks() {
-        let block = Block {
-            blk,
-            inputs: [&cache.qkv, d_heads, &cache.lse, &delta],
-            dqkv,
-        };
-        block_backward(r, plan, &s, &block)?;
+    for seg in plan.segment_plans() {
+        for blk in seg.blocks() {
+            let block = Block {
+                blk,
+                inputs: [&cache.qkv, d_heads, &cache.lse, &delta],
+                dqkv,
+            };
+            block_backward(r, &seg, &s, &block)?;
+        }
     }
     Ok(())
 }

@@ -6,17 +6,21 @@
 //! vector (`flat[d K + k] = V[d, k]`, which is `V`'s row-major order) L2-normalised;
 //! `g = flat FC2^T + b2`; the descriptor is `g / |g|` (every norm clamped below at `1e-12`).
 //!
-//! The products with `x` (`x FC1^T`, `x^T a`, and in the backward `a dV^T`, `x dV`,
-//! `dlogits FC1`, `dlogits^T x`) and the backward's `dpre FC2`, `dpre^T flat` go through
+//! Several clouds stacked in `x` ([`netvlad_forward_segments`], one segment of rows per cloud)
+//! give one descriptor each, each bit for bit what the cloud alone gives: the steps that sum
+//! over a cloud's tokens (`x^T a`, the masses, and in the backward `x dV`, `a dV^T`) run per
+//! segment in token order (`shaders/netvlad_segments.wgsl`), the rest per cloud.
+//!
+//! The products shared by every token (`x FC1^T`, and in the backward `dlogits FC1`,
+//! `dlogits^T x`) and the backward's `dpre FC2`, `dpre^T flat` go through
 //! [`crate::ops::matmul`]. The forward's `FC2 flat` is a matrix-vector product over 65,536
-//! inputs: `shaders/netvlad.wgsl` splits it into chunks summed in a fixed order, so it runs
-//! wide and stays deterministic.
+//! inputs per cloud: `shaders/netvlad.wgsl` splits it into chunks summed in a fixed order, so
+//! it runs wide and stays deterministic.
 
 use bytemuck::{Pod, Zeroable};
 
 use crate::cpu::netvlad::{self as reference, L2_EPS};
 use crate::gpu::{Access, DType, Gpu, Kernel, Recorder, Shader, Tensor};
-use crate::ops::elementwise;
 use crate::ops::matmul::{self, MatmulSpec, Trans, Variant};
 use crate::ops::{to_f32, to_f64};
 use crate::{Error, Result};
@@ -57,11 +61,10 @@ const W2R2: &[Access] = &[
     Access::Read,
     Access::Read,
 ];
-const W2R5: &[Access] = &[
+const W2R4: &[Access] = &[
     Access::Uniform,
     Access::ReadWrite,
     Access::ReadWrite,
-    Access::Read,
     Access::Read,
     Access::Read,
     Access::Read,
@@ -75,8 +78,54 @@ const FC2_FINISH: Kernel = kernel("fc2_finish", W2R2);
 const NORMALIZE: Kernel = kernel("normalize_vector", W2R1);
 const NORMALIZE_BWD: Kernel = kernel("normalize_vector_bwd", W2R2);
 const COLUMN_DOTS: Kernel = kernel("column_dots", W2R2);
-const COLUMNS_BWD: Kernel = kernel("normalize_columns_bwd", W2R5);
-const SOFTMAX_BWD: Kernel = kernel("softmax_rows_bwd", W2R2);
+const COLUMNS_BWD: Kernel = kernel("normalize_columns_bwd", W2R4);
+
+/// Uniform block of `shaders/netvlad_segments.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct SegParams {
+    n: u32,
+    d: u32,
+    k: u32,
+    b: u32,
+    beta: f32,
+    _pad: [u32; 3],
+}
+
+const fn seg_kernel(entry: &'static str, bindings: &'static [Access]) -> Kernel {
+    Kernel {
+        shader: Shader::NetVladSegments,
+        entry,
+        bindings,
+        workgroup: 64,
+    }
+}
+
+/// Writable pair, two inputs and the u32 segment table.
+const SEG_W2R3: &[Access] = &[
+    Access::Uniform,
+    Access::ReadWrite,
+    Access::ReadWrite,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+];
+const SEG_W2R5: &[Access] = &[
+    Access::Uniform,
+    Access::ReadWrite,
+    Access::ReadWrite,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+];
+const AGGREGATE: Kernel = seg_kernel("aggregate", SEG_W2R3);
+const ASSIGN_BWD: Kernel = seg_kernel("assign_bwd", SEG_W2R5);
+const RESIDUAL_DX: Kernel = seg_kernel("residual_dx", SEG_W2R3);
+const CENTRES_GRAD: Kernel = seg_kernel("centres_grad", W2R2);
+/// Widest `K` the token backward holds in registers (`MAX_K` in the shader).
+const MAX_CLUSTERS: usize = 64;
 
 /// Weights of the NetVLAD layer on the device (PyTorch names `vlad_layer.*`, f32).
 #[derive(Clone, Debug)]
@@ -174,21 +223,27 @@ impl NetVladWeights {
     }
 }
 
-/// What [`netvlad_backward`] needs from [`netvlad_forward`].
+/// What [`netvlad_backward`] needs from [`netvlad_forward`] (`B` clouds; one for
+/// [`netvlad_forward`]).
 #[derive(Clone, Debug)]
 pub struct NetVladCache {
     /// Soft assignment `a`, `[N, K]`.
     pub assign: Tensor,
-    /// Cluster masses `sum_n a[n, k]`, `[K]`.
+    /// Cluster masses `sum_n a[n, k]` per cloud, `[B, K]`.
     pub mass: Tensor,
-    /// Intra-normalised residuals `V_k / max(|V_k|, eps)`, `[D, K]`.
+    /// Intra-normalised residuals `V_k / max(|V_k|, eps)` per cloud, `[B, D, K]`.
     pub intra: Tensor,
-    /// `|V_k|` in `[0, K)`, the squared norms of the intra-normalised columns in `[K, 2K)`.
+    /// Per cloud `|V_k|` in `[0, K)` and the squared norms of the intra-normalised columns in
+    /// `[K, 2K)`, `[B, 2K]`.
     pub norms: Tensor,
-    /// The globally normalised flat vector, `[1, D K]`.
+    /// The globally normalised flat vectors, `[B, D K]`.
     pub flat: Tensor,
-    /// The descriptor before its final normalisation, `[1, O]`.
+    /// The descriptors before their final normalisation, `[B, O]`.
     pub pre: Tensor,
+    /// Rows of each cloud.
+    pub segments: Vec<usize>,
+    /// The cloud of every row (u32 `[N]`).
+    rows: Tensor,
 }
 
 /// Where [`netvlad_backward`] writes.
@@ -234,6 +289,11 @@ fn params(u: [usize; 4], beta: f32) -> Params {
     }
 }
 
+fn count(invocations: usize) -> Result<u32> {
+    u32::try_from(invocations)
+        .map_err(|_| Error::Invalid(format!("netvlad: {invocations} invocations")))
+}
+
 fn run(
     r: &mut Recorder<'_>,
     kernel: &Kernel,
@@ -244,9 +304,28 @@ fn run(
 ) -> Result<()> {
     let mut binds = vec![outs[0].bind(), outs[1].bind()];
     binds.extend(ins.iter().map(|t| t.bind()));
-    let count = u32::try_from(invocations)
-        .map_err(|_| Error::Invalid(format!("netvlad: {invocations} invocations")))?;
-    r.dispatch(kernel, &[], p, &binds, count)
+    r.dispatch(kernel, &[], p, &binds, count(invocations)?)
+}
+
+/// A kernel of `shaders/netvlad_segments.wgsl` over `(n, d, k, b)`; `binds` in its order.
+fn run_seg(
+    r: &mut Recorder<'_>,
+    kernel: &Kernel,
+    (n, d, k, b): (usize, usize, usize, usize),
+    beta: f32,
+    binds: &[&Tensor],
+    invocations: usize,
+) -> Result<()> {
+    let p = SegParams {
+        n: n as u32,
+        d: d as u32,
+        k: k as u32,
+        b: b as u32,
+        beta,
+        _pad: [0; 3],
+    };
+    let binds: Vec<_> = binds.iter().map(|t| t.bind()).collect();
+    r.dispatch(kernel, &[], &p, &binds, count(invocations)?)
 }
 
 fn spec(
@@ -275,51 +354,101 @@ pub fn netvlad_forward(
     variant: Option<Variant>,
 ) -> Result<NetVladCache> {
     let n = tokens(w, x)?;
-    check_vector(y, w.out_dim, "y")?;
+    netvlad_forward_segments(r, w, x, &[n], y, variant)
+}
+
+/// [`netvlad_forward`] of several clouds stacked in `x`, `segments` their row counts (summing
+/// to `N`): `y` (`B O` elements, `[B, O]`) gets one descriptor per cloud, each bit for bit the
+/// one of that cloud alone.
+pub fn netvlad_forward_segments(
+    r: &mut Recorder<'_>,
+    w: &NetVladWeights,
+    x: &Tensor,
+    segments: &[usize],
+    y: &Tensor,
+    variant: Option<Variant>,
+) -> Result<NetVladCache> {
+    let n = tokens(w, x)?;
+    let b = segments.len();
+    if segments.iter().sum::<usize>() != n || b == 0 {
+        return Err(Error::Invalid(format!(
+            "netvlad: segments {segments:?} do not split {n} rows"
+        )));
+    }
+    check_vector(y, b * w.out_dim, "y")?;
     let gpu = r.gpu();
     let (d, k, o) = (w.dim, w.clusters, w.out_dim);
+    let mut offsets = Vec::with_capacity(b + 1);
+    let mut rows = Vec::with_capacity(n);
+    offsets.push(0u32);
+    for (c, &len) in segments.iter().enumerate() {
+        offsets.push(offsets[c] + len as u32);
+        rows.extend(std::iter::repeat_n(c as u32, len));
+    }
+    let offsets = gpu.upload(&offsets, &[b + 1])?;
+    // A binding is never empty: an empty x still binds one row id.
+    let rows = if rows.is_empty() {
+        gpu.zeros(&[1], DType::U32)?
+    } else {
+        gpu.upload(&rows, &[n])?
+    };
+
     let assign = gpu.empty(&[n, k], DType::F32)?;
     let nt = spec(Trans::No, Trans::Yes, Some(&w.fc1_bias), 0.0, variant);
     matmul::matmul(r, x, &w.fc1_weight, &assign, nt)?;
-    run(
-        r,
-        &SOFTMAX,
-        &params([n, k, 0, 0], 0.0),
-        [&assign, &assign],
-        &[],
-        n,
-    )?;
+    if n > 0 {
+        run(
+            r,
+            &SOFTMAX,
+            &params([n, k, 0, 0], 0.0),
+            [&assign, &assign],
+            &[],
+            n,
+        )?;
+    }
 
-    let intra = gpu.empty(&[d, k], DType::F32)?;
-    let tn = spec(Trans::Yes, Trans::No, None, 0.0, variant);
-    matmul::matmul(r, x, &assign, &intra, tn)?;
-    let mass = gpu.empty(&[k], DType::F32)?;
-    matmul::column_sums(r, &assign, &mass, 0.0)?;
-    let norms = gpu.empty(&[2 * k], DType::F32)?;
-    let p = params([d, k, 0, 0], 0.0);
+    let intra = gpu.empty(&[b, d, k], DType::F32)?;
+    let mass = gpu.empty(&[b, k], DType::F32)?;
+    run_seg(
+        r,
+        &AGGREGATE,
+        (n, d, k, b),
+        0.0,
+        &[&intra, &mass, x, &assign, &offsets],
+        b * k * (d + 1),
+    )?;
+    let norms = gpu.empty(&[b, 2 * k], DType::F32)?;
+    let p = params([d, k, 0, b], 0.0);
     run(
         r,
         &RESIDUAL,
         &p,
         [&intra, &norms],
         &[&mass, &w.cluster_centers],
-        k,
+        b * k,
     )?;
-    let flat = gpu.empty(&[1, d * k], DType::F32)?;
-    let p = params([d * k, k, 0, 0], 0.0);
-    run(r, &FLATTEN, &p, [&flat, &flat], &[&intra, &norms], d * k)?;
+    let flat = gpu.empty(&[b, d * k], DType::F32)?;
+    let p = params([d * k, k, 0, b], 0.0);
+    run(
+        r,
+        &FLATTEN,
+        &p,
+        [&flat, &flat],
+        &[&intra, &norms],
+        b * d * k,
+    )?;
 
-    let pre = gpu.empty(&[1, o], DType::F32)?;
+    let pre = gpu.empty(&[b, o], DType::F32)?;
     let chunks = (d * k).div_ceil(FC2_CHUNK);
-    let partial = gpu.empty(&[o, chunks], DType::F32)?;
-    let p = params([o, d * k, chunks, 0], 0.0);
+    let partial = gpu.empty(&[b, o, chunks], DType::F32)?;
+    let p = params([o, d * k, chunks, b], 0.0);
     run(
         r,
         &FC2_PARTIAL,
         &p,
         [&partial, &partial],
         &[&flat, &w.fc2_weight],
-        o * chunks,
+        b * o * chunks,
     )?;
     run(
         r,
@@ -327,15 +456,15 @@ pub fn netvlad_forward(
         &p,
         [&pre, &pre],
         &[&partial, &w.fc2_bias],
-        o,
+        b * o,
     )?;
     run(
         r,
         &NORMALIZE,
-        &params([o, 0, 0, 0], 0.0),
+        &params([o, 0, 0, b], 0.0),
         [y, y],
         &[&pre],
-        o,
+        b * o,
     )?;
     Ok(NetVladCache {
         assign,
@@ -344,11 +473,14 @@ pub fn netvlad_forward(
         norms,
         flat,
         pre,
+        segments: segments.to_vec(),
+        rows,
     })
 }
 
-/// Record the NetVLAD backward from `dy` (`O` elements): `dL/dx` and every weight gradient.
-/// `x` and `cache` must be the forward's; `variant` forces a matrix kernel.
+/// Record the NetVLAD backward from `dy` (`B O` elements: one gradient per cloud of the
+/// forward): `dL/dx` and every weight gradient, summed over the clouds. `x` and `cache` must
+/// be the forward's; `variant` forces a matrix kernel.
 pub fn netvlad_backward(
     r: &mut Recorder<'_>,
     w: &NetVladWeights,
@@ -359,7 +491,14 @@ pub fn netvlad_backward(
     variant: Option<Variant>,
 ) -> Result<()> {
     let n = tokens(w, x)?;
-    check_vector(dy, w.out_dim, "dy")?;
+    let b = cache.segments.len();
+    check_vector(dy, b * w.out_dim, "dy")?;
+    if cache.segments.iter().sum::<usize>() != n {
+        return Err(Error::Invalid(format!(
+            "netvlad: x has {n} rows, the forward {}",
+            cache.segments.iter().sum::<usize>()
+        )));
+    }
     let g = grads.weights;
     g.check()?;
     if (g.dim, g.clusters, g.out_dim) != (w.dim, w.clusters, w.out_dim) {
@@ -369,24 +508,25 @@ pub fn netvlad_backward(
     }
     let gpu = r.gpu();
     let (d, k, o) = (w.dim, w.clusters, w.out_dim);
+    if k > MAX_CLUSTERS {
+        return Err(Error::Invalid(format!(
+            "netvlad: the backward takes at most {MAX_CLUSTERS} clusters, not {k}"
+        )));
+    }
     let beta = if grads.accumulate { 1.0 } else { 0.0 };
 
     // Final normalisation and FC2.
-    let dpre = gpu.empty(&[1, o], DType::F32)?;
+    let dpre = gpu.empty(&[b, o], DType::F32)?;
     run(
         r,
         &NORMALIZE_BWD,
-        &params([o, 0, 0, 0], 0.0),
+        &params([o, 0, 0, b], 0.0),
         [&dpre, &dpre],
         &[&cache.pre, dy],
-        o,
+        b * o,
     )?;
-    if grads.accumulate {
-        elementwise::axpy(r, 1.0, &dpre, &g.fc2_bias)?;
-    } else {
-        r.copy(&dpre, 0, &g.fc2_bias, 0, o)?;
-    }
-    let dflat = gpu.empty(&[1, d * k], DType::F32)?;
+    matmul::column_sums(r, &dpre, &g.fc2_bias, beta)?;
+    let dflat = gpu.empty(&[b, d * k], DType::F32)?;
     matmul::matmul(
         r,
         &dpre,
@@ -398,57 +538,62 @@ pub fn netvlad_backward(
     let tn = spec(Trans::Yes, Trans::No, None, beta, variant);
     matmul::matmul(r, &dpre, &cache.flat, &fc2_weight, tn)?;
 
-    // The two normalisations, back to dV; dC = -mass dV.
-    let dots = gpu.empty(&[k], DType::F32)?;
-    let p = params([d, k, 0, 0], 0.0);
+    // The two normalisations, back to dV; dC = -sum_b mass_b dV_b.
+    let dots = gpu.empty(&[b, k], DType::F32)?;
+    let p = params([d, k, 1, b], 0.0);
     run(
         r,
         &COLUMN_DOTS,
         &p,
         [&dots, &dots],
         &[&cache.flat, &dflat],
-        k,
+        b * k,
     )?;
-    let dv = gpu.empty(&[d, k], DType::F32)?;
-    let p = params([d, k, 0, 0], beta);
-    let ins = [&cache.intra, &dflat, &cache.norms, &dots, &cache.mass];
-    run(r, &COLUMNS_BWD, &p, [&dv, &g.cluster_centers], &ins, k)?;
+    let dv = gpu.empty(&[b, d, k], DType::F32)?;
+    let p = params([d, k, 0, b], 0.0);
+    let ins = [&cache.intra, &dflat, &cache.norms, &dots];
+    run(r, &COLUMNS_BWD, &p, [&dv, &dv], &ins, b * k)?;
+    let dc = &g.cluster_centers;
+    run_seg(
+        r,
+        &CENTRES_GRAD,
+        (n, d, k, b),
+        beta,
+        &[dc, dc, &cache.mass, &dv],
+        d * k,
+    )?;
+    if n == 0 {
+        return Ok(());
+    }
 
     // V = x^T a - C diag(mass): dx = a dV^T + dlogits FC1, da = x dV - sum_d C dV.
-    let cdv = gpu.empty(&[k], DType::F32)?;
-    let p = params([d, k, 0, 0], 0.0);
+    let cdv = gpu.empty(&[b, k], DType::F32)?;
+    let p = params([d, k, 0, b], 0.0);
     run(
         r,
         &COLUMN_DOTS,
         &p,
         [&cdv, &cdv],
         &[&w.cluster_centers, &dv],
-        k,
+        b * k,
     )?;
     let dlogits = gpu.empty(&[n, k], DType::F32)?;
-    matmul::matmul(
+    run_seg(
         r,
-        x,
-        &dv,
-        &dlogits,
-        spec(Trans::No, Trans::No, None, 0.0, variant),
-    )?;
-    let p = params([n, k, 0, 0], 0.0);
-    run(
-        r,
-        &SOFTMAX_BWD,
-        &p,
-        [&dlogits, &dlogits],
-        &[&cache.assign, &cdv],
+        &ASSIGN_BWD,
+        (n, d, k, b),
+        0.0,
+        &[&dlogits, &dlogits, x, &dv, &cache.rows, &cache.assign, &cdv],
         n,
     )?;
     if let Some(dx) = grads.dx {
-        matmul::matmul(
+        run_seg(
             r,
-            &cache.assign,
-            &dv,
-            dx,
-            spec(Trans::No, Trans::Yes, None, beta, variant),
+            &RESIDUAL_DX,
+            (n, d, k, b),
+            beta,
+            &[dx, dx, &cache.assign, &dv, &cache.rows],
+            n * d,
         )?;
         matmul::matmul(
             r,

@@ -6,7 +6,8 @@
 //!   negative `n*` ([`OtherNegative`]). Anchors with fewer than 2 positives are skipped.
 //! - The encoder is frozen, so the taps of a cloud never change during the run: they are
 //!   computed once, on first use, and kept on the host ([`TapCache`]); an epoch then costs one
-//!   head forward and backward per tuple cloud and at most one encoder pass per cloud.
+//!   head forward and backward per tuple cloud and at most one encoder pass per cloud. A step's
+//!   clouds go through the head as one batch ([`Head::forward_batch`]).
 //! - Optionally ([`Stage2Options::hard_negatives`], off by default as in the paper), some of a
 //!   tuple's other-room negatives are mined: the training clouds nearest the anchor under the
 //!   head as it stood at the epoch's start ([`Mining`]), as PointNetVLAD trains; a checkpoint
@@ -25,8 +26,8 @@
 //!   (head, Adam state, position in the epoch, random state) at every epoch end and every
 //!   `checkpoint_every` steps, for `resume`.
 //! - Everything random comes from the run's seed: the tuples of epoch `e` from a stream forked
-//!   by `e`, dropout masks from the global step and the cloud's slot, so a run resumed at an
-//!   epoch boundary repeats the uninterrupted one.
+//!   by `e`, dropout masks from the global step (and a cloud's place in the step's batch), so a
+//!   run resumed at an epoch boundary repeats the uninterrupted one.
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -42,6 +43,7 @@ use crate::model::kpfcnn::{input_features, Kpfcnn, Mode as EncoderMode};
 use crate::model::{head_keys, init_weights, DeviceParams, ModelConfig, Preset, Weights};
 use crate::ops::elementwise::axpy;
 use crate::ops::optim::AdamConfig;
+use crate::ops::pool::concat_rows;
 use crate::ops::pyramid::{build, level0, PyramidConfig};
 use crate::ops::quadruplet::{lazy_quadruplet, TupleShape};
 use crate::pyramid::{Calibration, Limits};
@@ -743,9 +745,9 @@ impl Embedder {
         gpu.read(&fwd.descriptor)
     }
 
-    /// The descriptors of several clouds with one encoder pass and one readback: the clouds
-    /// share a pyramid (neighbours never cross clouds), and the head runs on each cloud's rows
-    /// of the taps in the same submission. Each descriptor is bit for bit what [`describe`]
+    /// The descriptors of several clouds with one encoder pass, one head pass and one
+    /// readback: the clouds share a pyramid (neighbours never cross clouds) and go through the
+    /// head as one batch ([`Head::forward_batch`]). Each descriptor is bit for bit what [`describe`]
     /// gives for that cloud alone, whatever its batch-mates and its position: the point cap is
     /// drawn per cloud from the same stream as for a lone cloud.
     ///
@@ -772,26 +774,18 @@ impl Embedder {
             .encoder
             .forward_encoder(&mut r, &pyr, &features, EncoderMode::Eval)?;
         let dim = self.config().descriptor_dim;
-        let out = gpu.empty(&[clouds.len(), dim], DType::F32)?;
-        let tensors = [&taps.f2, &taps.f4, &taps.f5];
-        let mut start = [0usize; 3];
-        for b in 0..clouds.len() {
-            let mut own = Vec::with_capacity(3);
-            for (i, t) in tensors.iter().enumerate() {
-                let rows = taps.lengths[i][b];
-                own.push(tap_rows(&mut r, t, start[i], rows)?);
-                start[i] += rows;
-            }
-            let fwd = self.head.forward(
-                &mut r,
-                &self.params,
-                [&own[0], &own[1], &own[2]],
-                Mode::Eval,
-            )?;
-            r.copy(&fwd.descriptor, 0, &out, b * dim, dim)?;
-        }
+        let rows: Vec<[usize; 3]> = (0..clouds.len())
+            .map(|b| std::array::from_fn(|i| taps.lengths[i][b]))
+            .collect();
+        let fwd = self.head.forward_batch(
+            &mut r,
+            &self.params,
+            [&taps.f2, &taps.f4, &taps.f5],
+            &rows,
+            Mode::Eval,
+        )?;
         r.submit()?;
-        let flat: Vec<f32> = gpu.read(&out)?;
+        let flat: Vec<f32> = gpu.read(&fwd.descriptor)?;
         Ok(flat.chunks_exact(dim).map(<[f32]>::to_vec).collect())
     }
 }
@@ -812,14 +806,6 @@ fn level0_alone(gpu: &Gpu, clouds: &[Cloud], pyramid: &PyramidConfig) -> Result<
             .collect(),
         None => sub,
     })
-}
-
-/// Rows `[start, start + rows)` of a batched tap `[N, C]` as a fresh `[rows, C]` tensor.
-fn tap_rows(r: &mut Recorder<'_>, tap: &Tensor, start: usize, rows: usize) -> Result<Tensor> {
-    let c = tap.shape()[1];
-    let out = r.gpu().empty(&[rows, c], DType::F32)?;
-    r.copy(tap, start * c, &out, 0, rows * c)?;
-    Ok(out)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -967,16 +953,9 @@ struct Trainer<'g> {
     tuple_batch: usize,
 }
 
-/// The dropout seed of cloud `slot` in global step `step`.
-fn dropout_seed(seed: u64, step: u64, slot: usize) -> u32 {
-    let mut rng = Rng::new(seed ^ 0xD509_0A75).fork(step.wrapping_mul(16) + slot as u64);
-    rng.next_u64() as u32
-}
-
-/// The dropout seed of cloud `slot` of a shared batch in global step `step` (a stream apart
-/// from [`dropout_seed`]'s, whose slots stop at 16).
-fn shared_dropout_seed(seed: u64, step: u64, slot: usize) -> u32 {
-    let mut rng = Rng::new(seed ^ 0x5EED_BA7C).fork(step.wrapping_mul(1 << 16) + slot as u64);
+/// The dropout seed of global step `step` (all its clouds go through the head as one batch).
+fn dropout_seed(seed: u64, step: u64) -> u32 {
+    let mut rng = Rng::new(seed ^ 0xD509_0A75).fork(step);
     rng.next_u64() as u32
 }
 
@@ -989,13 +968,12 @@ impl<'g> Trainer<'g> {
             let taps = self.taps.train.get(gpu, &self.encoder, &self.pyramid, f)?;
             uploads.push(taps.upload(gpu)?);
         }
-        let seeds: [u32; TUPLE] = std::array::from_fn(|slot| dropout_seed(self.seed, step, slot));
         train_step(
             gpu,
             &self.head,
             &mut self.params,
             &uploads,
-            &seeds,
+            dropout_seed(self.seed, step),
             (step, adam),
         )
     }
@@ -1008,15 +986,12 @@ impl<'g> Trainer<'g> {
             let taps = self.taps.train.get(gpu, &self.encoder, &self.pyramid, f)?;
             uploads.push(taps.upload(gpu)?);
         }
-        let seeds: Vec<u32> = (0..batch.clouds.len())
-            .map(|slot| shared_dropout_seed(self.seed, step, slot))
-            .collect();
         train_step_shared(
             gpu,
             &self.head,
             &mut self.params,
             &uploads,
-            &seeds,
+            dropout_seed(self.seed, step),
             &batch.tuples,
             (step, adam),
         )
@@ -1045,16 +1020,17 @@ impl<'g> Trainer<'g> {
                         .upload(gpu)?,
                 );
             }
-            let desc = gpu.empty(&[rows, dim], DType::F32)?;
             let mut r = gpu.recorder("stage 2 descriptors");
-            for (k, t) in uploads.iter().enumerate() {
-                let fwd =
-                    self.head
-                        .forward(&mut r, &self.params, [&t[0], &t[1], &t[2]], Mode::Eval)?;
-                r.copy(&fwd.descriptor, 0, &desc, k * dim, dim)?;
-            }
+            let (t, lengths) = stack_taps(&mut r, &uploads)?;
+            let fwd = self.head.forward_batch(
+                &mut r,
+                &self.params,
+                [&t[0], &t[1], &t[2]],
+                &lengths,
+                Mode::Eval,
+            )?;
             r.submit()?;
-            out.extend(gpu.read::<f32>(&desc)?);
+            out.extend(gpu.read::<f32>(&fwd.descriptor)?);
             bar.inc(rows as u64);
         }
         Ok(out)
@@ -1222,15 +1198,15 @@ impl Position {
 }
 
 /// One stage-2 step on the taps of one tuple's clouds (anchor, positives, negatives, `n*`):
-/// the head forward of each (training mode, dropout seeded by `seeds`), the lazy quadruplet
-/// loss, the backward of each (gradients summed) and Adam step `step` (1-based), all in one
-/// submission. Returns the loss.
+/// the head forward of the tuple as one batch (training mode, dropout seeded by `seed`), the
+/// lazy quadruplet loss, the backward and Adam step `step` (1-based), all in one submission.
+/// Returns the loss.
 pub fn train_step(
     gpu: &Gpu,
     head: &Head,
     params: &mut DeviceParams,
     taps: &[[Tensor; 3]],
-    seeds: &[u32; TUPLE],
+    seed: u32,
     (step, adam): (u64, &AdamConfig),
 ) -> Result<f32> {
     if taps.len() != TUPLE {
@@ -1240,29 +1216,56 @@ pub fn train_step(
         )));
     }
     let tuple: [usize; TUPLE] = std::array::from_fn(|slot| slot);
-    train_step_shared(gpu, head, params, taps, seeds, &[tuple], (step, adam))
+    train_step_shared(gpu, head, params, taps, seed, &[tuple], (step, adam))
+}
+
+/// Taps of several clouds stacked along the rows, as [`Head::forward_batch`] takes them, and
+/// each cloud's rows.
+fn stack_taps(
+    r: &mut Recorder<'_>,
+    taps: &[[Tensor; 3]],
+) -> Result<([Tensor; 3], Vec<[usize; 3]>)> {
+    let rows: Vec<[usize; 3]> = taps
+        .iter()
+        .map(|t| {
+            t.each_ref()
+                .map(|x| x.shape().first().copied().unwrap_or(0))
+        })
+        .collect();
+    let mut stacked = Vec::with_capacity(3);
+    for i in 0..3 {
+        let width = taps[0][i].shape().get(1).copied().unwrap_or(0);
+        let n: usize = rows.iter().map(|r| r[i]).sum();
+        let t = r.gpu().empty(&[n, width], DType::F32)?;
+        let parts: Vec<&Tensor> = taps.iter().map(|c| &c[i]).collect();
+        concat_rows(r, &parts, &t)?;
+        stacked.push(t);
+    }
+    let stacked: [Tensor; 3] = stacked
+        .try_into()
+        .map_err(|_| Error::Invalid("stage 2: three taps expected".into()))?;
+    Ok((stacked, rows))
 }
 
 /// One stage-2 step on tuples that share clouds ([`SharedBatch`]): `tuples` index `taps` (one
-/// entry per distinct cloud, dropout seeded by `seeds`, one per cloud). The head runs forward
-/// and backward once per cloud; a cloud's descriptor gradient is the sum of what every tuple
-/// holding it contributes, each tuple's loss weighted by 1 / `tuples.len()`, so the step
-/// follows the mean tuple loss. Adam step `step` (1-based); all in one submission. Returns the
-/// mean loss.
+/// entry per distinct cloud). The head runs forward and backward once over all the clouds as
+/// one batch ([`Head::forward_batch`], dropout seeded by `seed`); a cloud's descriptor
+/// gradient is the sum of what every tuple holding it contributes, each tuple's loss weighted
+/// by 1 / `tuples.len()`, so the step follows the mean tuple loss. Adam step `step` (1-based);
+/// all in one submission. Returns the mean loss.
 pub fn train_step_shared(
     gpu: &Gpu,
     head: &Head,
     params: &mut DeviceParams,
     taps: &[[Tensor; 3]],
-    seeds: &[u32],
+    seed: u32,
     tuples: &[[usize; TUPLE]],
     (step, adam): (u64, &AdamConfig),
 ) -> Result<f32> {
-    if seeds.len() != taps.len() || tuples.is_empty() {
+    if taps.is_empty() || tuples.is_empty() {
         return Err(Error::Invalid(format!(
-            "stage 2: {} clouds with {} dropout seeds and {} tuples",
+            "stage 2: {} clouds and {} tuples",
             taps.len(),
-            seeds.len(),
             tuples.len()
         )));
     }
@@ -1275,18 +1278,22 @@ pub fn train_step_shared(
     let dim = head.config().descriptor_dim;
     let mut r = gpu.recorder("stage 2 step");
     params.zero_grads(&mut r)?;
-    let mut forwards = Vec::with_capacity(taps.len());
-    for (slot, t) in taps.iter().enumerate() {
-        let mode = Mode::Train { seed: seeds[slot] };
-        forwards.push(head.forward(&mut r, params, [&t[0], &t[1], &t[2]], mode)?);
-    }
+    let (stacked, rows) = stack_taps(&mut r, taps)?;
+    let mode = Mode::Train { seed };
+    let fwd = head.forward_batch(
+        &mut r,
+        params,
+        [&stacked[0], &stacked[1], &stacked[2]],
+        &rows,
+        mode,
+    )?;
     let losses = gpu.empty(&[tuples.len()], DType::F32)?;
     let mut grads: Vec<Option<Tensor>> = (0..taps.len()).map(|_| None).collect();
     let scale = 1.0 / tuples.len() as f32;
     for (k, tuple) in tuples.iter().enumerate() {
         let desc = gpu.empty(&[TUPLE, dim], DType::F32)?;
         for (slot, &c) in tuple.iter().enumerate() {
-            r.copy(&forwards[c].descriptor, 0, &desc, slot * dim, dim)?;
+            r.copy(&fwd.descriptor, c * dim, &desc, slot * dim, dim)?;
         }
         let loss = gpu.empty(&[1], DType::F32)?;
         let grad = gpu.empty(&[TUPLE, dim], DType::F32)?;
@@ -1301,12 +1308,14 @@ pub fn train_step_shared(
             }
         }
     }
-    for (fwd, d) in forwards.iter().zip(&grads) {
-        // A cloud no tuple holds contributes nothing.
-        if let Some(d) = d {
-            head.backward(&mut r, params, fwd, d)?;
+    // A cloud no tuple holds contributes nothing: its gradient row stays 0.
+    let d_desc = gpu.zeros(&[taps.len(), dim], DType::F32)?;
+    for (c, g) in grads.iter().enumerate() {
+        if let Some(g) = g {
+            r.copy(g, 0, &d_desc, c * dim, dim)?;
         }
     }
+    head.backward(&mut r, params, &fwd, &d_desc)?;
     params.adam(&mut r, adam, step)?;
     r.submit()?;
     let losses = gpu.read::<f32>(&losses)?;
