@@ -25,8 +25,8 @@
 //! Batches: every step of the head but attention and NetVLAD's aggregation is row by row, so
 //! a batch stacks each tap of all its clouds (`[sum_b N_i,b, d_i]`) and runs each kernel once
 //! for all of them; attention and NetVLAD take the clouds' row counts as segments and never
-//! mix clouds. Before the transformer layer the taps are regrouped cloud by cloud (one row
-//! gather, `[F2_b; F4_b; F5_b]` for each cloud `b`), and the backward gathers the gradient back.
+//! mix clouds. Before the transformer layer the taps are regrouped cloud by cloud (copies,
+//! `[F2_b; F4_b; F5_b]` for each cloud `b`), and the backward copies the gradient back.
 //! A step then costs the same few hundred dispatches for one cloud or sixty, which is what
 //! pays on lavapipe, where a dispatch costs about as much as the tiny head's work on a cloud.
 //! In inference each cloud's descriptor is bit for bit the one it gets alone; in training the
@@ -42,7 +42,6 @@ use crate::ops::netvlad::NetVladGradients;
 use crate::ops::netvlad::NetVladWeights;
 use crate::ops::netvlad::{netvlad_backward, netvlad_forward_segments, NetVladCache};
 use crate::ops::norm::{layer_norm_backward, layer_norm_forward, NormGradients};
-use crate::ops::pool::{concat_rows, nearest_upsample};
 use crate::{Error, Result};
 
 /// Inference (dropout off) or training (dropout on, masks from `seed`).
@@ -140,53 +139,23 @@ struct AttentionCache {
     layer: BlockCache,
 }
 
-/// Where a batch's rows are: each tap's rows per cloud, and the gathers between the tap-major
-/// concatenation `[all F2; all F4; all F5]` and the cloud-major tokens.
+/// Where a batch's rows are: each tap's rows per cloud, and the copies between the taps
+/// (`[all F2]`, `[all F4]`, `[all F5]`) and the cloud-major tokens (`[F2_b; F4_b; F5_b]` for
+/// each cloud `b`).
 #[derive(Debug)]
 struct Layout {
     /// Rows of each tap, per cloud.
     rows: [Vec<usize>; 3],
     /// Tokens per cloud (`N2 + N4 + N5`).
     tokens: Vec<usize>,
-    /// Cloud-major row `t` is tap-major row `to_clouds[t]` (u32), and back with `to_taps`;
-    /// `None` for one cloud, where both orders agree.
-    gathers: Option<(Tensor, Tensor)>,
 }
 
 impl Layout {
-    fn new(gpu: &crate::gpu::Gpu, rows: &[[usize; 3]]) -> Result<Layout> {
-        let per_tap: [Vec<usize>; 3] = std::array::from_fn(|i| rows.iter().map(|r| r[i]).collect());
-        let tokens: Vec<usize> = rows.iter().map(|r| r.iter().sum()).collect();
-        let gathers = if rows.len() > 1 {
-            // First tap-major row of tap i, cloud b.
-            let mut first = [0usize; 3];
-            for i in 1..3 {
-                first[i] = first[i - 1] + per_tap[i - 1].iter().sum::<usize>();
-            }
-            let total: usize = tokens.iter().sum();
-            let mut to_clouds = Vec::with_capacity(total);
-            for r in rows {
-                for i in 0..3 {
-                    to_clouds.extend((first[i]..first[i] + r[i]).map(|t| t as u32));
-                    first[i] += r[i];
-                }
-            }
-            let mut to_taps = vec![0u32; total];
-            for (t, &src) in to_clouds.iter().enumerate() {
-                to_taps[src as usize] = t as u32;
-            }
-            Some((
-                gpu.upload(&to_clouds, &[total])?,
-                gpu.upload(&to_taps, &[total])?,
-            ))
-        } else {
-            None
-        };
-        Ok(Layout {
-            rows: per_tap,
-            tokens,
-            gathers,
-        })
+    fn new(rows: &[[usize; 3]]) -> Layout {
+        Layout {
+            rows: std::array::from_fn(|i| rows.iter().map(|r| r[i]).collect()),
+            tokens: rows.iter().map(|r| r.iter().sum()).collect(),
+        }
     }
 
     /// Rows of tap `i` over the whole batch.
@@ -194,30 +163,48 @@ impl Layout {
         self.rows[i].iter().sum()
     }
 
-    /// `x` (tap-major, `[N, C]`) in cloud-major order (itself for one cloud).
-    fn to_clouds(&self, r: &mut Recorder<'_>, x: Tensor) -> Result<Tensor> {
-        self.gather(r, x, |g| &g.0)
-    }
-
-    /// `x` (cloud-major) back in tap-major order.
-    fn to_taps(&self, r: &mut Recorder<'_>, x: Tensor) -> Result<Tensor> {
-        self.gather(r, x, |g| &g.1)
-    }
-
-    fn gather(
-        &self,
-        r: &mut Recorder<'_>,
-        x: Tensor,
-        pick: impl Fn(&(Tensor, Tensor)) -> &Tensor,
-    ) -> Result<Tensor> {
-        match &self.gathers {
-            None => Ok(x),
-            Some(g) => {
-                let y = r.gpu().empty(x.shape(), DType::F32)?;
-                nearest_upsample(r, &x, pick(g), 1, &y)?;
-                Ok(y)
+    /// Every run of rows that moves between the two orders: `(tap, first row in the tap,
+    /// first row in the tokens, rows)`, one per tap and cloud.
+    fn runs(&self) -> Vec<(usize, usize, usize, usize)> {
+        let mut runs = Vec::with_capacity(3 * self.tokens.len());
+        let mut tap_at = [0usize; 3];
+        let mut token_at = 0;
+        for b in 0..self.tokens.len() {
+            for (i, at) in tap_at.iter_mut().enumerate() {
+                let n = self.rows[i][b];
+                runs.push((i, *at, token_at, n));
+                *at += n;
+                token_at += n;
             }
         }
+        runs
+    }
+
+    /// The taps' outputs (`[N_i, C]` each) regrouped cloud by cloud into `[sum N_i, C]`: one
+    /// copy per tap and cloud (transfer commands, not dispatches).
+    fn to_clouds(&self, r: &mut Recorder<'_>, parts: [&Tensor; 3]) -> Result<Tensor> {
+        let c = parts[0].shape()[1];
+        let total: usize = self.tokens.iter().sum();
+        let y = r.gpu().empty(&[total, c], DType::F32)?;
+        for (i, from, to, n) in self.runs() {
+            r.copy(parts[i], from * c, &y, to * c, n * c)?;
+        }
+        Ok(y)
+    }
+
+    /// Cloud-major rows (`[sum N_i, C]`) back into one tensor per tap.
+    fn to_taps(&self, r: &mut Recorder<'_>, x: &Tensor) -> Result<[Tensor; 3]> {
+        let c = x.shape()[1];
+        let gpu = r.gpu();
+        let taps = [
+            gpu.empty(&[self.tap_total(0), c], DType::F32)?,
+            gpu.empty(&[self.tap_total(1), c], DType::F32)?,
+            gpu.empty(&[self.tap_total(2), c], DType::F32)?,
+        ];
+        for (i, to, from, n) in self.runs() {
+            r.copy(x, from * c, &taps[i], to * c, n * c)?;
+        }
+        Ok(taps)
     }
 }
 
@@ -497,14 +484,6 @@ fn block_backward(
     Ok(dx)
 }
 
-/// Rows `[start, start + rows)` of `t` (`[N, C]`) as a fresh tensor.
-fn rows_of(r: &mut Recorder<'_>, t: &Tensor, start: usize, rows: usize) -> Result<Tensor> {
-    let c = t.shape()[1];
-    let out = r.gpu().empty(&[rows, c], DType::F32)?;
-    r.copy(t, start * c, &out, 0, rows * c)?;
-    Ok(out)
-}
-
 impl Head {
     /// The head of `cfg` (checked with [`ModelConfig::validate`]).
     pub fn new(cfg: &ModelConfig) -> Result<Head> {
@@ -574,7 +553,7 @@ impl Head {
     ) -> Result<HeadForward> {
         self.check_taps(taps, rows)?;
         let gpu = r.gpu();
-        let layout = Layout::new(gpu, rows)?;
+        let layout = Layout::new(rows);
         let (body, tokens) = if self.cfg.attention {
             self.attention_forward(r, params, taps, mode, &layout)?
         } else {
@@ -590,19 +569,6 @@ impl Head {
             body,
             layout,
         })
-    }
-
-    /// The taps' outputs `[all F2; all F4; all F5]` regrouped cloud by cloud.
-    fn cloud_tokens(
-        &self,
-        r: &mut Recorder<'_>,
-        parts: [&Tensor; 3],
-        layout: &Layout,
-    ) -> Result<Tensor> {
-        let total: usize = layout.tokens.iter().sum();
-        let concat = r.gpu().empty(&[total, self.cfg.head_width], DType::F32)?;
-        concat_rows(r, &parts, &concat)?;
-        layout.to_clouds(r, concat)
     }
 
     fn attention_forward(
@@ -625,7 +591,7 @@ impl Head {
             outs.push(y);
             caches.push(c);
         }
-        let concat = self.cloud_tokens(r, [&outs[0], &outs[1], &outs[2]], layout)?;
+        let concat = layout.to_clouds(r, [&outs[0], &outs[1], &outs[2]])?;
         let w = block_params(params, BLOCK_PREFIXES[3], self.cfg.heads, Slot::Value)?;
         let (tokens, layer) =
             block_forward(r, &w, (Block::Layer, &layout.tokens), &concat, drop(3))?;
@@ -654,7 +620,7 @@ impl Head {
             activation::leaky_relu_inplace(r, &y, self.cfg.leaky_slope)?;
             outputs.push(y);
         }
-        let tokens = self.cloud_tokens(r, [&outputs[0], &outputs[1], taps[2]], layout)?;
+        let tokens = layout.to_clouds(r, [&outputs[0], &outputs[1], taps[2]])?;
         let body = Body::Plain {
             taps: [taps[0].clone(), taps[1].clone()],
             outputs: [outputs[0].clone(), outputs[1].clone()],
@@ -697,7 +663,7 @@ impl Head {
                 self.attention_backward(r, params, (&c.taps, &c.layer), &fwd.layout, &dtokens)
             }
             Body::Plain { taps, outputs } => {
-                self.plain_backward(r, params, (taps, outputs), &fwd.layout, dtokens)
+                self.plain_backward(r, params, (taps, outputs), &fwd.layout, &dtokens)
             }
         }
     }
@@ -715,15 +681,11 @@ impl Head {
         let g = block_params(params, BLOCK_PREFIXES[3], heads, Slot::Grad)?;
         let dconcat = block_backward(r, (&w, &g), (layer, &layout.tokens), dtokens, true)?
             .ok_or_else(|| Error::Invalid("head: the layer returned no input gradient".into()))?;
-        let dconcat = layout.to_taps(r, dconcat)?;
-        let mut start = 0;
-        for (i, c) in taps.iter().enumerate() {
-            let rows = layout.tap_total(i);
-            let dy = rows_of(r, &dconcat, start, rows)?;
-            start += rows;
+        let dys = layout.to_taps(r, &dconcat)?;
+        for (i, (c, dy)) in taps.iter().zip(&dys).enumerate() {
             let w = block_params(params, BLOCK_PREFIXES[i], heads, Slot::Value)?;
             let g = block_params(params, BLOCK_PREFIXES[i], heads, Slot::Grad)?;
-            block_backward(r, (&w, &g), (c, &layout.rows[i]), &dy, false)?;
+            block_backward(r, (&w, &g), (c, &layout.rows[i]), dy, false)?;
         }
         Ok(())
     }
@@ -734,20 +696,16 @@ impl Head {
         params: &DeviceParams,
         (taps, outputs): (&[Tensor; 2], &[Tensor; 2]),
         layout: &Layout,
-        dtokens: Tensor,
+        dtokens: &Tensor,
     ) -> Result<()> {
-        let dtokens = layout.to_taps(r, dtokens)?;
-        let mut start = 0;
-        for (i, prefix) in ["FC_2", "FC_4"].iter().enumerate() {
-            let rows = layout.tap_total(i);
-            let dy = rows_of(r, &dtokens, start, rows)?;
-            start += rows;
+        let dys = layout.to_taps(r, dtokens)?;
+        for (i, (prefix, dy)) in ["FC_2", "FC_4"].iter().zip(&dys).enumerate() {
             // LeakyReLU with a positive slope: the output has the input's sign.
-            activation::activation_backward_inplace(r, &outputs[i], &dy, self.cfg.leaky_slope)?;
+            activation::activation_backward_inplace(r, &outputs[i], dy, self.cfg.leaky_slope)?;
             let w = tensor(params, &format!("{prefix}.mlp.weight"), Slot::Value)?;
             let dw = tensor(params, &format!("{prefix}.mlp.weight"), Slot::Grad)?;
             let db = tensor(params, &format!("{prefix}.batch_norm.bias"), Slot::Grad)?;
-            linear_backward(r, (&taps[i], &w, &dy), None, &dw, &db)?;
+            linear_backward(r, (&taps[i], &w, dy), None, &dw, &db)?;
         }
         Ok(())
     }

@@ -7,9 +7,12 @@
 //! `g = flat FC2^T + b2`; the descriptor is `g / |g|` (every norm clamped below at `1e-12`).
 //!
 //! Several clouds stacked in `x` ([`netvlad_forward_segments`], one segment of rows per cloud)
-//! give one descriptor each, each bit for bit what the cloud alone gives: the steps that sum
-//! over a cloud's tokens (`x^T a`, the masses, and in the backward `x dV`, `a dV^T`) run per
-//! segment in token order (`shaders/netvlad_segments.wgsl`), the rest per cloud.
+//! give one descriptor each, each bit for bit what the cloud alone gives (where `D` and `K`
+//! are multiples of 4, as in both presets, so every view takes the same matrix kernel): the
+//! products with a cloud's tokens (`x^T a`, and in the backward `x dV`, `a dV^T`) are one
+//! matrix product per cloud on views of the stacked tensors, the masses and the assignment's
+//! backward know each token's cloud (`shaders/netvlad_segments.wgsl`), the rest runs per
+//! cloud in one dispatch for all.
 //!
 //! The products shared by every token (`x FC1^T`, and in the backward `dlogits FC1`,
 //! `dlogits^T x`) and the backward's `dpre FC2`, `dpre^T flat` go through
@@ -21,7 +24,7 @@ use bytemuck::{Pod, Zeroable};
 
 use crate::cpu::netvlad::{self as reference, L2_EPS};
 use crate::gpu::{Access, DType, Gpu, Kernel, Recorder, Shader, Tensor};
-use crate::ops::matmul::{self, MatmulSpec, Trans, Variant};
+use crate::ops::matmul::{self, MatmulSpec, Trans, Variant, View};
 use crate::ops::{to_f32, to_f64};
 use crate::{Error, Result};
 
@@ -110,22 +113,9 @@ const SEG_W2R3: &[Access] = &[
     Access::Read,
     Access::Read,
 ];
-const SEG_W2R5: &[Access] = &[
-    Access::Uniform,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-];
-const AGGREGATE: Kernel = seg_kernel("aggregate", SEG_W2R3);
-const ASSIGN_BWD: Kernel = seg_kernel("assign_bwd", SEG_W2R5);
-const RESIDUAL_DX: Kernel = seg_kernel("residual_dx", SEG_W2R3);
+const MASSES: Kernel = seg_kernel("masses", SEG_W2R3);
+const ASSIGN_BWD: Kernel = seg_kernel("assign_bwd", SEG_W2R3);
 const CENTRES_GRAD: Kernel = seg_kernel("centres_grad", W2R2);
-/// Widest `K` the token backward holds in registers (`MAX_K` in the shader).
-const MAX_CLUSTERS: usize = 64;
 
 /// Weights of the NetVLAD layer on the device (PyTorch names `vlad_layer.*`, f32).
 #[derive(Clone, Debug)]
@@ -408,14 +398,30 @@ pub fn netvlad_forward_segments(
     }
 
     let intra = gpu.empty(&[b, d, k], DType::F32)?;
+    if segments.contains(&0) {
+        // An empty cloud's x^T a is 0; the products below skip it.
+        r.zero(&intra);
+    }
+    let mut start = 0;
+    for (c, &len) in segments.iter().enumerate() {
+        // x_c^T a_c, [D, K]: the product sums over the cloud's tokens.
+        let xs = View::strided(x, len, d, d, start * d);
+        let a = View::strided(&assign, len, k, k, start * k);
+        let out = View::strided(&intra, d, k, k, c * d * k);
+        let tn = spec(Trans::Yes, Trans::No, None, 0.0, variant);
+        if len > 0 {
+            matmul::matmul_batched(r, xs, a, out, 1, tn)?;
+        }
+        start += len;
+    }
     let mass = gpu.empty(&[b, k], DType::F32)?;
     run_seg(
         r,
-        &AGGREGATE,
+        &MASSES,
         (n, d, k, b),
         0.0,
-        &[&intra, &mass, x, &assign, &offsets],
-        b * k * (d + 1),
+        &[&mass, &mass, x, &assign, &offsets],
+        b * k,
     )?;
     let norms = gpu.empty(&[b, 2 * k], DType::F32)?;
     let p = params([d, k, 0, b], 0.0);
@@ -508,11 +514,6 @@ pub fn netvlad_backward(
     }
     let gpu = r.gpu();
     let (d, k, o) = (w.dim, w.clusters, w.out_dim);
-    if k > MAX_CLUSTERS {
-        return Err(Error::Invalid(format!(
-            "netvlad: the backward takes at most {MAX_CLUSTERS} clusters, not {k}"
-        )));
-    }
     let beta = if grads.accumulate { 1.0 } else { 0.0 };
 
     // Final normalisation and FC2.
@@ -577,24 +578,34 @@ pub fn netvlad_backward(
         &[&w.cluster_centers, &dv],
         b * k,
     )?;
+    // Per cloud: dlogits_c = x_c dV_c and dx_c (+)= a_c dV_c^T.
     let dlogits = gpu.empty(&[n, k], DType::F32)?;
+    let mut start = 0;
+    for (c, &len) in cache.segments.iter().enumerate() {
+        if len > 0 {
+            let dv_c = View::strided(&dv, d, k, k, c * d * k);
+            let xs = View::strided(x, len, d, d, start * d);
+            let out = View::strided(&dlogits, len, k, k, start * k);
+            let nn = spec(Trans::No, Trans::No, None, 0.0, variant);
+            matmul::matmul_batched(r, xs, dv_c, out, 1, nn)?;
+            if let Some(dx) = grads.dx {
+                let a = View::strided(&cache.assign, len, k, k, start * k);
+                let out = View::strided(dx, len, d, d, start * d);
+                let nt = spec(Trans::No, Trans::Yes, None, beta, variant);
+                matmul::matmul_batched(r, a, dv_c, out, 1, nt)?;
+            }
+        }
+        start += len;
+    }
     run_seg(
         r,
         &ASSIGN_BWD,
         (n, d, k, b),
         0.0,
-        &[&dlogits, &dlogits, x, &dv, &cache.rows, &cache.assign, &cdv],
+        &[&dlogits, &dlogits, &cache.assign, &cdv, &cache.rows],
         n,
     )?;
     if let Some(dx) = grads.dx {
-        run_seg(
-            r,
-            &RESIDUAL_DX,
-            (n, d, k, b),
-            beta,
-            &[dx, dx, &cache.assign, &dv, &cache.rows],
-            n * d,
-        )?;
         matmul::matmul(
             r,
             &dlogits,
