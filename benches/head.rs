@@ -2,7 +2,9 @@
 //! included), forward and backward, on the adapter in use, at 3,300 tokens x 1024 (the paper's
 //! transformer layer) and 3,000 x 128 (the F2 tap), beside the f64 CPU reference of
 //! `cpu::attention` at 3,000 x 128; and the tiny preset's two attention shapes at the demo's cap
-//! (405 x 16, 484 x 128) with each score/softmax kernel (`AttnKernel`) the adapter has.
+//! (405 x 16, 484 x 128) with each score/softmax kernel (`AttnKernel`) the adapter has; and the
+//! whole tiny head in inference per cloud, one cloud a pass against 16 clouds in one batch
+//! (`Head::forward_batch`, taps of the demo's cap).
 //!
 //! Run: `cargo bench --bench head` (needs `[[bench]] name = "head" harness = false` in
 //! Cargo.toml; pick the adapter with `AEGIS_ADAPTER`). One shared device; every iteration is one
@@ -15,6 +17,8 @@ use criterion::{
 
 use aegis::cpu::attention::{self as reference, HEADS};
 use aegis::gpu::DType;
+use aegis::model::head::{Head, Mode};
+use aegis::model::{init_model, DeviceParams, ModelConfig, Preset};
 use aegis::ops::attention::{
     self as mha, AttnKernel, MhaCache, MhaGradients, MhaOptions, MhaWeights,
 };
@@ -153,6 +157,42 @@ fn cpu_benches(c: &mut Criterion, rng: &mut Rng) {
     group.finish();
 }
 
+/// Taps of the demo's 600-point cap (F2, F4, F5 tokens of a cloud).
+const TINY_TAPS: [usize; 3] = [405, 57, 22];
+
+/// The tiny attention head in inference over `batch` stacked clouds: one forward, one readback.
+fn whole_head_benches(c: &mut Criterion, gpu: &Gpu, rng: &mut Rng) {
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let head = Head::new(&cfg).expect("tiny head");
+    let params = DeviceParams::upload(gpu, &init_model(&cfg, 0), &head.keys()).expect("params");
+    let widths = cfg.tap_widths();
+    let mut group = c.benchmark_group(format!("tiny head inference [{}]", gpu.adapter().name));
+    group.sample_size(10);
+    for batch in [1usize, 16] {
+        let rows = vec![TINY_TAPS; batch];
+        let taps: Vec<Tensor> = (0..3)
+            .map(|i| {
+                let n = batch * TINY_TAPS[i];
+                let v: Vec<f64> = random(rng, n * widths[i]).iter().map(|x| x.abs()).collect();
+                upload(gpu, &v, &[n, widths[i]])
+            })
+            .collect();
+        group.throughput(Throughput::Elements(batch as u64));
+        group.bench_function(BenchmarkId::new("clouds per pass", batch), |b| {
+            b.iter(|| {
+                let mut r = gpu.recorder("head bench");
+                let t = [&taps[0], &taps[1], &taps[2]];
+                let fwd = head
+                    .forward_batch(&mut r, &params, t, &rows, Mode::Eval)
+                    .expect("forward");
+                r.submit().expect("submit");
+                gpu.read::<f32>(&fwd.descriptor).expect("read")
+            })
+        });
+    }
+    group.finish();
+}
+
 fn bench(c: &mut Criterion) {
     let gpu = Gpu::new().expect("the benchmark needs a Vulkan adapter, e.g. Mesa's lavapipe");
     println!(
@@ -163,6 +203,7 @@ fn bench(c: &mut Criterion) {
     let mut rng = Rng::new(1);
     gpu_benches(c, &gpu, &mut rng);
     cpu_benches(c, &mut rng);
+    whole_head_benches(c, &gpu, &mut rng);
 }
 
 criterion_group!(benches, bench);
