@@ -11,7 +11,7 @@ use aegis::cpu::activation::{leaky_relu_bwd, leaky_relu_fwd};
 use aegis::cpu::attention::{self as reference, BlockMasks, FeedForward, HEADS};
 use aegis::cpu::linear::{linear_bwd, linear_fwd};
 use aegis::cpu::netvlad::{netvlad_bwd, netvlad_fwd, NetVladWeights};
-use aegis::model::head::{dropout_seeds, Head, Mode, BLOCK_PREFIXES};
+use aegis::model::head::{dropout_seeds, Head, HeadForward, Mode, BLOCK_PREFIXES};
 use aegis::model::{head_keys, init_weights, DeviceParams, ModelConfig, Preset, Weights};
 use aegis::ops::activation::{dropout_scale, Dropout};
 use aegis::ops::attention::AttnDropout;
@@ -274,6 +274,11 @@ fn gpu_run(
         head.backward(&mut r, &params, &fwd, &dy_t).unwrap();
     }
     r.submit().unwrap();
+    results(gpu, &params, &fwd)
+}
+
+/// The descriptor of a submitted forward and every gradient by name.
+fn results(gpu: &Gpu, params: &DeviceParams, fwd: &HeadForward) -> Got {
     let grads = params
         .names()
         .iter()
@@ -448,15 +453,7 @@ fn batch_run(
         .unwrap();
     head.backward(&mut r, &params, &fwd, &dy_t).unwrap();
     r.submit().unwrap();
-    let grads = params
-        .names()
-        .iter()
-        .map(|n| (n.clone(), gpu.read::<f32>(params.grad(n).unwrap()).unwrap()))
-        .collect();
-    Got {
-        descriptor: gpu.read(&fwd.descriptor).unwrap(),
-        grads,
-    }
+    results(gpu, &params, &fwd)
 }
 
 /// A batch of clouds through the head at once: in inference each descriptor is bit for bit

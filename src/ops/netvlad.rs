@@ -40,13 +40,17 @@ struct Params {
     _pad: [u32; 2],
 }
 
-const fn kernel(entry: &'static str, bindings: &'static [Access]) -> Kernel {
+const fn kernel_in(shader: Shader, entry: &'static str, bindings: &'static [Access]) -> Kernel {
     Kernel {
-        shader: Shader::NetVlad,
+        shader,
         entry,
         bindings,
         workgroup: 64,
     }
+}
+
+const fn kernel(entry: &'static str, bindings: &'static [Access]) -> Kernel {
+    kernel_in(Shader::NetVlad, entry, bindings)
 }
 
 /// Every kernel binds two writable slots (one buffer twice when it writes one).
@@ -96,16 +100,11 @@ struct SegParams {
 }
 
 const fn seg_kernel(entry: &'static str, bindings: &'static [Access]) -> Kernel {
-    Kernel {
-        shader: Shader::NetVladSegments,
-        entry,
-        bindings,
-        workgroup: 64,
-    }
+    kernel_in(Shader::NetVladSegments, entry, bindings)
 }
 
-/// Writable pair, two inputs and the u32 segment table.
-const SEG_W2R3: &[Access] = &[
+/// Writable pair and three inputs (the segment kernels: two inputs and the u32 segment table).
+const W2R3: &[Access] = &[
     Access::Uniform,
     Access::ReadWrite,
     Access::ReadWrite,
@@ -113,8 +112,8 @@ const SEG_W2R3: &[Access] = &[
     Access::Read,
     Access::Read,
 ];
-const MASSES: Kernel = seg_kernel("masses", SEG_W2R3);
-const ASSIGN_BWD: Kernel = seg_kernel("assign_bwd", SEG_W2R3);
+const MASSES: Kernel = seg_kernel("masses", W2R3);
+const ASSIGN_BWD: Kernel = seg_kernel("assign_bwd", W2R3);
 const CENTRES_GRAD: Kernel = seg_kernel("centres_grad", W2R2);
 
 /// Weights of the NetVLAD layer on the device (PyTorch names `vlad_layer.*`, f32).
