@@ -12,7 +12,7 @@ mod timing;
 pub use context::{
     list_adapters, AdapterDesc, Caps, Gpu, GpuOptions, ADAPTER_ENV, NO_OPTIONAL_ENV, PROFILE_ENV,
 };
-pub use pipeline::{Access, Constants, Kernel};
+pub use pipeline::{Access, Constants, Kernel, W2R};
 pub use record::{split_grid, Chunk, Recorder};
 pub use shaders::{Needs, Shader};
 pub use tensor::{Bind, DType, Element, Tensor};

@@ -19,6 +19,20 @@ pub enum Access {
     ReadWrite,
 }
 
+/// Binding lists of the common kernel shape: the uniform block, two writable slots (a kernel
+/// that writes one buffer binds it twice) and `n` read-only inputs: `W2R[n]`.
+pub const W2R: [&[Access]; 6] = {
+    use Access::{Read as R, ReadWrite as W, Uniform as U};
+    [
+        &[U, W, W],
+        &[U, W, W, R],
+        &[U, W, W, R, R],
+        &[U, W, W, R, R, R],
+        &[U, W, W, R, R, R, R],
+        &[U, W, W, R, R, R, R, R],
+    ]
+};
+
 /// A kernel: one entry point of one shader, its bindings and its workgroup size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct Kernel {

@@ -44,7 +44,7 @@
 use bytemuck::{Pod, Zeroable};
 
 use crate::cpu::attention as reference;
-use crate::gpu::{Access, Bind, DType, Gpu, Kernel, Recorder, Shader, Tensor};
+use crate::gpu::{Access, Bind, DType, Gpu, Kernel, Recorder, Shader, Tensor, W2R};
 use crate::ops::matmul::{self, MatmulSpec, Trans, Variant, View};
 use crate::ops::{to_f32, to_f64};
 use crate::{Error, Result};
@@ -73,13 +73,7 @@ const SOFTMAX: Kernel = Kernel {
     bindings: &[Access::Uniform, Access::ReadWrite, Access::ReadWrite],
     workgroup: 64,
 };
-const FOUR: &[Access] = &[
-    Access::Uniform,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::Read,
-    Access::Read,
-];
+const FOUR: &[Access] = W2R[2];
 const DELTA: Kernel = Kernel {
     shader: Shader::Attention,
     entry: "delta_rows",
@@ -93,22 +87,9 @@ const SOFTMAX_BWD: Kernel = Kernel {
     workgroup: 64,
 };
 
-const FUSED_BINDINGS: &[Access] = &[
-    Access::Uniform,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::Read,
-    Access::Read,
-];
-const FUSED_BWD_BINDINGS: &[Access] = &[
-    Access::Uniform,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-];
+/// Forward: O, lse, qkv and the workgroup table; backward adds dO and D.
+const FUSED_BINDINGS: &[Access] = W2R[2];
+const FUSED_BWD_BINDINGS: &[Access] = W2R[4];
 const FUSED: Kernel = Kernel {
     shader: Shader::AttentionFused,
     entry: "attend_fused",

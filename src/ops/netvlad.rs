@@ -23,7 +23,7 @@
 use bytemuck::{Pod, Zeroable};
 
 use crate::cpu::netvlad::{self as reference, L2_EPS};
-use crate::gpu::{Access, DType, Gpu, Kernel, Recorder, Shader, Tensor};
+use crate::gpu::{Access, DType, Gpu, Kernel, Recorder, Shader, Tensor, W2R};
 use crate::ops::matmul::{self, MatmulSpec, Trans, Variant, View};
 use crate::ops::{to_f32, to_f64};
 use crate::{Error, Result};
@@ -53,39 +53,16 @@ const fn kernel(entry: &'static str, bindings: &'static [Access]) -> Kernel {
     kernel_in(Shader::NetVlad, entry, bindings)
 }
 
-/// Every kernel binds two writable slots (one buffer twice when it writes one).
-const W2: &[Access] = &[Access::Uniform, Access::ReadWrite, Access::ReadWrite];
-const W2R1: &[Access] = &[
-    Access::Uniform,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::Read,
-];
-const W2R2: &[Access] = &[
-    Access::Uniform,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::Read,
-    Access::Read,
-];
-const W2R4: &[Access] = &[
-    Access::Uniform,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-];
-const SOFTMAX: Kernel = kernel("softmax_rows", W2);
-const RESIDUAL: Kernel = kernel("residual_columns", W2R2);
-const FLATTEN: Kernel = kernel("flatten_normalize", W2R2);
-const FC2_PARTIAL: Kernel = kernel("fc2_partial", W2R2);
-const FC2_FINISH: Kernel = kernel("fc2_finish", W2R2);
-const NORMALIZE: Kernel = kernel("normalize_vector", W2R1);
-const NORMALIZE_BWD: Kernel = kernel("normalize_vector_bwd", W2R2);
-const COLUMN_DOTS: Kernel = kernel("column_dots", W2R2);
-const COLUMNS_BWD: Kernel = kernel("normalize_columns_bwd", W2R4);
+// Every kernel binds two writable slots (one buffer twice when it writes one), then its inputs.
+const SOFTMAX: Kernel = kernel("softmax_rows", W2R[0]);
+const RESIDUAL: Kernel = kernel("residual_columns", W2R[2]);
+const FLATTEN: Kernel = kernel("flatten_normalize", W2R[2]);
+const FC2_PARTIAL: Kernel = kernel("fc2_partial", W2R[2]);
+const FC2_FINISH: Kernel = kernel("fc2_finish", W2R[2]);
+const NORMALIZE: Kernel = kernel("normalize_vector", W2R[1]);
+const NORMALIZE_BWD: Kernel = kernel("normalize_vector_bwd", W2R[2]);
+const COLUMN_DOTS: Kernel = kernel("column_dots", W2R[2]);
+const COLUMNS_BWD: Kernel = kernel("normalize_columns_bwd", W2R[4]);
 
 /// Uniform block of `shaders/netvlad_segments.wgsl`.
 #[repr(C)]
@@ -103,18 +80,9 @@ const fn seg_kernel(entry: &'static str, bindings: &'static [Access]) -> Kernel 
     kernel_in(Shader::NetVladSegments, entry, bindings)
 }
 
-/// Writable pair and three inputs (the segment kernels: two inputs and the u32 segment table).
-const W2R3: &[Access] = &[
-    Access::Uniform,
-    Access::ReadWrite,
-    Access::ReadWrite,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-];
-const MASSES: Kernel = seg_kernel("masses", W2R3);
-const ASSIGN_BWD: Kernel = seg_kernel("assign_bwd", W2R3);
-const CENTRES_GRAD: Kernel = seg_kernel("centres_grad", W2R2);
+const MASSES: Kernel = seg_kernel("masses", W2R[3]);
+const ASSIGN_BWD: Kernel = seg_kernel("assign_bwd", W2R[3]);
+const CENTRES_GRAD: Kernel = seg_kernel("centres_grad", W2R[2]);
 
 /// Weights of the NetVLAD layer on the device (PyTorch names `vlad_layer.*`, f32).
 #[derive(Clone, Debug)]
