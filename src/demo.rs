@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::data::augment::Augmentation;
 use crate::data::scannetpr::{ScanNetPR, SceneSet, Split};
 use crate::data::synth::{generate, rooms_share, SynthConfig};
 use crate::eval::{
@@ -183,6 +184,12 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     s1.val_clouds = Some(STAGE1_VAL_CLOUDS);
     s1.max_points = Some(cfg.max_points);
     s1.seed = cfg.seed;
+    // KPConv's augmentation (a turn about the vertical, scales, a mirror) at this budget took
+    // the encoder's val mIoU from 8.9% to 9.8% but the seed-0 attention head's R@1 from 15.2
+    // to 5.1 on the demo's test split and its val recall during stage 2 from 40-44 to 15-23
+    // (BENCHMARKS.md, "Recall at the demo's budget"): 270 steps learn no turn-invariant
+    // features, only blurred ones.
+    s1.augment = Augmentation::NONE;
     s1.progress = cfg.progress;
     stage1::run(gpu, &s1)?;
     let stage1_model = cfg.out.join("stage1").join("model.safetensors");

@@ -7,6 +7,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
+use aegis::data::augment::Augmentation;
 use aegis::data::synth::{generate, SynthConfig};
 use aegis::data::Split;
 use aegis::model::{init_weights, kpfcnn_keys, ModelConfig, Preset, Weights};
@@ -350,4 +351,31 @@ fn paper_preset_runs_a_training_step() {
     let fresh = aegis::model::init_model(&ModelConfig::new(Preset::Paper), cfg.seed);
     let before = fresh.get("encoder_blocks.13.KPConv.weights").unwrap();
     assert_ne!(before.data, p.data, "one SGD step changed nothing");
+}
+
+/// Augmentation is on by default and part of a run's identity: a run without it trains other
+/// weights, and a checkpoint of one cannot be resumed as the other.
+#[test]
+fn augmentation_changes_the_run_and_is_checked_on_resume() {
+    let dir = TempDir::new("augment");
+    let root = synth(&dir.0, 2, 4, 9);
+    let gpu = gpu();
+    assert_eq!(
+        quick_config(&root, &dir.0, "x").augment,
+        Augmentation::KPCONV
+    );
+    let mut plain = quick_config(&root, &dir.0, "plain");
+    plain.augment = Augmentation::NONE;
+    run(&gpu, &plain).unwrap();
+    run(&gpu, &quick_config(&root, &dir.0, "augmented")).unwrap();
+    assert_ne!(
+        tensors(&dir.0.join("plain/model.safetensors")),
+        tensors(&dir.0.join("augmented/model.safetensors")),
+        "the augmented run must see other clouds"
+    );
+    let mut resume = quick_config(&root, &dir.0, "plain");
+    resume.epochs = 2;
+    resume.resume = true;
+    let err = run(&gpu, &resume).unwrap_err().to_string();
+    assert!(err.contains("augment"), "{err}");
 }

@@ -231,6 +231,36 @@ fn stage2_writes_its_run_describes_and_resumes() {
     o.hard_negatives = 2;
     let e = run(&gpu, &o).unwrap_err().to_string();
     assert!(e.contains("--hard-negatives 0, not 2"), "{e}");
+
+    // Steps that keep half of each cloud's tokens train other weights, resume to the same
+    // ones, and only with the share they were written with.
+    let kept = |out: &Path, epochs: usize| {
+        let mut o = batched(out, epochs);
+        o.token_keep = 0.5;
+        o
+    };
+    let whole_kept = run_sharing_taps(&gpu, &kept(&dir.join("whole-kept"), 2), &mut taps).unwrap();
+    let resumed = dir.join("resumed-kept");
+    run_sharing_taps(&gpu, &kept(&resumed, 1), &mut taps).unwrap();
+    let mut o = kept(&resumed, 2);
+    o.resume = true;
+    o.token_keep = 1.0;
+    let e = run(&gpu, &o).unwrap_err().to_string();
+    assert!(e.contains("--token-keep 0.5, not 1"), "{e}");
+    o.token_keep = 0.5;
+    let again = run_sharing_taps(&gpu, &o, &mut taps).unwrap();
+    assert_eq!(again.epochs[1].loss, whole_kept.epochs[1].loss);
+    let c2 = Weights::load(&whole_kept.model).unwrap();
+    assert_same_head(
+        &cfg,
+        &c2,
+        &Weights::load(&again.model).unwrap(),
+        "resumed kept run",
+    );
+    let differs = head_keys(&cfg)
+        .iter()
+        .any(|k| c2.get(&k.name).unwrap().data != a2.get(&k.name).unwrap().data);
+    assert!(differs, "keeping half the tokens changed nothing");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -10,7 +10,10 @@
 //! run resumed from a checkpoint (at an epoch boundary or after `--checkpoint-every` steps)
 //! ends with the same weights as an uninterrupted one on the same device.
 //!
-//! Not done (the reference does): data augmentation (rotation, scaling, noise, colour drop).
+//! Each training cloud is augmented before its pyramid as KPConv's loaders do
+//! ([`Augmentation::KPCONV`]: a turn about the vertical axis, scales, a mirror, jitter), drawn
+//! from the batch's seed; validation clouds are not. Not done (the reference does): dropping a
+//! cloud's colours.
 
 pub mod metrics;
 pub mod trainer;
@@ -19,6 +22,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::data::augment::Augmentation;
 use crate::data::scannetpr::Split;
 use crate::gpu::Gpu;
 use crate::model::{init_weights, kpfcnn_keys, ModelConfig, Preset, Weights};
@@ -33,6 +37,8 @@ pub use trainer::{learning_rate, StepStats, Trainer};
 
 /// Share of neighbourhoods an on-the-fly calibration leaves untouched (KPConv's 90%).
 pub const CALIBRATION_RATIO: f64 = 0.9;
+/// Mixed into a batch's seed for its augmentation draws, so that they are not the point cap's.
+const AUGMENT_STREAM: u64 = 0x6175_676d_656e_7421;
 /// Training clouds an on-the-fly calibration measures at most.
 pub const CALIBRATION_CLOUDS: usize = 64;
 
@@ -56,6 +62,8 @@ pub struct Stage1Config {
     /// the training split's labelled points ([`balanced_class_weights`]); 0 (the paper's): no
     /// weighting, 0.5: the inverse square root of the frequency.
     pub class_weight_power: f64,
+    /// What each training cloud is augmented by ([`Augmentation::NONE`]: nothing).
+    pub augment: Augmentation,
     /// Initial weights (KP-FCNN tensors; more are ignored); `None`: a fresh seeded init.
     pub init: Option<PathBuf>,
     /// Continue from `RUN/checkpoint.safetensors` when there is one.
@@ -78,7 +86,8 @@ pub struct Stage1Config {
 }
 
 impl Stage1Config {
-    /// Defaults for `data`, `preset`, `out`: one epoch, batch 4, fresh weights, seed 0.
+    /// Defaults for `data`, `preset`, `out`: one epoch, batch 4, KPConv's augmentation, fresh
+    /// weights, seed 0.
     pub fn new(data: impl Into<PathBuf>, preset: Preset, out: impl Into<PathBuf>) -> Self {
         Stage1Config {
             data: data.into(),
@@ -88,6 +97,7 @@ impl Stage1Config {
             batch: 4,
             lr: trainer::BASE_LR,
             class_weight_power: 0.0,
+            augment: Augmentation::KPCONV,
             init: None,
             resume: false,
             limits: None,
@@ -216,6 +226,12 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<(
             "class_weight_power",
             cfg.class_weight_power.to_string(),
             Some(0.0f64.to_string()),
+        ),
+        // Checkpoints from before augmentation trained without it.
+        (
+            "augment",
+            format!("{:?}", cfg.augment),
+            Some(format!("{:?}", Augmentation::NONE)),
         ),
     ] {
         let got = ck.extra.get(key).cloned().or(absent);
@@ -523,6 +539,7 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
             let t = Instant::now();
             let clouds = clouds?;
             let seed = g.fork(bi as u64).next_u64();
+            let clouds = cfg.augment.apply_batch(&clouds, seed ^ AUGMENT_STREAM);
             let s = trainer.step(&clouds, lr, seed)?;
             step += 1;
             sums.batches_done = bi + 1;
@@ -634,6 +651,7 @@ fn checkpoint(
         "class_weight_power".into(),
         cfg.class_weight_power.to_string(),
     );
+    extra.insert("augment".into(), format!("{:?}", cfg.augment));
     sums.to_extra(&mut extra);
     Ok(Checkpoint {
         model,

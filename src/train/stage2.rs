@@ -511,6 +511,27 @@ impl HostTaps {
         Ok([t(0)?, t(1)?, t(2)?])
     }
 
+    /// A random share `keep` of each tap's rows (at least one row each, in their order): a
+    /// cloud with parts of it missing, as the frozen encoder saw the whole of it.
+    pub fn keep_rows(&self, keep: f32, rng: &mut Rng) -> HostTaps {
+        let mut out = self.clone();
+        for i in 0..3 {
+            let rows = self.rows[i];
+            let kept = ((keep * rows as f32).round() as usize).clamp(1, rows.max(1));
+            if rows == 0 || kept == rows {
+                continue;
+            }
+            let width = self.data[i].len() / rows;
+            out.rows[i] = kept;
+            out.data[i] = rng
+                .sample_indices(rows, kept)
+                .into_iter()
+                .flat_map(|r| self.data[i][r * width..(r + 1) * width].iter().copied())
+                .collect();
+        }
+        out
+    }
+
     /// Read device taps back.
     pub fn download(gpu: &Gpu, taps: &[Tensor; 3]) -> Result<HostTaps> {
         Ok(HostTaps {
@@ -866,6 +887,11 @@ pub struct Stage2Options {
     /// and `n*` from one another's clouds ([`TupleSampler::shared_batch`]) and whose mean loss
     /// the step follows: about 4 head passes a tuple instead of 10.
     pub tuple_batch: usize,
+    /// Share of each tap's tokens a cloud keeps in a training step, drawn anew at every step
+    /// ([`HostTaps::keep_rows`]); 1 (the paper's): all. An augmentation the frozen encoder's
+    /// cached taps allow for free (a keyframe with parts missing), and the attention's cost
+    /// falls with the square of it.
+    pub token_keep: f32,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -895,6 +921,7 @@ impl Stage2Options {
             netvlad_kmeans: false,
             hard_negatives: 0,
             tuple_batch: 1,
+            token_keep: 1.0,
             progress: true,
         }
     }
@@ -933,6 +960,7 @@ const EXTRA_LOSS_SUM: &str = "stage2.loss_sum";
 const EXTRA_SECONDS: &str = "stage2.seconds";
 const EXTRA_HARD: &str = "stage2.hard_negatives";
 const EXTRA_TUPLE_BATCH: &str = "stage2.tuple_batch";
+const EXTRA_TOKEN_KEEP: &str = "stage2.token_keep";
 /// Optimiser-state name of the mining descriptors of a checkpoint written inside an epoch.
 const MINING_TENSOR: &str = "stage2.mining.descriptors";
 
@@ -951,6 +979,8 @@ struct Trainer<'g> {
     hard_negatives: usize,
     /// [`Stage2Options::tuple_batch`].
     tuple_batch: usize,
+    /// [`Stage2Options::token_keep`].
+    token_keep: f32,
 }
 
 /// The dropout seed of global step `step` (all its clouds go through the head as one batch).
@@ -959,15 +989,33 @@ fn dropout_seed(seed: u64, step: u64) -> u32 {
     rng.next_u64() as u32
 }
 
+/// Mixed into the run's seed for the tokens each step keeps ([`Stage2Options::token_keep`]).
+const TOKEN_STREAM: u64 = 0x746f_6b65_6e73_2121;
+
 impl<'g> Trainer<'g> {
+    /// The cached taps of training clouds `clouds` on the device, each keeping the step's
+    /// draw of its tokens (by the global step and its place in the step, so a resumed run
+    /// draws the same).
+    fn step_taps(&mut self, clouds: &[usize], step: u64) -> Result<Vec<[Tensor; 3]>> {
+        let gpu = self.gpu;
+        let draws = Rng::new(self.seed ^ TOKEN_STREAM).fork(step);
+        let mut uploads = Vec::with_capacity(clouds.len());
+        for (i, &f) in clouds.iter().enumerate() {
+            let taps = self.taps.train.get(gpu, &self.encoder, &self.pyramid, f)?;
+            uploads.push(if self.token_keep < 1.0 {
+                taps.keep_rows(self.token_keep, &mut draws.fork(i as u64))
+                    .upload(gpu)?
+            } else {
+                taps.upload(gpu)?
+            });
+        }
+        Ok(uploads)
+    }
+
     /// One training step on `tuple` (taps from the cache); returns the loss.
     fn step(&mut self, tuple: &Tuple, step: u64, adam: &AdamConfig) -> Result<f32> {
         let gpu = self.gpu;
-        let mut uploads = Vec::with_capacity(TUPLE);
-        for &f in tuple {
-            let taps = self.taps.train.get(gpu, &self.encoder, &self.pyramid, f)?;
-            uploads.push(taps.upload(gpu)?);
-        }
+        let uploads = self.step_taps(tuple, step)?;
         train_step(
             gpu,
             &self.head,
@@ -981,11 +1029,7 @@ impl<'g> Trainer<'g> {
     /// One training step on a shared batch (taps from the cache); returns the mean loss.
     fn step_shared(&mut self, batch: &SharedBatch, step: u64, adam: &AdamConfig) -> Result<f32> {
         let gpu = self.gpu;
-        let mut uploads = Vec::with_capacity(batch.clouds.len());
-        for &f in &batch.clouds {
-            let taps = self.taps.train.get(gpu, &self.encoder, &self.pyramid, f)?;
-            uploads.push(taps.upload(gpu)?);
-        }
+        let uploads = self.step_taps(&batch.clouds, step)?;
         train_step_shared(
             gpu,
             &self.head,
@@ -1156,6 +1200,7 @@ impl<'g> Trainer<'g> {
             (EXTRA_SECONDS, format!("{:e}", at.seconds)),
             (EXTRA_HARD, self.hard_negatives.to_string()),
             (EXTRA_TUPLE_BATCH, self.tuple_batch.to_string()),
+            (EXTRA_TOKEN_KEEP, self.token_keep.to_string()),
         ];
         Ok(Checkpoint {
             model,
@@ -1432,6 +1477,12 @@ pub fn run_sharing_taps(
             "stage 2: --tuple-batch must be at least 1".into(),
         ));
     }
+    if !(opts.token_keep > 0.0 && opts.token_keep <= 1.0) {
+        return Err(Error::Invalid(format!(
+            "stage 2: --token-keep must be in (0, 1], got {}",
+            opts.token_keep
+        )));
+    }
     let run = RunDir::create(&opts.out)?;
     let cfg = run_config(opts)?;
     let init = Weights::load(&opts.init)?;
@@ -1459,21 +1510,39 @@ pub fn run_sharing_taps(
         seed: opts.seed,
         hard_negatives: opts.hard_negatives,
         tuple_batch: opts.tuple_batch,
+        token_keep: opts.token_keep,
     };
     let mut at = Position::default();
     let mut resumed = None;
     let mut log = Vec::new();
     if opts.resume && run.checkpoint_path().exists() {
         let c = Checkpoint::load(&run.checkpoint_path())?;
-        // Checkpoints from before mining drew every negative at random, and those from before
-        // shared batches trained one tuple a step.
+        // Checkpoints from before mining drew every negative at random, those from before
+        // shared batches trained one tuple a step, and those from before token keeping kept
+        // every token.
         let setting = [
-            (EXTRA_HARD, "0", "--hard-negatives", opts.hard_negatives),
-            (EXTRA_TUPLE_BATCH, "1", "--tuple-batch", opts.tuple_batch),
+            (
+                EXTRA_HARD,
+                "0",
+                "--hard-negatives",
+                opts.hard_negatives.to_string(),
+            ),
+            (
+                EXTRA_TUPLE_BATCH,
+                "1",
+                "--tuple-batch",
+                opts.tuple_batch.to_string(),
+            ),
+            (
+                EXTRA_TOKEN_KEEP,
+                "1",
+                "--token-keep",
+                opts.token_keep.to_string(),
+            ),
         ];
         for (key, before, flag, value) in setting {
             let written = c.extra.get(key).map_or(before, String::as_str);
-            if written != value.to_string() {
+            if written != value {
                 return Err(Error::checkpoint(
                     run.checkpoint_path(),
                     format!(
@@ -1645,6 +1714,37 @@ fn train_epoch(
 mod tests {
     use super::*;
     use crate::data::scannetpr::Frame;
+
+    #[test]
+    fn keeping_tokens_keeps_whole_rows_in_order() {
+        let taps = HostTaps {
+            rows: [10, 3, 1],
+            data: [
+                (0..20).map(|v| v as f32).collect(),
+                (0..12).map(|v| v as f32).collect(),
+                vec![7.0, 8.0],
+            ],
+        };
+        let kept = taps.keep_rows(0.5, &mut Rng::new(3));
+        assert_eq!(
+            kept.rows,
+            [5, 2, 1],
+            "half, rounded, and never below one row"
+        );
+        assert_eq!(kept.data[2], taps.data[2]);
+        // Rows of F2 are [2r, 2r + 1]: whole rows, ascending, distinct.
+        let firsts: Vec<f32> = kept.data[0].chunks(2).map(|r| r[0]).collect();
+        assert!(kept.data[0]
+            .chunks(2)
+            .all(|r| r[1] == r[0] + 1.0 && r[0] % 2.0 == 0.0));
+        assert!(firsts.windows(2).all(|w| w[0] < w[1]), "{firsts:?}");
+        assert_ne!(
+            kept,
+            taps.keep_rows(0.5, &mut Rng::new(4)),
+            "draws differ by seed"
+        );
+        assert_eq!(taps.keep_rows(1.0, &mut Rng::new(3)), taps);
+    }
 
     /// `rooms` rooms of `scans` scans each, frames along a line 1 m apart.
     fn set(rooms: usize, scans: usize, frames: usize) -> SceneSet {

@@ -4,6 +4,7 @@
 
 use std::path::PathBuf;
 
+use aegis::data::augment::Augmentation;
 use aegis::model::weights::parse_limits;
 use aegis::model::Preset;
 use aegis::pyramid::LEVELS;
@@ -74,6 +75,10 @@ pub struct Args {
     /// frequency, which lifts the classes that walls and floor drown out).
     #[arg(long, value_name = "POWER", default_value_t = 0.0)]
     pub class_weights: f64,
+    /// Stage 1: train on the clouds as they are, without KPConv's augmentation (a turn about
+    /// the vertical axis, per-axis scales in [0.9, 1.1), a mirror of x, 1 mm of jitter).
+    #[arg(long)]
+    pub no_augment: bool,
     /// Stage 2: start NetVLAD from k-means centres of the untrained head's tokens (the NetVLAD
     /// paper's initialisation) instead of the reference's random centres.
     #[arg(long)]
@@ -93,6 +98,11 @@ pub struct Args {
     /// near one another and the mined negatives are the batch's nearest clouds.
     #[arg(long, value_name = "B", default_value_t = 1)]
     pub tuple_batch: usize,
+    /// Stage 2: each training step keeps this share of each cloud's tokens (a fresh random
+    /// draw per step, an augmentation; the attention's cost falls with its square); default 1
+    /// (the paper's): all of them.
+    #[arg(long, value_name = "F", default_value_t = 1.0)]
+    pub token_keep: f32,
     #[command(flatten)]
     pub adapter: AdapterArgs,
 }
@@ -136,6 +146,11 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
         progress: true,
         lr: args.lr.unwrap_or(aegis::train::stage1::trainer::BASE_LR),
         class_weight_power: args.class_weights,
+        augment: if args.no_augment {
+            Augmentation::NONE
+        } else {
+            Augmentation::KPCONV
+        },
         ..Stage1Config::new(&args.data, args.preset, &args.out)
     };
 
@@ -185,6 +200,7 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         netvlad_kmeans: args.netvlad_kmeans,
         hard_negatives: args.hard_negatives,
         tuple_batch: args.tuple_batch,
+        token_keep: args.token_keep,
         ..aegis::train::stage2::Stage2Options::new(args.data.clone(), init, args.out.clone())
     };
     let opts = aegis::train::stage2::Stage2Options {
