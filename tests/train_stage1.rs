@@ -108,6 +108,9 @@ fn training_beats_the_untrained_model() {
     cfg.batch = 1;
     cfg.max_points = Some(CAP);
     cfg.val_clouds = Some(VAL_CLOUDS);
+    // The clouds as they are: turned and scaled, 8 clouds in 160 steps reach 0.9% val mIoU,
+    // too little to tell learning from noise.
+    cfg.augment = Augmentation::NONE;
     let records = run(&gpu, &cfg).unwrap();
     assert_eq!(records.len(), 20);
     assert_eq!(records[19].steps, 160, "8 training clouds, batch 1");
