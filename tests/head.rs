@@ -456,6 +456,58 @@ fn batch_run(
     results(gpu, &params, &fwd)
 }
 
+/// A batch whose widest tensor passes the device's storage-binding limit runs in parts
+/// (`Head::parts`): on a device limited to 200,000 bytes a binding, the descriptors are the
+/// same bits as on the unlimited device and the gradients the same sums, for both variants
+/// (each with clouds that make two parts under its own row width).
+#[test]
+fn a_batch_past_the_binding_limit_runs_in_parts() {
+    const LIMIT: u64 = 200_000;
+    let gpu = common::gpu();
+    let small = Gpu::with_options(&aegis::GpuOptions {
+        max_storage_binding: Some(LIMIT),
+        ..Default::default()
+    })
+    .unwrap();
+    assert_eq!(small.caps().max_storage_binding, LIMIT);
+    for (attention, shapes) in [
+        (true, [[40usize, 10, 5], [8, 3, 1], [80, 15, 4]]),
+        (false, [[200, 40, 9], [8, 3, 1], [150, 30, 5]]),
+    ] {
+        let cfg = ModelConfig::new(Preset::Tiny).with_attention(attention);
+        let head = Head::new(&cfg).unwrap();
+        assert_eq!(
+            head.parts(&shapes, LIMIT),
+            vec![(0, 2), (2, 1)],
+            "attention {attention}"
+        );
+        assert_eq!(head.parts(&shapes, u64::MAX), vec![(0, 3)]);
+        let w = weights(&cfg, 23);
+        let clouds: Vec<([Vec<f32>; 3], [usize; 3])> = shapes
+            .iter()
+            .enumerate()
+            .map(|(b, &rows)| (taps_of(&cfg, rows, 50 + b as u64), rows))
+            .collect();
+        let mut rng = Rng::new(41);
+        let dy: Vec<f32> = (0..shapes.len() * cfg.descriptor_dim)
+            .map(|_| 2.0 * rng.f32() - 1.0)
+            .collect();
+        let whole = batch_run(&gpu, &cfg, &w, &clouds, &dy);
+        let parted = batch_run(&small, &cfg, &w, &clouds, &dy);
+        assert_eq!(parted.descriptor, whole.descriptor, "attention {attention}");
+        for (name, want) in &whole.grads {
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            common::assert_close(
+                &parted.grads[name],
+                want,
+                1e-3,
+                1e-5_f32.max(1e-4 * scale),
+                &format!("attention {attention}: d {name} in parts"),
+            );
+        }
+    }
+}
+
 /// A batch of clouds through the head at once: in inference each descriptor is bit for bit
 /// the cloud's alone, and the gradients of one backward are the sums of the clouds' own, for
 /// both variants. The clouds' token counts differ (one has a single F5 token), so the tap

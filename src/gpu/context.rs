@@ -208,6 +208,10 @@ pub struct GpuOptions {
     pub no_optional_features: bool,
     /// Time every kernel ([`Gpu::profile`]); also on when `AEGIS_PROFILE` is set.
     pub profile: bool,
+    /// Treat storage bindings as limited to this many bytes when below the adapter's limit:
+    /// every op then splits its work as it would on a device with that limit (a bound on the
+    /// memory one dispatch touches, and how the tests reach the split paths with small data).
+    pub max_storage_binding: Option<u64>,
 }
 
 /// An opened device with its queue, capabilities and pipeline cache. Cheap to share by
@@ -291,6 +295,9 @@ impl Gpu {
         caps.f32_atomics &= features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC);
         caps.f16 &= features.contains(wgpu::Features::SHADER_F16);
         caps.timestamps &= features.contains(wgpu::Features::TIMESTAMP_QUERY);
+        if let Some(cap) = opts.max_storage_binding {
+            caps.max_storage_binding = caps.max_storage_binding.min(cap.max(4));
+        }
         Ok(Gpu {
             device,
             queue,

@@ -114,12 +114,32 @@ pub struct Head {
 pub struct HeadForward {
     /// The L2-normalised descriptors, `[B, descriptor_dim]` (`B` = 1 for [`Head::forward`]).
     pub descriptor: Tensor,
-    /// NetVLAD's input tokens, cloud after cloud, each cloud's `[N2; N4; N5]`:
-    /// `[sum of N2 + N4 + N5, head_width]`.
-    pub tokens: Tensor,
+    /// The batch's parts, in cloud order ([`Head::parts`]): one unless the batch's widest
+    /// tensor would not fit one storage binding.
+    parts: Vec<Part>,
+}
+
+/// The forward of consecutive clouds of a batch that fit one binding.
+#[derive(Debug)]
+struct Part {
+    /// First cloud and number of clouds.
+    clouds: (usize, usize),
+    /// The part's descriptors, `[clouds, descriptor_dim]` (the batch's own tensor when the
+    /// batch is one part).
+    descriptor: Tensor,
+    /// NetVLAD's input tokens, cloud after cloud, each cloud's `[N2; N4; N5]`.
+    tokens: Tensor,
     netvlad: NetVladCache,
     body: Body,
     layout: Layout,
+}
+
+impl HeadForward {
+    /// NetVLAD's input tokens (`[tokens, head_width]` each), cloud after cloud, each cloud's
+    /// `[N2; N4; N5]`: one tensor per part of the batch, whose rows in order are every token.
+    pub fn tokens(&self) -> Vec<&Tensor> {
+        self.parts.iter().map(|p| &p.tokens).collect()
+    }
 }
 
 /// The variant-specific part of a forward.
@@ -539,10 +559,47 @@ impl Head {
         self.forward_batch(r, params, taps, &[rows], mode)
     }
 
+    /// Bytes per token of the head's widest tensor: the transformer layer's packed Q, K, V
+    /// (`3 D`) or its feed-forward hidden rows, or NetVLAD's `D`-wide tokens without attention.
+    fn token_bytes(&self) -> usize {
+        let c = &self.cfg;
+        4 * if c.attention {
+            (3 * c.head_width).max(c.ff_width)
+        } else {
+            c.head_width
+        }
+    }
+
+    /// How a batch of clouds with `rows` splits into consecutive parts whose widest tensor fits
+    /// `limit` bytes (a device's storage-binding limit): `(first cloud, clouds)` each, greedily.
+    /// A cloud too large alone is a part of its own (its kernels then report the binding).
+    pub fn parts(&self, rows: &[[usize; 3]], limit: u64) -> Vec<(usize, usize)> {
+        let per = self.token_bytes() as u64;
+        let mut parts: Vec<(usize, usize)> = Vec::new();
+        let mut used = 0u64;
+        for (b, r) in rows.iter().enumerate() {
+            let bytes = per * r.iter().sum::<usize>() as u64;
+            match parts.last_mut() {
+                Some(p) if used + bytes <= limit => {
+                    p.1 += 1;
+                    used += bytes;
+                }
+                _ => {
+                    parts.push((b, 1));
+                    used = bytes;
+                }
+            }
+        }
+        parts
+    }
+
     /// Record the forward of a batch: tap `i` holds every cloud's rows of `F_i`, cloud after
     /// cloud, `rows[b]` the row counts of cloud `b`'s three taps. The descriptors come out as
     /// `[B, descriptor_dim]`; in [`Mode::Eval`] each is bit for bit the cloud's
-    /// [`Head::forward`].
+    /// [`Head::forward`]. A batch whose widest tensor would pass the device's storage-binding
+    /// limit (ten clouds of 9,000 points in the `paper` preset) runs as consecutive parts
+    /// ([`Head::parts`]), each from copies of its rows of the taps; in training part `k > 0`
+    /// draws its dropout masks from a seed of its own.
     pub fn forward_batch(
         &self,
         r: &mut Recorder<'_>,
@@ -553,6 +610,60 @@ impl Head {
     ) -> Result<HeadForward> {
         self.check_taps(taps, rows)?;
         let gpu = r.gpu();
+        let split = self.parts(rows, gpu.caps().max_storage_binding);
+        if let [whole] = split[..] {
+            let part = self.forward_part(r, params, taps, rows, mode, whole)?;
+            return Ok(HeadForward {
+                descriptor: part.descriptor.clone(),
+                parts: vec![part],
+            });
+        }
+        let dim = self.cfg.descriptor_dim;
+        let descriptor = gpu.empty(&[rows.len(), dim], DType::F32)?;
+        let mut parts = Vec::with_capacity(split.len());
+        let mut at = [0usize; 3];
+        for (k, &(first, count)) in split.iter().enumerate() {
+            let part_rows = &rows[first..first + count];
+            let mut own = Vec::with_capacity(3);
+            for (i, t) in taps.iter().enumerate() {
+                let n: usize = part_rows.iter().map(|r| r[i]).sum();
+                let w = t.shape()[1];
+                let x = gpu.empty(&[n, w], DType::F32)?;
+                r.copy(t, at[i] * w, &x, 0, n * w)?;
+                at[i] += n;
+                own.push(x);
+            }
+            let mode = match mode {
+                Mode::Train { seed } if k > 0 => Mode::Train {
+                    seed: mix32(seed ^ mix32(k as u32)),
+                },
+                m => m,
+            };
+            let part = self.forward_part(
+                r,
+                params,
+                [&own[0], &own[1], &own[2]],
+                part_rows,
+                mode,
+                (first, count),
+            )?;
+            r.copy(&part.descriptor, 0, &descriptor, first * dim, count * dim)?;
+            parts.push(part);
+        }
+        Ok(HeadForward { descriptor, parts })
+    }
+
+    /// The forward of one part: `taps` and `rows` hold only its clouds.
+    fn forward_part(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        taps: [&Tensor; 3],
+        rows: &[[usize; 3]],
+        mode: Mode,
+        clouds: (usize, usize),
+    ) -> Result<Part> {
+        let gpu = r.gpu();
         let layout = Layout::new(rows);
         let (body, tokens) = if self.cfg.attention {
             self.attention_forward(r, params, taps, mode, &layout)?
@@ -562,7 +673,8 @@ impl Head {
         let nv = netvlad_params(params, &self.cfg, Slot::Value)?;
         let descriptor = gpu.empty(&[rows.len(), self.cfg.descriptor_dim], DType::F32)?;
         let netvlad = netvlad_forward_segments(r, &nv, &tokens, &layout.tokens, &descriptor, None)?;
-        Ok(HeadForward {
+        Ok(Part {
+            clouds,
             descriptor,
             tokens,
             netvlad,
@@ -637,6 +749,34 @@ impl Head {
         r: &mut Recorder<'_>,
         params: &DeviceParams,
         fwd: &HeadForward,
+        d_descriptor: &Tensor,
+    ) -> Result<()> {
+        let dim = self.cfg.descriptor_dim;
+        let b: usize = fwd.parts.iter().map(|p| p.clouds.1).sum();
+        if d_descriptor.shape() != [b, dim] {
+            return Err(Error::Invalid(format!(
+                "head: a descriptor gradient of shape {:?} for a forward of {b} clouds",
+                d_descriptor.shape()
+            )));
+        }
+        if let [part] = &fwd.parts[..] {
+            return self.backward_part(r, params, part, d_descriptor);
+        }
+        for part in &fwd.parts {
+            let (first, count) = part.clouds;
+            let d = r.gpu().empty(&[count, dim], DType::F32)?;
+            r.copy(d_descriptor, first * dim, &d, 0, count * dim)?;
+            self.backward_part(r, params, part, &d)?;
+        }
+        Ok(())
+    }
+
+    /// The backward of one part from its clouds' rows of the descriptor gradient.
+    fn backward_part(
+        &self,
+        r: &mut Recorder<'_>,
+        params: &DeviceParams,
+        fwd: &Part,
         d_descriptor: &Tensor,
     ) -> Result<()> {
         let gpu = r.gpu();

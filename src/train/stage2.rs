@@ -1102,7 +1102,9 @@ impl<'g> Trainer<'g> {
                 .head
                 .forward(&mut r, &self.params, [&t[0], &t[1], &t[2]], Mode::Eval)?;
             r.submit()?;
-            tokens.extend(gpu.read::<f32>(&fwd.tokens)?);
+            for t in fwd.tokens() {
+                tokens.extend(gpu.read::<f32>(t)?);
+            }
         }
         let n = tokens.len() / d;
         if n == 0 {
