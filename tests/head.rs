@@ -456,6 +456,20 @@ fn batch_run(
     results(gpu, &params, &fwd)
 }
 
+/// Every gradient of `want` matches `got`'s within float rounding of sums in another order.
+fn same_grads(got: &BTreeMap<String, Vec<f32>>, want: &BTreeMap<String, Vec<f32>>, what: &str) {
+    for (name, want) in want {
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        common::assert_close(
+            &got[name],
+            want,
+            1e-3,
+            1e-5_f32.max(1e-4 * scale),
+            &format!("{what}: d {name}"),
+        );
+    }
+}
+
 /// A batch whose widest tensor passes the device's storage-binding limit runs in parts
 /// (`Head::parts`): on a device limited to 200,000 bytes a binding, the descriptors are the
 /// same bits as on the unlimited device and the gradients the same sums, for both variants
@@ -495,16 +509,11 @@ fn a_batch_past_the_binding_limit_runs_in_parts() {
         let whole = batch_run(&gpu, &cfg, &w, &clouds, &dy);
         let parted = batch_run(&small, &cfg, &w, &clouds, &dy);
         assert_eq!(parted.descriptor, whole.descriptor, "attention {attention}");
-        for (name, want) in &whole.grads {
-            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-            common::assert_close(
-                &parted.grads[name],
-                want,
-                1e-3,
-                1e-5_f32.max(1e-4 * scale),
-                &format!("attention {attention}: d {name} in parts"),
-            );
-        }
+        same_grads(
+            &parted.grads,
+            &whole.grads,
+            &format!("attention {attention}, in parts"),
+        );
     }
 }
 
@@ -544,16 +553,11 @@ fn a_batch_of_clouds_matches_each_cloud_alone() {
                 acc.iter_mut().zip(&g).for_each(|(a, v)| *a += v);
             }
         }
-        for (name, want) in &sums {
-            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-            common::assert_close(
-                &batch.grads[name],
-                want,
-                1e-3,
-                1e-5_f32.max(1e-4 * scale),
-                &format!("attention {attention}: d {name} of the batch"),
-            );
-        }
+        same_grads(
+            &batch.grads,
+            &sums,
+            &format!("attention {attention}, the batch"),
+        );
     }
     // Rows that do not add up to the taps, or a cloud without rows in a tap, are errors.
     let cfg = ModelConfig::new(Preset::Tiny);
