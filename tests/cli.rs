@@ -470,6 +470,34 @@ fn describe_batch_gives_each_cloud_the_bits_it_gets_alone() {
     assert_eq!(pair[1], unlimited.describe(&gpu, &f45).unwrap());
 }
 
+/// The whole model on a device treated as binding at most 1 MiB, where one of these clouds
+/// fits but the batch of eight does not (the head's layer not even for two): the batch is
+/// described in halves, the head runs in parts, and the descriptors are the unlimited
+/// device's, bit for bit.
+#[test]
+fn the_whole_model_splits_its_work_at_a_small_binding_limit() {
+    use aegis::model::{init_model, ModelConfig, Preset};
+    use aegis::train::stage2::Embedder;
+    let gpu = aegis::Gpu::new().expect("the test suite needs a Vulkan adapter");
+    let small = aegis::Gpu::with_options(&aegis::GpuOptions {
+        max_storage_binding: Some(1 << 20),
+        ..Default::default()
+    })
+    .unwrap();
+    let weights = init_model(&ModelConfig::new(Preset::Tiny), 8);
+    let limits = Some([20, 30, 60, 60, 30]);
+    let clouds: Vec<_> = (0..8).map(|i| room(10 + i, 650, 2.5)).collect();
+    let want = Embedder::new(&gpu, &weights, None, limits)
+        .unwrap()
+        .describe_batch(&gpu, &clouds)
+        .unwrap();
+    let got = Embedder::new(&small, &weights, None, limits)
+        .unwrap()
+        .describe_batch(&small, &clouds)
+        .unwrap();
+    assert_eq!(got, want);
+}
+
 #[test]
 fn extract_writes_the_same_bits_at_any_batch_size() {
     let dir = std::env::temp_dir().join(format!("aegis-extract-batch-{}", std::process::id()));

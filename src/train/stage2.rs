@@ -777,6 +777,10 @@ impl Embedder {
     /// at that width, so a cloud's pool neighbours would depend on its batch-mates; the clouds
     /// are then described one by one (same results, no batching).
     ///
+    /// A batch one of whose tensors would pass the device's storage-binding limit (the encoder's
+    /// weighted features of 32 clouds of 9,000 points in the `paper` preset) is described in
+    /// halves, and those in halves while they do not fit, with the same results.
+    ///
     /// An empty cloud fails the whole batch (leave empty clouds out beforehand).
     ///
     /// [`describe`]: Embedder::describe
@@ -787,6 +791,20 @@ impl Embedder {
         if self.pyramid.limits.is_none() {
             return clouds.iter().map(|c| self.describe(gpu, c)).collect();
         }
+        match self.describe_together(gpu, clouds) {
+            // Caught while recording: nothing of the batch was submitted.
+            Err(Error::TooLarge { .. }) if clouds.len() > 1 => {
+                let (a, b) = clouds.split_at(clouds.len() / 2);
+                let mut out = self.describe_batch(gpu, a)?;
+                out.extend(self.describe_batch(gpu, b)?);
+                Ok(out)
+            }
+            done => done,
+        }
+    }
+
+    /// [`Embedder::describe_batch`] in one pyramid, one encoder pass and one head pass.
+    fn describe_together(&self, gpu: &Gpu, clouds: &[Cloud]) -> Result<Vec<Vec<f32>>> {
         let l0 = level0_alone(gpu, clouds, &self.pyramid)?;
         let pyr = build(gpu, &l0, &self.pyramid)?;
         let features = input_features(gpu, &l0, self.encoder.config().in_features)?;
