@@ -491,11 +491,10 @@ fn the_whole_model_splits_its_work_at_a_small_binding_limit() {
         .unwrap()
         .describe_batch(&gpu, &clouds)
         .unwrap();
-    let got = Embedder::new(&small, &weights, None, limits)
-        .unwrap()
-        .describe_batch(&small, &clouds)
-        .unwrap();
-    assert_eq!(got, want);
+    let model = Embedder::new(&small, &weights, None, limits).unwrap();
+    assert_eq!(model.describe_batch(&small, &clouds).unwrap(), want);
+    // The next batch as large starts in halves without trying the whole.
+    assert_eq!(model.describe_batch(&small, &clouds).unwrap(), want);
 }
 
 #[test]

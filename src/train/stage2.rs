@@ -31,6 +31,7 @@
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use crate::data::ply::{read_ply, ReadOptions};
@@ -701,6 +702,9 @@ pub struct Embedder {
     head: Head,
     params: DeviceParams,
     pyramid: PyramidConfig,
+    /// The fewest clouds a batch has had that did not fit one binding ([`usize::MAX`]: none
+    /// yet): later batches of as many start in halves without trying.
+    too_large_at: AtomicUsize,
 }
 
 impl Embedder {
@@ -735,6 +739,7 @@ impl Embedder {
             params: DeviceParams::upload(gpu, weights, &head.keys())?,
             head,
             pyramid: pyramid_config(&cfg, limits.or(weights.meta.limits), 0),
+            too_large_at: AtomicUsize::new(usize::MAX),
         })
     }
 
@@ -779,7 +784,8 @@ impl Embedder {
     ///
     /// A batch one of whose tensors would pass the device's storage-binding limit (the encoder's
     /// weighted features of 32 clouds of 9,000 points in the `paper` preset) is described in
-    /// halves, and those in halves while they do not fit, with the same results.
+    /// halves, and those in halves while they do not fit, with the same results; later batches
+    /// of that many clouds or more start in halves.
     ///
     /// An empty cloud fails the whole batch (leave empty clouds out beforehand).
     ///
@@ -791,13 +797,21 @@ impl Embedder {
         if self.pyramid.limits.is_none() {
             return clouds.iter().map(|c| self.describe(gpu, c)).collect();
         }
+        let halves = |clouds: &[Cloud]| -> Result<Vec<Vec<f32>>> {
+            let (a, b) = clouds.split_at(clouds.len() / 2);
+            let mut out = self.describe_batch(gpu, a)?;
+            out.extend(self.describe_batch(gpu, b)?);
+            Ok(out)
+        };
+        let n = clouds.len();
+        if n > 1 && n >= self.too_large_at.load(Ordering::Relaxed) {
+            return halves(clouds);
+        }
         match self.describe_together(gpu, clouds) {
             // Caught while recording: nothing of the batch was submitted.
-            Err(Error::TooLarge { .. }) if clouds.len() > 1 => {
-                let (a, b) = clouds.split_at(clouds.len() / 2);
-                let mut out = self.describe_batch(gpu, a)?;
-                out.extend(self.describe_batch(gpu, b)?);
-                Ok(out)
+            Err(Error::TooLarge { .. }) if n > 1 => {
+                self.too_large_at.fetch_min(n, Ordering::Relaxed);
+                halves(clouds)
             }
             done => done,
         }
