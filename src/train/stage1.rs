@@ -539,7 +539,11 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
             let t = Instant::now();
             let clouds = clouds?;
             let seed = g.fork(bi as u64).next_u64();
-            let clouds = cfg.augment.apply_batch(&clouds, seed ^ AUGMENT_STREAM);
+            let clouds = if cfg.augment.is_active() {
+                cfg.augment.apply_batch(&clouds, seed ^ AUGMENT_STREAM)
+            } else {
+                clouds
+            };
             let s = trainer.step(&clouds, lr, seed)?;
             step += 1;
             sums.batches_done = bi + 1;

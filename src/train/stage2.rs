@@ -515,22 +515,22 @@ impl HostTaps {
     /// A random share `keep` of each tap's rows (at least one row each, in their order): a
     /// cloud with parts of it missing, as the frozen encoder saw the whole of it.
     pub fn keep_rows(&self, keep: f32, rng: &mut Rng) -> HostTaps {
-        let mut out = self.clone();
-        for i in 0..3 {
-            let rows = self.rows[i];
-            let kept = ((keep * rows as f32).round() as usize).clamp(1, rows.max(1));
-            if rows == 0 || kept == rows {
-                continue;
+        let mut rows = self.rows;
+        // Taps in order 0, 1, 2, so the draws do not depend on how the array is built.
+        let data = std::array::from_fn(|i| {
+            let n = self.rows[i];
+            let kept = ((keep * n as f32).round() as usize).clamp(1, n.max(1));
+            if n == 0 || kept == n {
+                return self.data[i].clone();
             }
-            let width = self.data[i].len() / rows;
-            out.rows[i] = kept;
-            out.data[i] = rng
-                .sample_indices(rows, kept)
+            let width = self.data[i].len() / n;
+            rows[i] = kept;
+            rng.sample_indices(n, kept)
                 .into_iter()
                 .flat_map(|r| self.data[i][r * width..(r + 1) * width].iter().copied())
-                .collect();
-        }
-        out
+                .collect()
+        });
+        HostTaps { rows, data }
     }
 
     /// Read device taps back.
