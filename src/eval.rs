@@ -39,6 +39,66 @@ pub struct Recall {
     pub database: usize,
     /// Recall@1, @2, @3 in percent (all 0 when there are no queries).
     pub recall: [f64; TOP_K],
+    /// Per query (in [`Database::queries`] order), the rank (0-based) of its first correct
+    /// retrieval among the top [`TOP_K`], or `None`: what [`paired_difference`] compares.
+    pub first_correct: Vec<Option<usize>>,
+}
+
+impl Recall {
+    /// One binomial standard error of recall@`k` (1-based), in points: `sqrt(p (1 - p) / n)`
+    /// with the queries taken as independent (0 without queries).
+    pub fn standard_error(&self, k: usize) -> f64 {
+        let n = self.queries as f64;
+        if self.queries == 0 {
+            return 0.0;
+        }
+        let p = self.recall[k - 1] / 100.0;
+        100.0 * (p * (1.0 - p) / n).sqrt()
+    }
+}
+
+/// Recall of `a` minus recall of `b` on the same queries, with its paired standard error.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Difference {
+    /// Recall@1, @2, @3 of `a` minus those of `b`, in points.
+    pub points: [f64; TOP_K],
+    /// One standard error of each difference, in points, from the per-query differences
+    /// (`-1`, `0` or `1`) taken as independent.
+    pub standard_error: [f64; TOP_K],
+}
+
+/// The difference of two evaluations of the same split ([`Difference`]): paired per query,
+/// so what both methods get right or both miss does not add to its error, as it would when
+/// comparing the two recalls' own standard errors. `None` when they do not cover the same
+/// number of queries.
+pub fn paired_difference(a: &Recall, b: &Recall) -> Option<Difference> {
+    let n = a.first_correct.len();
+    if b.first_correct.len() != n || n == 0 {
+        return None;
+    }
+    let mut points = [0.0; TOP_K];
+    let mut standard_error = [0.0; TOP_K];
+    for k in 0..TOP_K {
+        let hit = |r: &Option<usize>| f64::from(u8::from(r.is_some_and(|r| r <= k)));
+        let d: Vec<f64> = a
+            .first_correct
+            .iter()
+            .zip(&b.first_correct)
+            .map(|(x, y)| hit(x) - hit(y))
+            .collect();
+        let mean = d.iter().sum::<f64>() / n as f64;
+        let var = if n > 1 {
+            d.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64
+        } else {
+            0.0
+        };
+        points[k] = 100.0 * mean;
+        standard_error[k] = 100.0 * (var / n as f64).sqrt();
+    }
+    Some(Difference {
+        points,
+        standard_error,
+    })
 }
 
 /// The split of keyframes into database and queries (indices into the keyframe list).
@@ -117,6 +177,7 @@ pub fn evaluate(keyframes: &[Keyframe], descriptors: &[f32], dim: usize) -> Resu
     let row = |i: usize| &descriptors[i * dim..(i + 1) * dim];
     let db_rows: Vec<&[f32]> = db.entries.iter().map(|&e| row(e)).collect();
     let mut hits = [0usize; TOP_K];
+    let mut first = Vec::with_capacity(db.queries.len());
     for &q in &db.queries {
         let found = top_k(row(q), &db_rows, TOP_K);
         let first_correct = found.iter().position(|&pos| {
@@ -129,6 +190,7 @@ pub fn evaluate(keyframes: &[Keyframe], descriptors: &[f32], dim: usize) -> Resu
                 *h += 1;
             }
         }
+        first.push(first_correct);
     }
     let n = db.queries.len();
     let recall = hits.map(|h| {
@@ -142,6 +204,7 @@ pub fn evaluate(keyframes: &[Keyframe], descriptors: &[f32], dim: usize) -> Resu
         queries: n,
         database: db.entries.len(),
         recall,
+        first_correct: first,
     })
 }
 

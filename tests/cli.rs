@@ -637,6 +637,19 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
             "{m}"
         );
     }
+    // The trained model against each other method, paired on the same queries.
+    let comparisons = v["comparisons"].as_array().unwrap();
+    let methods = v["methods"].as_array().unwrap();
+    assert_eq!(comparisons.len(), 3);
+    for (c, m) in comparisons.iter().zip(&methods[1..]) {
+        assert_eq!((&c["a"], &c["b"]), (&methods[0]["name"], &m["name"]));
+        for k in ["1", "2", "3"] {
+            let want = methods[0]["recall"][k].as_f64().unwrap() - m["recall"][k].as_f64().unwrap();
+            let got = c["difference"][k].as_f64().unwrap();
+            assert!((got - want).abs() < 1e-9, "{c}");
+            assert!(c["standard_error"][k].as_f64().unwrap() >= 0.0, "{c}");
+        }
+    }
     // --out keeps the data and every model.
     for p in [
         "data/views/Tasks/Benchmark/scannetv2_test.txt",

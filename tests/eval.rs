@@ -1,7 +1,10 @@
 //! The place-recognition protocol on hand-built scans with known answers.
 
 use aegis::data::Cloud;
-use aegis::eval::{build_database, evaluate, handcrafted_descriptor, Keyframe, HANDCRAFTED_DIM};
+use aegis::eval::{
+    build_database, evaluate, handcrafted_descriptor, paired_difference, Keyframe, Recall,
+    HANDCRAFTED_DIM,
+};
 
 fn kf(scan: &str, frame: u32, x: f64) -> Keyframe {
     Keyframe {
@@ -124,9 +127,8 @@ fn recall_is_cumulative_over_top_three_only() {
     assert_eq!(r.recall, [0.0, 0.0, 0.0]);
 }
 
-#[test]
-fn mixed_queries_give_fractional_recall() {
-    // Three queries of scan "a": right at rank 1, rank 3, and never.
+/// Three queries of scan "a", right at rank 1, rank 3, and rank 2.
+fn mixed() -> Recall {
     let kfs = vec![
         kf("a", 0, 0.0),
         kf("a", 1, 0.5),
@@ -144,7 +146,12 @@ fn mixed_queries_give_fractional_recall() {
         vec![0.0, 0.0, 1.0, 0.0], // c
     ]
     .concat();
-    let r = evaluate(&kfs, &d, 4).unwrap();
+    evaluate(&kfs, &d, 4).unwrap()
+}
+
+#[test]
+fn mixed_queries_give_fractional_recall() {
+    let r = mixed();
     assert_eq!((r.queries, r.database), (3, 3));
     // Query a/3 = onehot(3) equals b exactly; then a/0 and c tie at sqrt(2): a/0 comes first in
     // database order, so it is right at rank 2.
@@ -152,6 +159,50 @@ fn mixed_queries_give_fractional_recall() {
     for (got, want) in r.recall.iter().zip(want) {
         assert!((got - want).abs() < 1e-9, "{:?}", r.recall);
     }
+}
+
+#[test]
+fn each_query_keeps_the_rank_of_its_first_correct_retrieval() {
+    let r = mixed();
+    assert_eq!(r.first_correct, [Some(0), Some(2), Some(1)]);
+    // p = 1/3 on 3 queries: sqrt(p (1 - p) / 3) = 0.2722.
+    assert!(
+        (r.standard_error(1) - 27.2166).abs() < 1e-3,
+        "{}",
+        r.standard_error(1)
+    );
+    assert_eq!(r.standard_error(3), 0.0, "every query right at 3");
+}
+
+#[test]
+fn paired_differences_compare_query_by_query() {
+    let a = mixed();
+    // b: the first query missed, the second right at rank 1, the third at rank 2.
+    let b = Recall {
+        first_correct: vec![None, Some(0), Some(1)],
+        recall: [100.0 / 3.0, 200.0 / 3.0, 200.0 / 3.0],
+        ..a.clone()
+    };
+    let d = paired_difference(&a, &b).unwrap();
+    // At k = 1 and 2 the per-query differences are (1, -1, 0): mean 0, variance 1, so the
+    // standard error is sqrt(1 / 3). At k = 3 they are (1, 0, 0): mean 1/3, variance 1/3.
+    let want_points = [0.0, 0.0, 100.0 / 3.0];
+    let want_se = [100.0 / 3f64.sqrt(), 100.0 / 3f64.sqrt(), 100.0 / 3.0];
+    for k in 0..3 {
+        assert!((d.points[k] - want_points[k]).abs() < 1e-9, "{d:?}");
+        assert!((d.standard_error[k] - want_se[k]).abs() < 1e-9, "{d:?}");
+        assert!((d.points[k] - (a.recall[k] - b.recall[k])).abs() < 1e-9);
+    }
+    // A method against itself differs by nothing, with no error.
+    let same = paired_difference(&a, &a).unwrap();
+    assert_eq!(same.points, [0.0; 3]);
+    assert_eq!(same.standard_error, [0.0; 3]);
+    // Different query sets do not pair.
+    let fewer = Recall {
+        first_correct: vec![Some(0)],
+        ..a.clone()
+    };
+    assert!(paired_difference(&a, &fewer).is_none());
 }
 
 #[test]

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use aegis::demo::{run, DemoConfig};
 
 use crate::device::AdapterArgs;
-use crate::eval::{print_table, recall_json};
+use crate::eval::{at_k, print_standard_error, print_table, recall_json};
+use aegis::eval::{paired_difference, Difference};
 
 /// `aegis demo`
 #[derive(clap::Args)]
@@ -16,7 +17,10 @@ pub struct Args {
     /// Seed of the data, the initialisations and the tuples.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Print JSON: {"seconds", "methods": [{"name", "recall": {"1", "2", "3"}}, ...]}.
+    /// Print JSON: {"seconds", "methods": [{"name", "recall": {"1", "2", "3"},
+    /// "standard_error": {...}}, ...], "comparisons": [{"a": "aegis", "b", "difference":
+    /// {...}, "standard_error": {...}}, ...]} (percentages; differences and their paired
+    /// standard errors in points).
     #[arg(long)]
     json: bool,
     /// Synthetic rooms (default 72: a sixth val rooms, a third test rooms, the rest train
@@ -92,15 +96,40 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
         let _ = std::fs::remove_dir_all(&out);
     }
     let report = report?;
+    let trained = &report.methods[0];
+    let differences: Vec<(&str, Difference)> = report.methods[1..]
+        .iter()
+        .filter_map(|m| Some((m.name, paired_difference(&trained.recall, &m.recall)?)))
+        .collect();
     if args.json {
         let methods: Vec<_> = report
             .methods
             .iter()
             .map(|m| {
-                serde_json::json!({ "name": m.name, "recall": recall_json(&m.recall)["recall"] })
+                let r = recall_json(&m.recall);
+                serde_json::json!({
+                    "name": m.name,
+                    "recall": r["recall"],
+                    "standard_error": r["standard_error"],
+                })
             })
             .collect();
-        let v = serde_json::json!({ "seconds": report.seconds, "methods": methods });
+        let comparisons: Vec<_> = differences
+            .iter()
+            .map(|(name, d)| {
+                serde_json::json!({
+                    "a": trained.name,
+                    "b": name,
+                    "difference": at_k(d.points),
+                    "standard_error": at_k(d.standard_error),
+                })
+            })
+            .collect();
+        let v = serde_json::json!({
+            "seconds": report.seconds,
+            "methods": methods,
+            "comparisons": comparisons,
+        });
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
@@ -114,6 +143,27 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
         .map(|m| (m.name, m.recall.clone()))
         .collect();
     print_table(&rows);
+    print_standard_error(&trained.recall);
+    println!(
+        "{} minus each other method, points (1.96 paired standard errors either side):",
+        trained.name
+    );
+    for (name, d) in &differences {
+        let cell = |k: usize| {
+            format!(
+                "{:+.1} \u{b1} {:.1}",
+                d.points[k],
+                1.96 * d.standard_error[k]
+            )
+        };
+        println!(
+            "  {:<22} {:>14} {:>14} {:>14}",
+            name,
+            cell(0),
+            cell(1),
+            cell(2)
+        );
+    }
     println!("({:.0} s in all)", report.seconds);
     Ok(())
 }

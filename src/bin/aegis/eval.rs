@@ -38,9 +38,20 @@ pub struct Args {
     limits: Option<Vec<usize>>,
     #[command(flatten)]
     adapter: crate::device::AdapterArgs,
-    /// Print JSON: {"queries", "database", "recall": {"1", "2", "3"}} (percentages).
+    /// Print JSON: {"queries", "database", "recall": {"1", "2", "3"}, "standard_error": {"1",
+    /// "2", "3"}} (percentages and points; one binomial standard error of each recall).
     #[arg(long)]
     json: bool,
+}
+
+/// `{"1", "2", "3"}` of three per-k values.
+pub fn at_k(v: [f64; 3]) -> serde_json::Value {
+    serde_json::json!({ "1": v[0], "2": v[1], "3": v[2] })
+}
+
+/// One binomial standard error of each recall, in points.
+pub fn standard_errors(r: &Recall) -> [f64; 3] {
+    [1, 2, 3].map(|k| r.standard_error(k))
 }
 
 /// JSON form of a result, as the README and `aegis demo` print it.
@@ -48,7 +59,8 @@ pub fn recall_json(r: &Recall) -> serde_json::Value {
     serde_json::json!({
         "queries": r.queries,
         "database": r.database,
-        "recall": { "1": r.recall[0], "2": r.recall[1], "3": r.recall[2] },
+        "recall": at_k(r.recall),
+        "standard_error": at_k(standard_errors(r)),
     })
 }
 
@@ -61,6 +73,15 @@ pub fn print_table(rows: &[(&str, Recall)]) {
             name, r.recall[0], r.recall[1], r.recall[2]
         );
     }
+}
+
+/// The line under a table that says how far its recalls can be trusted.
+pub fn print_standard_error(r: &Recall) {
+    let [a, b, c] = standard_errors(r);
+    println!(
+        "one binomial standard error on {} queries: {a:.1} / {b:.1} / {c:.1} points",
+        r.queries
+    );
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
@@ -126,6 +147,7 @@ fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {
             r.database
         );
         print_table(&[(name, r.clone())]);
+        print_standard_error(r);
     }
     Ok(())
 }
