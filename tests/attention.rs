@@ -266,10 +266,12 @@ fn the_fused_kernel_matches_the_reference_at_every_head_width_it_takes() {
     if gpu.is_cpu() && gpu.caps().subgroups {
         // lavapipe has 8-lane subgroups: every size must have run, and it is the default there.
         assert_eq!(ran, 2 * sizes.len());
-        assert_eq!(AttnKernel::pick(&gpu, 16), AttnKernel::Fused);
+        assert_eq!(AttnKernel::pick(&gpu, 8), AttnKernel::Fused);
     }
-    // Wider heads (and devices without subgroups) take the blocked kernel; forcing fused is an
-    // error, not a wrong answer.
+    // Wider heads (and devices without subgroups) take the blocked kernel, which is faster on
+    // lavapipe from 16 on though the fused kernels take heads that wide; forcing fused past 16
+    // is an error, not a wrong answer.
+    assert_eq!(AttnKernel::pick(&gpu, 16), AttnKernel::Blocked);
     assert_eq!(AttnKernel::pick(&gpu, 17), AttnKernel::Blocked);
     let plain = common::gpu_plain();
     assert!(!AttnKernel::Fused.available(&plain, 16));

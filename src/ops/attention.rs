@@ -12,8 +12,8 @@
 //! `dS = scale P (m dA' - D)` with `D_i = rowsum(dO_i O_i)`, `dQ_blk = dS K`, and `dK += dS^T Q`,
 //! `dV += (P m)^T dO` summed over the blocks in a fixed order (deterministic, no atomics).
 //!
-//! On CPU adapters with 8-lane subgroups and heads at most 16 wide, [`AttnKernel::Fused`]
-//! replaces that per-block chain (3 dispatches forward and 6 backward per query block, see
+//! On CPU adapters with 8-lane subgroups and heads at most 8 wide (the kernels take up to 16,
+//! but lose there: [`FUSED_PICK_HEAD_WIDTH`]), [`AttnKernel::Fused`] replaces that per-block chain (3 dispatches forward and 6 backward per query block, see
 //! below) by one fused dispatch forward and two backward (`shaders/attention_fused.wgsl`, online
 //! softmax, rows shared by subgroup shuffles); the same logsumexp and mask conventions hold, so
 //! both kernels meet the same reference. On lavapipe it is about 2x faster at the tiny preset's
@@ -110,6 +110,12 @@ const FUSED_DKV: Kernel = Kernel {
 };
 /// Widest head the fused kernels take (their register arrays, `MAX_HD` in the shader).
 const FUSED_MAX_HEAD_WIDTH: usize = 16;
+/// Widest head [`AttnKernel::pick`] gives the fused kernels. On lavapipe (`cargo bench --bench
+/// head -- "gpu (Fused|Blocked)"`, 2026-12-20) they win at heads of 4 (405 x 16: 5.9 / 6.6 ms
+/// forward / backward against 7.4 / 10.8 blocked), tie at 8 (484 x 32: 6.8 / 15.8 against
+/// 8.5 / 16.3) and lose at 16, where their backward is 3.5-9x slower (150 x 64: 16.6 ms against
+/// 4.8; 484 x 64: 145 ms against 16.6).
+const FUSED_PICK_HEAD_WIDTH: usize = 8;
 
 /// How the score, softmax and value steps run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -120,9 +126,9 @@ pub enum AttnKernel {
     Blocked,
     /// One dispatch for the forward and two for the backward, all heads at once, rows shared by
     /// subgroup shuffles (`shaders/attention_fused.wgsl`): CPU adapters with 8-lane subgroups and
-    /// heads at most 16 wide, where the blocked path's thin score products cost more than they
-    /// compute (at 32 the blocked path's matrix products win on lavapipe: 484 tokens x 128 took
-    /// 21 ms fused against 16 ms blocked forward, before the blocked path batched its heads).
+    /// heads at most 16 wide; [`AttnKernel::pick`] takes it for heads up to 8 wide, where the
+    /// blocked path's thin score products cost more than they compute (from 16 on the blocked
+    /// path wins on lavapipe: [`FUSED_PICK_HEAD_WIDTH`]).
     Fused,
 }
 
@@ -144,7 +150,10 @@ impl AttnKernel {
 
     /// The adapter's best kernel for heads `head_width` wide.
     pub fn pick(gpu: &Gpu, head_width: usize) -> AttnKernel {
-        if gpu.is_cpu() && AttnKernel::Fused.available(gpu, head_width) {
+        if gpu.is_cpu()
+            && head_width <= FUSED_PICK_HEAD_WIDTH
+            && AttnKernel::Fused.available(gpu, head_width)
+        {
             AttnKernel::Fused
         } else {
             AttnKernel::Blocked
