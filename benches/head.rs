@@ -117,8 +117,9 @@ fn gpu_benches(c: &mut Criterion, gpu: &Gpu, rng: &mut Rng) {
         shape_benches(&mut group, gpu, &s, (n, d), ("gpu", MhaOptions::default()));
     }
     // The tiny preset's attention calls at the demo's 600-point cap (F2's tap block, 4 heads of
-    // width 4, and the transformer layer, width 32), with each score/softmax kernel available.
-    for (n, d) in [(405, 16), (484, 128)] {
+    // width 4; F4's, 4 heads of 16; the transformer layer, 4 heads of 16), with each
+    // score/softmax kernel available.
+    for (n, d) in [(405, 16), (150, 64), (484, 64)] {
         let s = setup(gpu, rng, n, d);
         for kernel in AttnKernel::ALL {
             if kernel.available(gpu, d / HEADS) {

@@ -485,7 +485,7 @@ fn a_batch_past_the_binding_limit_runs_in_parts() {
     .unwrap();
     assert_eq!(small.caps().max_storage_binding, LIMIT);
     for (attention, shapes) in [
-        (true, [[40usize, 10, 5], [8, 3, 1], [80, 15, 4]]),
+        (true, [[100usize, 20, 5], [8, 3, 1], [140, 20, 5]]),
         (false, [[200, 40, 9], [8, 3, 1], [150, 30, 5]]),
     ] {
         let cfg = ModelConfig::new(Preset::Tiny).with_attention(attention);

@@ -138,7 +138,13 @@ fn tiny_has_the_same_names_with_smaller_shapes() {
     assert!(smaller > p.len() / 2, "only {smaller} tensors shrank");
     let cfg = tiny();
     assert_eq!(cfg.tap_widths(), [16, 64, 128]);
-    assert_eq!(cfg.head_width, 128);
+    // The tiny attention head is half F5's width (SPEC.md 7's 64); without attention F5 goes
+    // to NetVLAD raw, so that head is F5's 128 wide.
+    assert_eq!((cfg.head_width, cfg.ff_width), (64, 128));
+    let plain = cfg.clone().with_attention(false);
+    assert_eq!((plain.head_width, plain.ff_width), (128, 256));
+    plain.validate().unwrap();
+    assert_eq!(plain.with_attention(true), cfg);
     let tk = model_keys(&cfg);
     let get = |n: &str| tk.iter().find(|k| k.name == n).unwrap().shape.clone();
     assert_eq!(get("encoder_blocks.0.KPConv.weights"), vec![15, 4, 4]);
@@ -146,8 +152,9 @@ fn tiny_has_the_same_names_with_smaller_shapes() {
         get("encoder_blocks.13.KPConv.offset_conv.weights"),
         vec![15, 32, 45]
     );
-    assert_eq!(get("vlad_layer.FC_2.weight"), vec![32, 128 * 8]);
-    assert_eq!(get("TE.layers.0.linear1.weight"), vec![256, 128]);
+    assert_eq!(get("vlad_layer.FC_2.weight"), vec![32, 64 * 8]);
+    assert_eq!(get("TE.layers.0.linear1.weight"), vec![128, 64]);
+    assert_eq!(get("TE_5.linear1.weight"), vec![64, 128]);
 }
 
 #[test]

@@ -88,6 +88,15 @@ impl FromStr for Preset {
     }
 }
 
+/// Width of the attention head of `preset` at first width `first`: F5's (16 `first`) for
+/// `paper`, half of it for `tiny`.
+fn attention_width(preset: Preset, first: usize) -> usize {
+    match preset {
+        Preset::Paper => first * 16,
+        Preset::Tiny => first * 8,
+    }
+}
+
 /// Everything that sizes the networks and the inputs, for one preset.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelConfig {
@@ -101,7 +110,8 @@ pub struct ModelConfig {
     pub in_features: usize,
     /// Semantic classes of the segmentation head.
     pub classes: usize,
-    /// Head width `D` (the TE blocks' output width and NetVLAD's feature width): F5's width.
+    /// Head width `D` (the TE blocks' output width and NetVLAD's feature width): F5's width,
+    /// except the `tiny` attention head's, half of it ([`ModelConfig::with_attention`]).
     pub head_width: usize,
     /// Feed-forward width of the standard transformer layer (PyTorch's 2048 = 2 D for `paper`).
     pub ff_width: usize,
@@ -139,8 +149,12 @@ impl ModelConfig {
             Preset::Paper => (64, 64, 256, 9000),
             Preset::Tiny => (8, 8, 32, 2000),
         };
-        // F5 is level 4, 16x the first width; the head is as wide as F5 (in_size * 2^4).
-        let head_width = first * 16;
+        // F5 is level 4, 16x the first width. The paper's attention head is as wide as F5
+        // (in_size * 2^4 = 1024); the tiny one is half as wide (64, SPEC.md 7), which makes its
+        // transformer layer's heads 16 wide, where lavapipe runs the fused attention kernel.
+        // Without attention F5 goes to NetVLAD raw, so that head is F5's width in both
+        // ([`ModelConfig::with_attention`]).
+        let head_width = attention_width(preset, first);
         ModelConfig {
             preset,
             first_features_dim: first,
@@ -164,9 +178,17 @@ impl ModelConfig {
         }
     }
 
-    /// The same configuration with the attention head switched on or off.
+    /// The same configuration with the attention head switched on or off. The head width
+    /// follows: the preset's attention width with attention, F5's width without (F5 goes to
+    /// NetVLAD raw); the feed-forward width stays twice the head's.
     pub fn with_attention(mut self, attention: bool) -> Self {
         self.attention = attention;
+        self.head_width = if attention {
+            attention_width(self.preset, self.first_features_dim)
+        } else {
+            self.tap_widths()[2]
+        };
+        self.ff_width = 2 * self.head_width;
         self
     }
 
