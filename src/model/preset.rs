@@ -150,8 +150,8 @@ impl ModelConfig {
             Preset::Tiny => (8, 8, 32, 2000),
         };
         // F5 is level 4, 16x the first width. The paper's attention head is as wide as F5
-        // (in_size * 2^4 = 1024); the tiny one is half as wide (64, SPEC.md 7), which makes its
-        // transformer layer's heads 16 wide, where lavapipe runs the fused attention kernel.
+        // (in_size * 2^4 = 1024); the tiny one is half as wide (64, SPEC.md 7): its transformer
+        // layer, most of a stage-2 step, costs a quarter in projections and half in scores.
         // Without attention F5 goes to NetVLAD raw, so that head is F5's width in both
         // ([`ModelConfig::with_attention`]).
         let head_width = attention_width(preset, first);
