@@ -542,6 +542,15 @@ fn mismatches_are_all_listed_in_one_error() {
         assert!(msg.contains(needle), "message lacks {needle:?}:\n{msg}");
     }
     assert!(!msg.contains("num_batches_tracked"), "{msg}");
+    // Read as a part of a larger file, the extra tensor is no error, and the count says how
+    // many of the part's tensors fail.
+    let msg = Weights::load_subset(&path, &keys).unwrap_err().to_string();
+    assert!(
+        msg.contains("3 of the ")
+            && msg.contains(" tensors read from the file's ")
+            && !msg.contains("bogus"),
+        "{msg}"
+    );
     // With every counter absent but everything else right, loading succeeds and counts from 0.
     let mut ok = full.clone();
     let counter = "encoder_blocks.4.unary1.batch_norm.batch_norm.num_batches_tracked";

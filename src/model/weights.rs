@@ -255,21 +255,29 @@ impl Weights {
         }
         Err(Error::checkpoint(
             path,
-            self.mismatch_report(expected.len(), &missing, &extra, &wrong),
+            self.mismatch_report(expected.len(), allow_extra, &missing, &extra, &wrong),
         ))
     }
 
     fn mismatch_report(
         &self,
         expected: usize,
+        subset: bool,
         missing: &[String],
         extra: &[String],
         wrong: &[String],
     ) -> String {
-        let mut msg = format!(
-            "the weights do not fit the model ({expected} tensors expected, the file has {})",
-            self.params.len() + self.counters.len()
-        );
+        let held = self.params.len() + self.counters.len();
+        let mut msg = if subset {
+            // The file may hold more than the part of the model read from it.
+            format!(
+                "its tensors do not fit the model ({} of the {expected} tensors read from the \
+                 file's {held} are missing or of another shape)",
+                missing.len() + wrong.len()
+            )
+        } else {
+            format!("its tensors do not fit the model ({expected} expected, the file has {held})")
+        };
         if let Some(p) = self.meta.preset {
             msg.push_str(&format!("; the file was written for preset {p}"));
         }

@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
+
 use aegis::data::npy::{read_ids, read_npy_f32};
 use aegis::data::scannetpr::{ScanNetPR, Split};
 use aegis::eval::{align_descriptors, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
@@ -94,7 +96,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let gpu = args.adapter.open()?;
         let weights = aegis::model::Weights::load(w)?;
         let limits = crate::pyramid::limits_arg(args.limits.as_deref())?;
-        let embedder = aegis::train::stage2::Embedder::new(&gpu, &weights, None, limits)?;
+        let embedder = aegis::train::stage2::Embedder::new(&gpu, &weights, None, limits)
+            .with_context(|| format!("loading {}", w.display()))?;
         let dim = embedder.config().descriptor_dim;
         let batch = args.batch as usize;
         let desc = aegis::eval::describe_split(&set, dim, true, batch, |c| {

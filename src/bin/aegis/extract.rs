@@ -153,7 +153,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         &weights,
         args.preset,
         crate::pyramid::limits_arg(args.limits.as_deref())?,
-    )?;
+    )
+    .with_context(|| format!("loading {}", args.weights.display()))?;
     let dim = model.config().descriptor_dim;
     if model.limits().is_none() && args.batch > 1 {
         eprintln!(
