@@ -419,15 +419,12 @@ fn taps_of(cfg: &ModelConfig, rows: [usize; 3], seed: u64) -> [Vec<f32>; 3] {
     })
 }
 
+/// One cloud's three taps on the host and their row counts.
+type HostCloud = ([Vec<f32>; 3], [usize; 3]);
+
 /// Descriptors and gradients of `clouds` (taps and rows) through `forward_batch` with one
 /// upstream row per cloud.
-fn batch_run(
-    gpu: &Gpu,
-    cfg: &ModelConfig,
-    w: &Weights,
-    clouds: &[([Vec<f32>; 3], [usize; 3])],
-    dy: &[f32],
-) -> Got {
+fn batch_run(gpu: &Gpu, cfg: &ModelConfig, w: &Weights, clouds: &[HostCloud], dy: &[f32]) -> Got {
     let head = Head::new(cfg).unwrap();
     let params = DeviceParams::upload(gpu, w, &head.keys()).unwrap();
     let widths = cfg.tap_widths();
@@ -470,6 +467,26 @@ fn same_grads(got: &BTreeMap<String, Vec<f32>>, want: &BTreeMap<String, Vec<f32>
     }
 }
 
+/// Seeded taps of clouds with `shapes` rows (cloud `b` from seed `tap_seed + b`) and a
+/// descriptor gradient for the batch in [-1, 1) from `dy_seed`.
+fn batch_inputs(
+    cfg: &ModelConfig,
+    shapes: &[[usize; 3]],
+    tap_seed: u64,
+    dy_seed: u64,
+) -> (Vec<HostCloud>, Vec<f32>) {
+    let clouds = shapes
+        .iter()
+        .enumerate()
+        .map(|(b, &rows)| (taps_of(cfg, rows, tap_seed + b as u64), rows))
+        .collect();
+    let mut rng = Rng::new(dy_seed);
+    let dy = (0..shapes.len() * cfg.descriptor_dim)
+        .map(|_| 2.0 * rng.f32() - 1.0)
+        .collect();
+    (clouds, dy)
+}
+
 /// A batch whose widest tensor passes the device's storage-binding limit runs in parts
 /// (`Head::parts`): on a device limited to 200,000 bytes a binding, the descriptors are the
 /// same bits as on the unlimited device and the gradients the same sums, for both variants
@@ -497,15 +514,7 @@ fn a_batch_past_the_binding_limit_runs_in_parts() {
         );
         assert_eq!(head.parts(&shapes, u64::MAX), vec![(0, 3)]);
         let w = weights(&cfg, 23);
-        let clouds: Vec<([Vec<f32>; 3], [usize; 3])> = shapes
-            .iter()
-            .enumerate()
-            .map(|(b, &rows)| (taps_of(&cfg, rows, 50 + b as u64), rows))
-            .collect();
-        let mut rng = Rng::new(41);
-        let dy: Vec<f32> = (0..shapes.len() * cfg.descriptor_dim)
-            .map(|_| 2.0 * rng.f32() - 1.0)
-            .collect();
+        let (clouds, dy) = batch_inputs(&cfg, &shapes, 50, 41);
         let whole = batch_run(&gpu, &cfg, &w, &clouds, &dy);
         let parted = batch_run(&small, &cfg, &w, &clouds, &dy);
         assert_eq!(parted.descriptor, whole.descriptor, "attention {attention}");
@@ -529,15 +538,7 @@ fn a_batch_of_clouds_matches_each_cloud_alone() {
         let cfg = ModelConfig::new(Preset::Tiny).with_attention(attention);
         let w = weights(&cfg, 21);
         let o = cfg.descriptor_dim;
-        let clouds: Vec<([Vec<f32>; 3], [usize; 3])> = shapes
-            .iter()
-            .enumerate()
-            .map(|(b, &rows)| (taps_of(&cfg, rows, 30 + b as u64), rows))
-            .collect();
-        let mut rng = Rng::new(40);
-        let dy: Vec<f32> = (0..shapes.len() * o)
-            .map(|_| 2.0 * rng.f32() - 1.0)
-            .collect();
+        let (clouds, dy) = batch_inputs(&cfg, &shapes, 30, 40);
         let batch = batch_run(&gpu, &cfg, &w, &clouds, &dy);
         let mut sums: BTreeMap<String, Vec<f32>> = BTreeMap::new();
         for (b, cloud) in clouds.iter().enumerate() {
