@@ -18,7 +18,7 @@ use aegis::model::head::Head;
 use aegis::model::{init_model, DeviceParams, ModelConfig, Preset};
 use aegis::ops::optim::AdamConfig;
 use aegis::rng::Rng;
-use aegis::train::stage2::{train_step, TUPLE};
+use aegis::train::stage2::{train_step, Update, TUPLE};
 use aegis::{Gpu, Tensor};
 
 /// A step's fixed inputs: the head, its parameters and the taps of the tuple's clouds.
@@ -50,7 +50,15 @@ fn setup(gpu: &Gpu, preset: Preset, attention: bool, rows: [usize; 3]) -> Setup 
 
 fn step(gpu: &Gpu, s: &mut Setup, k: u64) -> f32 {
     let adam = AdamConfig::new(1e-4, 1e-3);
-    train_step(gpu, &s.head, &mut s.params, &s.taps, 7, (k, &adam)).unwrap()
+    train_step(
+        gpu,
+        &s.head,
+        &mut s.params,
+        &s.taps,
+        7,
+        Update::lazy(k, &adam),
+    )
+    .unwrap()
 }
 
 fn bench(c: &mut Criterion) {

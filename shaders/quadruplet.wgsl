@@ -1,5 +1,7 @@
 // Lazy quadruplet loss of one tuple (SPEC.md 5) and its gradient, on plain Euclidean distances:
-//   L = max_i [min_j |a - p_j| + m1 - |a - n_i|]_+ + max_i [min_j |a - p_j| + m2 - |n* - n_i|]_+.
+//   L = max_i [min_j |a - p_j| + m1 - |a - n_i|]_+ + max_i [min_j |a - p_j| + m2 - |n* - n_i|]_+,
+// or, with params.mean = 1, PointNetVLAD's non-lazy quadruplet loss, each max_i a mean over the
+// negatives.
 // Rows of desc ([rows, dim]): anchor 0, positives 1..=P, negatives, then the other negative n*.
 // Subgradients as the reference (cpu::loss): the first index attaining a min or max, a hinge
 // passes gradient only where it is > 0, a distance of exactly 0 has gradient 0.
@@ -12,7 +14,8 @@ struct Params {
     dim: u32,
     n_pos: u32,
     n_neg: u32,
-    _pad0: u32,
+    // 0: the lazy loss (max over the negatives), 1: the mean over the negatives
+    mean: u32,
     margin1: f32,
     margin2: f32,
     // multiplies the gradient (e.g. 1 / tuples in a batch)
@@ -61,8 +64,40 @@ fn pair(r: u32, c: u32, a: u32, b: u32, d: f32, s: f32) -> f32 {
     return select(0.0, g, r == a) - select(0.0, g, r == b);
 }
 
+// The non-lazy loss: every negative's hinge, each weighted 1 / n_neg, for component c.
+fn mean_terms(c: u32, rows: u32, best_pos: u32, dp: f32) {
+    let dim = params.dim;
+    let other = rows - 1u;
+    let first = 1u + params.n_pos;
+    let w = 1.0 / f32(params.n_neg);
+    var total = 0.0;
+    for (var r = 0u; r < rows; r++) {
+        grad[r * dim + c] = 0.0;
+    }
+    for (var ng = first; ng < first + params.n_neg; ng++) {
+        let d1 = dist(0u, ng);
+        let d2 = dist(other, ng);
+        let h1 = dp + params.margin1 - d1;
+        let h2 = dp + params.margin2 - d2;
+        total += max(h1, 0.0) + max(h2, 0.0);
+        for (var r = 0u; r < rows; r++) {
+            var g = 0.0;
+            if h1 > 0.0 {
+                g += pair(r, c, 0u, best_pos, dp, w) + pair(r, c, 0u, ng, d1, -w);
+            }
+            if h2 > 0.0 {
+                g += pair(r, c, 0u, best_pos, dp, w) + pair(r, c, other, ng, d2, -w);
+            }
+            grad[r * dim + c] += params.scale * g;
+        }
+    }
+    if c == 0u {
+        loss[0] = w * total;
+    }
+}
+
 @compute @workgroup_size(WG)
-fn lazy_quadruplet(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn quadruplet(@builtin(global_invocation_id) gid: vec3<u32>) {
     let c = gid.x;
     let dim = params.dim;
     if c >= dim {
@@ -77,6 +112,10 @@ fn lazy_quadruplet(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
     }
     let dp = dist(0u, best_pos);
+    if params.mean != 0u {
+        mean_terms(c, rows, best_pos, dp);
+        return;
+    }
     let t1 = term(dp, params.margin1, 0u);
     let t2 = term(dp, params.margin2, other);
     if c == 0u {

@@ -972,6 +972,49 @@ fn lazy_quadruplet_gradients() {
 }
 
 #[test]
+fn mean_quadruplet_by_hand() {
+    // 1-d: a = 0, p = (0.1, 0.3), negatives 0.4, 0.5, 2..5, n* = 0.45: two negatives in each
+    // term, so the mean differs from the lazy loss over 6.
+    let desc = [0.0, 0.1, 0.3, 0.4, 0.5, 2.0, 3.0, 4.0, 5.0, 0.45];
+    let (p, n) = (TUPLE_POSITIVES, TUPLE_NEGATIVES);
+    let loss = quadruplet_fwd(&desc, 1, p, n, Quadruplet::Mean);
+    // ([0.6 - 0.4] + [0.6 - 0.5] + [0.3 - 0.05] + [0.3 - 0.05]) / 6.
+    assert!((loss - 0.8 / 6.0).abs() < 1e-12, "loss {loss}");
+    assert_eq!(
+        quadruplet_fwd(&desc, 1, p, n, Quadruplet::Lazy),
+        lazy_quadruplet_fwd(&desc, 1, p, n)
+    );
+    let g = quadruplet_bwd(&desc, 1, p, n, Quadruplet::Mean);
+    // Four active hinges, each 1/6 (|a - p1| - |x - n_i|): a gets -1 from each and +1 from
+    // the two first-term hinges, p1 +4, n1 -1 + 1, n2 -1 - 1, n* -1 + 1.
+    let want: Vec<f64> = [-2.0, 4.0, 0.0, 0.0, -2.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        .iter()
+        .map(|v| v / 6.0)
+        .collect();
+    assert_close("mean quad grad", &g, &want, 1e-12);
+}
+
+#[test]
+fn mean_quadruplet_gradients() {
+    let mut rng = Rng::new(23);
+    let dim = 5;
+    let desc = random_vec(&mut rng, 10 * dim, 0.3);
+    let (p, n) = (TUPLE_POSITIVES, TUPLE_NEGATIVES);
+    let f = |v: &[f64]| quadruplet_fwd(v, dim, p, n, Quadruplet::Mean);
+    let lazy = lazy_quadruplet_fwd(&desc, dim, p, n);
+    assert!(f(&desc) > 0.0 && f(&desc) < lazy, "{} {lazy}", f(&desc));
+    let g = quadruplet_bwd(&desc, dim, p, n, Quadruplet::Mean);
+    // More rows than the lazy loss's four reach a gradient.
+    assert!(
+        g.chunks(dim)
+            .filter(|r| r.iter().any(|v| *v != 0.0))
+            .count()
+            > 4
+    );
+    check("mean_quadruplet", &desc, &g, f);
+}
+
+#[test]
 fn sgd_matches_torch_by_hand() {
     let cfg = SgdConfig {
         lr: 0.1,

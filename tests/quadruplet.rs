@@ -1,18 +1,28 @@
-//! The lazy quadruplet loss on the GPU against the f64 reference of `cpu::loss`: value and
-//! gradient of all ten descriptors of the paper's tuple at several widths (1, 7, 65, 256), both
-//! hinges active, one or both inactive, other tuple shapes, and the gradient scale. Outputs are
-//! poisoned with NaN first.
+//! The quadruplet loss on the GPU, lazy and mean over the negatives, against the f64 reference
+//! of `cpu::loss`: value and gradient of all ten descriptors of the paper's tuple at several
+//! widths (1, 7, 65, 256), both hinges active, one or both inactive, other tuple shapes, and
+//! the gradient scale. Outputs are poisoned with NaN first.
 
 mod common;
 
-use aegis::cpu::loss::{lazy_quadruplet_bwd, lazy_quadruplet_fwd};
+use aegis::cpu::loss::{quadruplet_bwd, quadruplet_fwd};
 use aegis::gpu::DType;
 use aegis::ops::elementwise;
-use aegis::ops::quadruplet::{self, TupleShape};
+use aegis::ops::quadruplet::{self, Quadruplet, TupleShape};
 use aegis::rng::Rng;
 use aegis::Gpu;
 
-fn run(gpu: &Gpu, desc: &[f32], dim: usize, shape: TupleShape, scale: f32) -> (f32, Vec<f32>) {
+const KINDS: [Quadruplet; 2] = [Quadruplet::Lazy, Quadruplet::Mean];
+
+/// One tuple's loss and gradient on the device.
+struct Case {
+    shape: TupleShape,
+    kind: Quadruplet,
+    scale: f32,
+}
+
+fn run(gpu: &Gpu, desc: &[f32], dim: usize, case: &Case) -> (f32, Vec<f32>) {
+    let Case { shape, kind, scale } = *case;
     let rows = shape.rows();
     let d = gpu.upload(desc, &[rows, dim]).unwrap();
     let loss = gpu.empty(&[1], DType::F32).unwrap();
@@ -20,20 +30,23 @@ fn run(gpu: &Gpu, desc: &[f32], dim: usize, shape: TupleShape, scale: f32) -> (f
     let mut r = gpu.recorder("quadruplet test");
     elementwise::fill(&mut r, &loss, f32::NAN).unwrap();
     elementwise::fill(&mut r, &grad, f32::NAN).unwrap();
-    quadruplet::lazy_quadruplet(&mut r, &d, shape, &loss, &grad, scale).unwrap();
+    quadruplet::quadruplet(&mut r, &d, shape, kind, &loss, &grad, scale).unwrap();
     r.submit().unwrap();
     (gpu.read::<f32>(&loss).unwrap()[0], gpu.read(&grad).unwrap())
 }
 
 /// Compare with the reference; returns the loss so callers can check which regime they hit.
-fn check(gpu: &Gpu, desc: &[f32], dim: usize, shape: TupleShape, scale: f32, what: &str) -> f64 {
+fn check(gpu: &Gpu, desc: &[f32], dim: usize, case: &Case, what: &str) -> f64 {
+    let Case { shape, kind, scale } = *case;
+    let what = format!("{what}, {kind:?}");
     let d64: Vec<f64> = desc.iter().map(|&x| f64::from(x)).collect();
-    let want_loss = lazy_quadruplet_fwd(&d64, dim, shape.positives, shape.negatives);
-    let want: Vec<f32> = lazy_quadruplet_bwd(&d64, dim, shape.positives, shape.negatives)
+    let (p, n) = (shape.positives, shape.negatives);
+    let want_loss = quadruplet_fwd(&d64, dim, p, n, kind);
+    let want: Vec<f32> = quadruplet_bwd(&d64, dim, p, n, kind)
         .iter()
         .map(|&g| (g * f64::from(scale)) as f32)
         .collect();
-    let (loss, grad) = run(gpu, desc, dim, shape, scale);
+    let (loss, grad) = run(gpu, desc, dim, case);
     common::assert_close(
         &[loss],
         &[want_loss as f32],
@@ -63,14 +76,14 @@ fn the_paper_tuple_matches_the_reference_at_awkward_widths() {
     let mut rng = Rng::new(1);
     for dim in [1usize, 7, 65, 256] {
         let desc = tuple(&mut rng, dim, TupleShape::PAPER, 1.0);
-        check(
-            &gpu,
-            &desc,
-            dim,
-            TupleShape::PAPER,
-            1.0,
-            &format!("dim {dim}"),
-        );
+        for kind in KINDS {
+            let case = Case {
+                shape: TupleShape::PAPER,
+                kind,
+                scale: 1.0,
+            };
+            check(&gpu, &desc, dim, &case, &format!("dim {dim}"));
+        }
     }
 }
 
@@ -80,23 +93,31 @@ fn active_and_inactive_hinges() {
     let mut rng = Rng::new(2);
     let shape = TupleShape::PAPER;
     let dim = 33;
-    // Negatives close to everything: both hinges active.
     let near = tuple(&mut rng, dim, shape, 0.2);
-    assert!(check(&gpu, &near, dim, shape, 1.0, "near") > 0.7);
-    // Negatives far from the anchor and from n*: both hinges zero, zero gradient.
     let mut far = tuple(&mut rng, dim, shape, 1.0);
     for row in 1 + shape.positives..1 + shape.positives + shape.negatives {
         far[row * dim] += 100.0 + row as f32;
     }
-    assert_eq!(check(&gpu, &far, dim, shape, 1.0, "far"), 0.0);
-    assert!(run(&gpu, &far, dim, shape, 1.0).1.iter().all(|&g| g == 0.0));
     // Far from the anchor only (n* sits among the negatives): only the second hinge.
+    let mut second = far.clone();
     let last = shape.rows() - 1;
     for c in 0..dim {
-        far[last * dim + c] = far[(1 + shape.positives) * dim + c];
+        second[last * dim + c] = second[(1 + shape.positives) * dim + c];
     }
-    let loss = check(&gpu, &far, dim, shape, 1.0, "second only");
-    assert!(loss > 0.0 && loss <= 0.2 + 1.0, "{loss}");
+    for kind in KINDS {
+        let case = Case {
+            shape,
+            kind,
+            scale: 1.0,
+        };
+        // Negatives close to everything: both hinges active (every negative's, for the mean).
+        assert!(check(&gpu, &near, dim, &case, "near") > 0.7);
+        // Negatives far from the anchor and from n*: both hinges zero, zero gradient.
+        assert_eq!(check(&gpu, &far, dim, &case, "far"), 0.0);
+        assert!(run(&gpu, &far, dim, &case).1.iter().all(|&g| g == 0.0));
+        let loss = check(&gpu, &second, dim, &case, "second only");
+        assert!(loss > 0.0 && loss <= 0.2 + 1.0, "{loss}");
+    }
 }
 
 #[test]
@@ -115,7 +136,14 @@ fn other_tuple_shapes_and_the_gradient_scale() {
     ];
     for shape in shapes {
         let desc = tuple(&mut rng, 16, shape, 0.5);
-        check(&gpu, &desc, 16, shape, 0.25, &format!("{shape:?}"));
+        for kind in KINDS {
+            let case = Case {
+                shape,
+                kind,
+                scale: 0.25,
+            };
+            check(&gpu, &desc, 16, &case, &format!("{shape:?}"));
+        }
     }
 }
 
@@ -127,9 +155,10 @@ fn wrong_shapes_are_errors() {
     let grad = gpu.zeros(&[9, 4], DType::F32).unwrap();
     let mut r = gpu.recorder("errors");
     let paper = TupleShape::PAPER;
-    assert!(quadruplet::lazy_quadruplet(&mut r, &desc, paper, &loss, &grad, 1.0).is_err());
+    let lazy = Quadruplet::Lazy;
+    assert!(quadruplet::quadruplet(&mut r, &desc, paper, lazy, &loss, &grad, 1.0).is_err());
     let desc = gpu.zeros(&[10, 4], DType::F32).unwrap();
-    assert!(quadruplet::lazy_quadruplet(&mut r, &desc, paper, &loss, &grad, 1.0).is_err());
+    assert!(quadruplet::quadruplet(&mut r, &desc, paper, lazy, &loss, &grad, 1.0).is_err());
     let grad = gpu.zeros(&[10, 4], DType::F32).unwrap();
-    assert!(quadruplet::lazy_quadruplet(&mut r, &desc, paper, &loss, &grad, 1.0).is_ok());
+    assert!(quadruplet::quadruplet(&mut r, &desc, paper, lazy, &loss, &grad, 1.0).is_ok());
 }

@@ -15,9 +15,10 @@ use aegis::model::head::Head;
 use aegis::model::{head_keys, init_model, model_keys, ModelConfig, Preset, Weights};
 use aegis::model::{init_weights, DeviceParams};
 use aegis::ops::optim::AdamConfig;
+use aegis::ops::quadruplet::Quadruplet;
 use aegis::rng::Rng;
 use aegis::train::stage2::{
-    run, run_sharing_taps, train_step, train_step_shared, Embedder, Stage2Options, TUPLE,
+    run, run_sharing_taps, train_step, train_step_shared, Embedder, Stage2Options, Update, TUPLE,
 };
 use aegis::train::LOG_FILE;
 use std::path::{Path, PathBuf};
@@ -261,6 +262,19 @@ fn stage2_writes_its_run_describes_and_resumes() {
         .iter()
         .any(|k| c2.get(&k.name).unwrap().data != a2.get(&k.name).unwrap().data);
     assert!(differs, "keeping half the tokens changed nothing");
+
+    // The mean over the negatives is another loss on the same tuples, and a run resumes only
+    // with the loss it began with.
+    let mean_dir = dir.join("mean");
+    let mut o = batched(&mean_dir, 1);
+    o.loss = Quadruplet::Mean;
+    let mean = run_sharing_taps(&gpu, &o, &mut taps).unwrap();
+    assert_ne!(mean.epochs[0].loss, whole.epochs[0].loss);
+    o.epochs = 2;
+    o.resume = true;
+    o.loss = Quadruplet::Lazy;
+    let e = run(&gpu, &o).unwrap_err().to_string();
+    assert!(e.contains("--loss mean, not lazy"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -285,7 +299,15 @@ fn the_training_step_fits_a_fixed_tuple() {
     let adam = AdamConfig::new(1e-3, 1e-3);
     let losses: Vec<f32> = (1..=12u64)
         .map(|step| {
-            train_step(&gpu, &head, &mut params, &taps, step as u32, (step, &adam)).unwrap()
+            train_step(
+                &gpu,
+                &head,
+                &mut params,
+                &taps,
+                step as u32,
+                Update::lazy(step, &adam),
+            )
+            .unwrap()
         })
         .collect();
     // Margins 0.5 + 0.2: the untrained head's descriptors are close together.
@@ -331,7 +353,7 @@ fn a_shared_batch_steps_on_the_mean_of_its_tuples() {
             .collect()
     };
     let mut shared = upload();
-    let step = (1, &adam);
+    let step = Update::lazy(1, &adam);
     let loss = train_step_shared(&gpu, &head, &mut shared, &taps, 1000, &tuples, step).unwrap();
     let mut alone_losses = Vec::new();
     let mut mean: Vec<Vec<f32>> = Vec::new();

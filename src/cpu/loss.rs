@@ -7,7 +7,8 @@
 //! - Lazy quadruplet loss (SPEC.md 5) on plain Euclidean distances, margins 0.5 and 0.2:
 //!   `L = max_i [min_j |a - p_j| + 0.5 - |a - n_i|]_+ + max_i [min_j |a - p_j| + 0.2 - |n* - n_i|]_+`.
 //!   Subgradients: the first index attaining a min or max; a hinge passes gradient only where
-//!   its argument is > 0; a distance of exactly 0 has gradient 0.
+//!   its argument is > 0; a distance of exactly 0 has gradient 0. The non-lazy quadruplet loss
+//!   of PointNetVLAD (its `lazy=False`) replaces each `max_i` by the mean over the negatives.
 //! - KPConv deformation regularisers (KEYS.md 5.5) of one deformable layer with extent sigma:
 //!   fitting `L_fit = mean_{i,k} min_d2[i,k] / sigma^2` and repulsion
 //!   `L_rep = sum_k (1/K) mean_i sum_{j != k} min(|u_ik - u_ij| - rho, 0)^2`, `u = k~ / sigma`,
@@ -179,6 +180,103 @@ fn quadruplet_terms(desc: &[f64], dim: usize, t: &Tuple) -> QuadTerms {
         best_pos,
         terms,
     }
+}
+
+/// How a quadruplet term reduces over the tuple's negatives.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Quadruplet {
+    /// SPEC.md 5: the hardest negative of each term (the lazy quadruplet loss).
+    #[default]
+    Lazy,
+    /// PointNetVLAD's non-lazy loss: the mean of each term's hinges over the negatives. Unlike the
+    /// lazy loss it does not reward pulling every descriptor together while the descriptors
+    /// cannot tell positives from negatives (the nearest of six negatives is nearer than the
+    /// nearer of two positives by chance alone; the mean of six is not).
+    Mean,
+}
+
+impl Quadruplet {
+    /// The name `--loss` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Quadruplet::Lazy => "lazy",
+            Quadruplet::Mean => "mean",
+        }
+    }
+}
+
+impl std::str::FromStr for Quadruplet {
+    type Err = crate::Error;
+    fn from_str(s: &str) -> crate::Result<Self> {
+        match s {
+            "lazy" => Ok(Quadruplet::Lazy),
+            "mean" => Ok(Quadruplet::Mean),
+            other => Err(crate::Error::Invalid(format!(
+                "unknown quadruplet loss {other:?}: use \"lazy\" or \"mean\""
+            ))),
+        }
+    }
+}
+
+/// Quadruplet loss of one tuple of descriptors (`[2 + n_pos + n_neg, dim]`).
+pub fn quadruplet_fwd(
+    desc: &[f64],
+    dim: usize,
+    n_pos: usize,
+    n_neg: usize,
+    kind: Quadruplet,
+) -> f64 {
+    match kind {
+        Quadruplet::Lazy => lazy_quadruplet_fwd(desc, dim, n_pos, n_neg),
+        Quadruplet::Mean => mean_quadruplet(desc, dim, n_pos, n_neg, None),
+    }
+}
+
+/// Gradient of [`quadruplet_fwd`] with respect to every descriptor.
+pub fn quadruplet_bwd(
+    desc: &[f64],
+    dim: usize,
+    n_pos: usize,
+    n_neg: usize,
+    kind: Quadruplet,
+) -> Vec<f64> {
+    match kind {
+        Quadruplet::Lazy => lazy_quadruplet_bwd(desc, dim, n_pos, n_neg),
+        Quadruplet::Mean => {
+            let mut grad = vec![0.0; desc.len()];
+            mean_quadruplet(desc, dim, n_pos, n_neg, Some(&mut grad));
+            grad
+        }
+    }
+}
+
+/// The non-lazy loss, and its gradient added into `grad` when given.
+fn mean_quadruplet(
+    desc: &[f64],
+    dim: usize,
+    n_pos: usize,
+    n_neg: usize,
+    mut grad: Option<&mut [f64]>,
+) -> f64 {
+    let t = Tuple::new(desc.len() / dim, n_pos, n_neg);
+    let row = |r: usize| &desc[r * dim..(r + 1) * dim];
+    let best_pos = quadruplet_terms(desc, dim, &t).best_pos;
+    let dp = dist(row(0), row(best_pos));
+    let w = 1.0 / n_neg as f64;
+    let mut loss = 0.0;
+    for (margin, from) in [(QUAD_MARGIN_1, 0), (QUAD_MARGIN_2, t.other)] {
+        for ng in t.neg.clone() {
+            let hinge = dp + margin - dist(row(from), row(ng));
+            if hinge > 0.0 {
+                loss += w * hinge;
+                if let Some(g) = grad.as_deref_mut() {
+                    add_dist_grad(desc, dim, 0, best_pos, w, g);
+                    add_dist_grad(desc, dim, from, ng, -w, g);
+                }
+            }
+        }
+    }
+    loss
 }
 
 /// Lazy quadruplet loss of one tuple of descriptors (`[2 + n_pos + n_neg, dim]`).

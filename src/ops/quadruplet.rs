@@ -1,5 +1,6 @@
-//! The lazy quadruplet loss of one tuple on the GPU, value and gradient in one tiny kernel; the
-//! reference is [`crate::cpu::loss::lazy_quadruplet_fwd`] / [`crate::cpu::loss::lazy_quadruplet_bwd`].
+//! The quadruplet loss of one tuple on the GPU (lazy, SPEC.md 5, or PointNetVLAD's mean over the
+//! negatives), value and gradient in one tiny kernel; the reference is
+//! [`crate::cpu::loss::quadruplet_fwd`] / [`crate::cpu::loss::quadruplet_bwd`].
 //!
 //! A tuple's descriptors are the rows of one `[2 + P + N, dim]` tensor: anchor, `P` positives,
 //! `N` negatives, then the other negative `n*` (SPEC.md 5: `P = 2`, `N = 6`, plain Euclidean
@@ -7,7 +8,9 @@
 
 use bytemuck::{Pod, Zeroable};
 
-pub use crate::cpu::loss::{QUAD_MARGIN_1, QUAD_MARGIN_2, TUPLE_NEGATIVES, TUPLE_POSITIVES};
+pub use crate::cpu::loss::{
+    Quadruplet, QUAD_MARGIN_1, QUAD_MARGIN_2, TUPLE_NEGATIVES, TUPLE_POSITIVES,
+};
 use crate::gpu::{Access, DType, Kernel, Recorder, Shader, Tensor};
 use crate::{Error, Result};
 
@@ -17,16 +20,16 @@ struct Params {
     dim: u32,
     n_pos: u32,
     n_neg: u32,
-    _pad0: u32,
+    mean: u32,
     margin1: f32,
     margin2: f32,
     scale: f32,
     _pad1: u32,
 }
 
-const LAZY_QUADRUPLET: Kernel = Kernel {
+const QUADRUPLET: Kernel = Kernel {
     shader: Shader::Quadruplet,
-    entry: "lazy_quadruplet",
+    entry: "quadruplet",
     bindings: &[
         Access::Uniform,
         Access::ReadWrite,
@@ -60,10 +63,12 @@ impl TupleShape {
 
 /// Record the loss of the tuple `desc` (`[rows, dim]`) into `loss` (1 element) and
 /// `scale * dL/ddesc` into `grad` (shaped like `desc`).
-pub fn lazy_quadruplet(
+#[allow(clippy::too_many_arguments)]
+pub fn quadruplet(
     r: &mut Recorder<'_>,
     desc: &Tensor,
     shape: TupleShape,
+    kind: Quadruplet,
     loss: &Tensor,
     grad: &Tensor,
     scale: f32,
@@ -94,14 +99,14 @@ pub fn lazy_quadruplet(
         dim: dim as u32,
         n_pos: shape.positives as u32,
         n_neg: shape.negatives as u32,
-        _pad0: 0,
+        mean: u32::from(kind == Quadruplet::Mean),
         margin1: QUAD_MARGIN_1 as f32,
         margin2: QUAD_MARGIN_2 as f32,
         scale,
         _pad1: 0,
     };
     r.dispatch(
-        &LAZY_QUADRUPLET,
+        &QUADRUPLET,
         &[],
         &params,
         &[loss.bind(), grad.bind(), desc.bind()],

@@ -46,7 +46,7 @@ use crate::ops::elementwise::axpy;
 use crate::ops::optim::AdamConfig;
 use crate::ops::pool::concat_rows;
 use crate::ops::pyramid::{build, level0, PyramidConfig};
-use crate::ops::quadruplet::{lazy_quadruplet, TupleShape};
+use crate::ops::quadruplet::{quadruplet, Quadruplet, TupleShape};
 use crate::pyramid::{Calibration, Limits};
 use crate::rng::Rng;
 use crate::train::{checkpoint_due, vlad_init, Checkpoint, RunDir};
@@ -924,6 +924,8 @@ pub struct Stage2Options {
     /// cached taps allow for free (a keyframe with parts missing), and the attention's cost
     /// falls with the square of it.
     pub token_keep: f32,
+    /// The loss: SPEC.md 5's lazy quadruplet loss, or PointNetVLAD's mean over the negatives.
+    pub loss: Quadruplet,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -954,6 +956,7 @@ impl Stage2Options {
             hard_negatives: 0,
             tuple_batch: 1,
             token_keep: 1.0,
+            loss: Quadruplet::Lazy,
             progress: true,
         }
     }
@@ -993,6 +996,7 @@ const EXTRA_SECONDS: &str = "stage2.seconds";
 const EXTRA_HARD: &str = "stage2.hard_negatives";
 const EXTRA_TUPLE_BATCH: &str = "stage2.tuple_batch";
 const EXTRA_TOKEN_KEEP: &str = "stage2.token_keep";
+const EXTRA_LOSS: &str = "stage2.loss";
 /// Optimiser-state name of the mining descriptors of a checkpoint written inside an epoch.
 const MINING_TENSOR: &str = "stage2.mining.descriptors";
 
@@ -1013,6 +1017,8 @@ struct Trainer<'g> {
     tuple_batch: usize,
     /// [`Stage2Options::token_keep`].
     token_keep: f32,
+    /// [`Stage2Options::loss`].
+    loss: Quadruplet,
 }
 
 /// The dropout seed of global step `step` (all its clouds go through the head as one batch).
@@ -1054,7 +1060,11 @@ impl<'g> Trainer<'g> {
             &mut self.params,
             &uploads,
             dropout_seed(self.seed, step),
-            (step, adam),
+            Update {
+                step,
+                adam,
+                loss: self.loss,
+            },
         )
     }
 
@@ -1069,7 +1079,11 @@ impl<'g> Trainer<'g> {
             &uploads,
             dropout_seed(self.seed, step),
             &batch.tuples,
-            (step, adam),
+            Update {
+                step,
+                adam,
+                loss: self.loss,
+            },
         )
     }
 
@@ -1235,6 +1249,7 @@ impl<'g> Trainer<'g> {
             (EXTRA_HARD, self.hard_negatives.to_string()),
             (EXTRA_TUPLE_BATCH, self.tuple_batch.to_string()),
             (EXTRA_TOKEN_KEEP, self.token_keep.to_string()),
+            (EXTRA_LOSS, self.loss.name().to_string()),
         ];
         Ok(Checkpoint {
             model,
@@ -1276,17 +1291,40 @@ impl Position {
     }
 }
 
+/// What a training step does after the head's forward pass: the loss it follows, then Adam
+/// step `step` (1-based) with `adam`'s settings.
+#[derive(Clone, Copy, Debug)]
+pub struct Update<'a> {
+    /// Adam step, 1-based.
+    pub step: u64,
+    /// Learning rate and weight decay.
+    pub adam: &'a AdamConfig,
+    /// The tuple loss.
+    pub loss: Quadruplet,
+}
+
+impl<'a> Update<'a> {
+    /// Adam step `step` on SPEC.md 5's lazy quadruplet loss.
+    pub fn lazy(step: u64, adam: &'a AdamConfig) -> Update<'a> {
+        Update {
+            step,
+            adam,
+            loss: Quadruplet::Lazy,
+        }
+    }
+}
+
 /// One stage-2 step on the taps of one tuple's clouds (anchor, positives, negatives, `n*`):
 /// the head forward of the tuple as one batch (training mode, dropout seeded by `seed`), the
-/// lazy quadruplet loss, the backward and Adam step `step` (1-based), all in one submission.
-/// Returns the loss.
+/// tuple loss, the backward and the Adam step of `update`, all in one submission. Returns the
+/// loss.
 pub fn train_step(
     gpu: &Gpu,
     head: &Head,
     params: &mut DeviceParams,
     taps: &[[Tensor; 3]],
     seed: u32,
-    (step, adam): (u64, &AdamConfig),
+    update: Update<'_>,
 ) -> Result<f32> {
     if taps.len() != TUPLE {
         return Err(Error::Invalid(format!(
@@ -1295,7 +1333,7 @@ pub fn train_step(
         )));
     }
     let tuple: [usize; TUPLE] = std::array::from_fn(|slot| slot);
-    train_step_shared(gpu, head, params, taps, seed, &[tuple], (step, adam))
+    train_step_shared(gpu, head, params, taps, seed, &[tuple], update)
 }
 
 /// Taps of several clouds stacked along the rows, as [`Head::forward_batch`] takes them, and
@@ -1330,8 +1368,8 @@ fn stack_taps(
 /// entry per distinct cloud). The head runs forward and backward once over all the clouds as
 /// one batch ([`Head::forward_batch`], dropout seeded by `seed`); a cloud's descriptor
 /// gradient is the sum of what every tuple holding it contributes, each tuple's loss weighted
-/// by 1 / `tuples.len()`, so the step follows the mean tuple loss. Adam step `step` (1-based);
-/// all in one submission. Returns the mean loss.
+/// by 1 / `tuples.len()`, so the step follows the mean tuple loss. Then the Adam step of
+/// `update`; all in one submission. Returns the mean loss.
 pub fn train_step_shared(
     gpu: &Gpu,
     head: &Head,
@@ -1339,7 +1377,7 @@ pub fn train_step_shared(
     taps: &[[Tensor; 3]],
     seed: u32,
     tuples: &[[usize; TUPLE]],
-    (step, adam): (u64, &AdamConfig),
+    update: Update<'_>,
 ) -> Result<f32> {
     if taps.is_empty() || tuples.is_empty() {
         return Err(Error::Invalid(format!(
@@ -1376,7 +1414,8 @@ pub fn train_step_shared(
         }
         let loss = gpu.empty(&[1], DType::F32)?;
         let grad = gpu.empty(&[TUPLE, dim], DType::F32)?;
-        lazy_quadruplet(&mut r, &desc, TupleShape::PAPER, &loss, &grad, scale)?;
+        let shape = TupleShape::PAPER;
+        quadruplet(&mut r, &desc, shape, update.loss, &loss, &grad, scale)?;
         r.copy(&loss, 0, &losses, k, 1)?;
         for (slot, &c) in tuple.iter().enumerate() {
             let d = gpu.empty(&[1, dim], DType::F32)?;
@@ -1395,7 +1434,7 @@ pub fn train_step_shared(
         }
     }
     head.backward(&mut r, params, &fwd, &d_desc)?;
-    params.adam(&mut r, adam, step)?;
+    params.adam(&mut r, update.adam, update.step)?;
     r.submit()?;
     let losses = gpu.read::<f32>(&losses)?;
     Ok(losses.iter().sum::<f32>() / losses.len() as f32)
@@ -1545,6 +1584,7 @@ pub fn run_sharing_taps(
         hard_negatives: opts.hard_negatives,
         tuple_batch: opts.tuple_batch,
         token_keep: opts.token_keep,
+        loss: opts.loss,
     };
     let mut at = Position::default();
     let mut resumed = None;
@@ -1552,8 +1592,8 @@ pub fn run_sharing_taps(
     if opts.resume && run.checkpoint_path().exists() {
         let c = Checkpoint::load(&run.checkpoint_path())?;
         // Checkpoints from before mining drew every negative at random, those from before
-        // shared batches trained one tuple a step, and those from before token keeping kept
-        // every token.
+        // shared batches trained one tuple a step, those from before token keeping kept
+        // every token, and those from before `--loss` followed the lazy loss.
         let setting = [
             (
                 EXTRA_HARD,
@@ -1573,6 +1613,7 @@ pub fn run_sharing_taps(
                 "--token-keep",
                 opts.token_keep.to_string(),
             ),
+            (EXTRA_LOSS, "lazy", "--loss", opts.loss.name().to_string()),
         ];
         for (key, before, flag, value) in setting {
             let written = c.extra.get(key).map_or(before, String::as_str);

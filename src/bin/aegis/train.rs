@@ -103,6 +103,12 @@ pub struct Args {
     /// (the paper's): all of them.
     #[arg(long, value_name = "F", default_value_t = 1.0)]
     pub token_keep: f32,
+    /// Stage 2: the tuple loss. `lazy` (the paper's): each margin term takes the tuple's
+    /// hardest negative. `mean` (PointNetVLAD's non-lazy quadruplet loss): the mean of the
+    /// terms over the negatives, which does not reward pulling all descriptors together while
+    /// they cannot yet tell positives from negatives.
+    #[arg(long, default_value = "lazy")]
+    pub loss: aegis::cpu::loss::Quadruplet,
     #[command(flatten)]
     pub adapter: AdapterArgs,
 }
@@ -201,6 +207,7 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         hard_negatives: args.hard_negatives,
         tuple_batch: args.tuple_batch,
         token_keep: args.token_keep,
+        loss: args.loss,
         ..aegis::train::stage2::Stage2Options::new(args.data.clone(), init, args.out.clone())
     };
     let opts = aegis::train::stage2::Stage2Options {
