@@ -568,6 +568,40 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
         let j = all_ids.iter().position(|x| x == id).unwrap();
         assert_eq!(&v[k * d..(k + 1) * d], &all[j * d..(j + 1) * d], "{id}");
     }
+    // The kernels a GPU picks (AEGIS_KERNELS=gpu): the same clouds, the same pyramids (the
+    // portable radius search finds the same rows), descriptors equal up to float rounding of
+    // sums in another order.
+    let kernels = |value: &str, out: &str| {
+        let npy = dir.join(out);
+        let o = Command::new(env!("CARGO_BIN_EXE_aegis"))
+            .env("AEGIS_KERNELS", value)
+            .args(["extract", "--weights", w.to_str().unwrap(), "--input"])
+            .args(&files)
+            .args(["--out", npy.to_str().unwrap(), "--limits", "20,30,60,60,30"])
+            .args(["--batch", "3"])
+            .output()
+            .unwrap();
+        (o, npy)
+    };
+    let (o, npy) = kernels("gpu", "gpu-kernels.npy");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ([_, _], gpu_kernels) = aegis::data::npy::read_npy_f32(&npy).unwrap();
+    assert_eq!(gpu_kernels.len(), all.len());
+    for (i, (a, b)) in gpu_kernels.iter().zip(&all).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-4,
+            "row {} col {}: {a} against {b}",
+            i / d,
+            i % d
+        );
+    }
+    let (o, npy) = kernels("fastest", "bogus.npy");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("AEGIS_KERNELS"),
+        "{err}"
+    );
+    assert!(!npy.exists());
     assert_eq!(
         aegis(&[
             "extract",

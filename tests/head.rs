@@ -364,6 +364,38 @@ fn plain_head_matches_the_reference() {
     compare(&got, &cpu_plain(&cfg, &w, &x, &dy), "w/o attention");
 }
 
+/// Both heads, with the kernels a GPU picks (tiled products, blocked attention, a GPU's
+/// scratch budget), against the reference.
+#[test]
+fn heads_with_a_gpus_kernels_match_the_reference() {
+    let gpu = common::gpu_kernels();
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let w = weights(&cfg, 10);
+    let x = taps(&cfg, 11);
+    let dy = upstream(&cfg, 12);
+    let seed = 0x5eed_0001;
+    let got = gpu_run(&gpu, &cfg, &w, &x, &dy, Mode::Train { seed }, 1);
+    let want = cpu_attention(&cfg, &w, &x, &dy, Some(seed));
+    compare(&got, &want, "attention, train, a GPU's kernels");
+    let cfg = cfg.with_attention(false);
+    let w = weights(&cfg, 13);
+    let x = taps(&cfg, 14);
+    let got = gpu_run(&gpu, &cfg, &w, &x, &dy, Mode::Eval, 1);
+    compare(
+        &got,
+        &cpu_plain(&cfg, &w, &x, &dy),
+        "w/o attention, a GPU's kernels",
+    );
+    let subgroup = [
+        "matmul_subgroup",
+        "matmul_subgroup_vec4",
+        "matmul_subgroup_vec4_store",
+    ];
+    let fused = ["attend_fused", "attend_fused_dq", "attend_fused_dkv"];
+    common::assert_kernels(&gpu, &["matmul_tiled", "softmax_rows"], &subgroup);
+    common::assert_kernels(&gpu, &[], &fused);
+}
+
 #[test]
 fn head_is_deterministic_and_accumulates() {
     let gpu = common::gpu();

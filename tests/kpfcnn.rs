@@ -70,7 +70,10 @@ fn two_clouds() -> Vec<Cloud> {
 }
 
 fn setup_with(seed: u64, clouds: Vec<Cloud>) -> Setup {
-    let gpu = gpu();
+    setup_on(gpu(), seed, clouds)
+}
+
+fn setup_on(gpu: Gpu, seed: u64, clouds: Vec<Cloud>) -> Setup {
     let cfg = ModelConfig::new(Preset::Tiny);
     let mut weights = init_model(&cfg, seed);
     perturb_norms(&mut weights, seed);
@@ -455,7 +458,23 @@ fn cpu_block_backward(
 /// on a batch of two clouds whose max-pool widths differ.
 #[test]
 fn encoder_blocks_match_the_cpu_composition() {
-    let s = setup_with(1, two_clouds());
+    encoder_blocks_match(&setup_with(1, two_clouds()));
+}
+
+/// The same with the kernels a GPU picks (tiled products, the portable radius search).
+#[test]
+fn encoder_blocks_with_a_gpus_kernels_match_the_cpu_composition() {
+    let s = setup_on(common::gpu_kernels(), 1, two_clouds());
+    encoder_blocks_match(&s);
+    let subgroup = [
+        "radius_query_subgroup",
+        "matmul_subgroup",
+        "matmul_subgroup_vec4",
+    ];
+    common::assert_kernels(&s.gpu, &["radius_query", "matmul_tiled"], &subgroup);
+}
+
+fn encoder_blocks_match(s: &Setup) {
     let narrowed = s.host.levels[..4].iter().enumerate().any(|(l, lv)| {
         let p = lv.pools.as_ref().unwrap();
         p.width.iter().any(|&w| w < p.stride) && s.levels.level(l).pool_max.is_some()

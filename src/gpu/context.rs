@@ -14,6 +14,9 @@ pub const NO_OPTIONAL_ENV: &str = "AEGIS_NO_OPTIONAL_FEATURES";
 /// Set (non-empty, not `0`) to time every kernel: each dispatch is then submitted alone and
 /// waited for, so runs get slower; the table goes to stderr when the [`Gpu`] is dropped.
 pub const PROFILE_ENV: &str = "AEGIS_PROFILE";
+/// Set to `gpu` to run the kernels a GPU gets on any adapter, a CPU one included (`auto` or
+/// unset: each adapter's own); [`GpuOptions::gpu_kernels`].
+pub const KERNELS_ENV: &str = "AEGIS_KERNELS";
 
 /// What aegis needs to know about an adapter, independent of wgpu's types.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -171,6 +174,17 @@ fn choose(list: Vec<wgpu::Adapter>, requested: Option<&str>) -> Result<wgpu::Ada
     }
 }
 
+/// Whether `AEGIS_KERNELS` asks for a GPU's kernels.
+fn kernels_from_env() -> Result<bool> {
+    match std::env::var(KERNELS_ENV).ok().as_deref() {
+        None | Some("") | Some("auto") => Ok(false),
+        Some("gpu") => Ok(true),
+        Some(other) => Err(Error::Invalid(format!(
+            "{KERNELS_ENV}={other:?}: use \"gpu\" (a GPU's kernels on any adapter) or \"auto\" (the adapter's own)"
+        ))),
+    }
+}
+
 /// The optional features aegis uses when the adapter has them.
 fn wanted_features(adapter: &wgpu::Adapter) -> wgpu::Features {
     let optional = wgpu::Features::SUBGROUP
@@ -212,6 +226,10 @@ pub struct GpuOptions {
     /// every op then splits its work as it would on a device with that limit (a bound on the
     /// memory one dispatch touches, and how the tests reach the split paths with small data).
     pub max_storage_binding: Option<u64>,
+    /// Pick the kernel variants of a GPU even on a CPU adapter (also on when `AEGIS_KERNELS`
+    /// is `gpu`): workgroup-memory matrix tiles, blocked attention, the portable radius
+    /// search and a GPU's scratch budget, so that the paths a GPU runs are tested on lavapipe.
+    pub gpu_kernels: bool,
 }
 
 /// An opened device with its queue, capabilities and pipeline cache. Cheap to share by
@@ -222,6 +240,8 @@ pub struct Gpu {
     pub(crate) pipelines: PipelineCache,
     desc: AdapterDesc,
     caps: Caps,
+    /// Kernels pick their CPU-adapter variants ([`Gpu::is_cpu`]).
+    cpu_kernels: bool,
     lost: Arc<Mutex<Option<String>>>,
     uncaptured: Arc<Mutex<Vec<String>>>,
     /// Per-kernel wall time when profiling (`AEGIS_PROFILE`): entry -> (dispatches, seconds).
@@ -298,10 +318,12 @@ impl Gpu {
         if let Some(cap) = opts.max_storage_binding {
             caps.max_storage_binding = caps.max_storage_binding.min(cap.max(4));
         }
+        let gpu_kernels = opts.gpu_kernels || kernels_from_env()?;
         Ok(Gpu {
             device,
             queue,
             pipelines: PipelineCache::default(),
+            cpu_kernels: desc.device_type == "cpu" && !gpu_kernels,
             desc,
             caps,
             lost,
@@ -388,9 +410,10 @@ impl Gpu {
         &self.caps
     }
 
-    /// True on a CPU adapter (lavapipe/llvmpipe), where kernels pick their CPU-friendly variant.
+    /// True on a CPU adapter (lavapipe/llvmpipe), where kernels pick their CPU-friendly
+    /// variant; false on a GPU, and on any adapter opened with [`GpuOptions::gpu_kernels`].
     pub fn is_cpu(&self) -> bool {
-        self.desc.device_type == "cpu"
+        self.cpu_kernels
     }
 
     /// Run `f` inside validation and out-of-memory error scopes; a captured error becomes `Err`.

@@ -10,7 +10,8 @@ mod tensor;
 mod timing;
 
 pub use context::{
-    list_adapters, AdapterDesc, Caps, Gpu, GpuOptions, ADAPTER_ENV, NO_OPTIONAL_ENV, PROFILE_ENV,
+    list_adapters, AdapterDesc, Caps, Gpu, GpuOptions, ADAPTER_ENV, KERNELS_ENV, NO_OPTIONAL_ENV,
+    PROFILE_ENV,
 };
 pub use pipeline::{Access, Constants, Kernel, W2R};
 pub use record::{split_grid, Chunk, Recorder};

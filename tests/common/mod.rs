@@ -24,6 +24,38 @@ pub fn gpu_plain() -> Gpu {
     }
 }
 
+/// The test device with the kernel variants a GPU picks ([`aegis::GpuOptions::gpu_kernels`]):
+/// on lavapipe, the paths a discrete GPU runs. Profiled, so that a test can check which
+/// kernels ran ([`assert_kernels`]).
+pub fn gpu_kernels() -> Gpu {
+    let g = match Gpu::with_options(&aegis::GpuOptions {
+        gpu_kernels: true,
+        profile: true,
+        ..Default::default()
+    }) {
+        Ok(g) => g,
+        Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
+    };
+    assert!(
+        !g.is_cpu(),
+        "gpu_kernels: the device still picks CPU kernels"
+    );
+    g
+}
+
+/// `gpu` (profiled) ran every kernel of `ran` and none of `not`.
+pub fn assert_kernels(gpu: &Gpu, ran: &[&str], not: &[&str]) {
+    for k in ran {
+        assert!(
+            gpu.profile_workgroups(k).is_some(),
+            "kernel {k} did not run"
+        );
+    }
+    for k in not {
+        assert!(gpu.profile_workgroups(k).is_none(), "kernel {k} ran");
+    }
+}
+
 /// burn's tolerance rule: |x - y| <= max(rel * |x + y|, abs).
 pub fn assert_close(got: &[f32], want: &[f32], rel: f32, abs: f32, what: &str) {
     assert_eq!(got.len(), want.len(), "{what}: length");
