@@ -511,7 +511,18 @@ fn encoder_blocks_match(s: &Setup) {
 /// GPU backward against the CPU backward, input and every parameter gradient.
 #[test]
 fn resnet_and_strided_block_backward_match_the_cpu() {
-    let s = setup(2);
+    block_backward_matches(&setup(2));
+}
+
+/// The same with the kernels a GPU picks.
+#[test]
+fn resnet_and_strided_block_backward_with_a_gpus_kernels_match_the_cpu() {
+    let s = setup_on(common::gpu_kernels(), 2, vec![fixture_cloud()]);
+    block_backward_matches(&s);
+    common::assert_kernels(&s.gpu, &["matmul_tiled"], &["matmul_subgroup_vec4"]);
+}
+
+fn block_backward_matches(s: &Setup) {
     let blocks = s.cfg.encoder_blocks();
     let mut rng = Rng::new(9);
     let mut r = s.gpu.recorder("encode");
