@@ -85,6 +85,15 @@ pub fn devices(args: &DevicesArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Which kernel variants the ops pick on `gpu` ([`aegis::gpu::KERNELS_ENV`]).
+fn kernels(gpu: &aegis::Gpu) -> &'static str {
+    if gpu.is_cpu() {
+        "cpu (a CPU adapter's variants)"
+    } else {
+        "gpu (a GPU's variants)"
+    }
+}
+
 pub fn doctor(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     let gpu = args.adapter.open()?;
     let checks = doctor::run_all(&gpu);
@@ -92,6 +101,7 @@ pub fn doctor(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     if args.json {
         let v = serde_json::json!({
             "adapter": gpu.adapter(),
+            "kernels": kernels(&gpu),
             "checks": checks,
             "ok": !failed,
         });
@@ -102,6 +112,7 @@ pub fn doctor(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
             "adapter: {} ({}, driver {} {})",
             a.name, a.device_type, a.driver, a.driver_info
         );
+        println!("kernels: {}", kernels(&gpu));
         for c in &checks {
             let tag = match c.status {
                 Status::Pass => "PASS  ",
