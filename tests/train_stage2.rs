@@ -275,6 +275,17 @@ fn stage2_writes_its_run_describes_and_resumes() {
     o.loss = Quadruplet::Lazy;
     let e = run(&gpu, &o).unwrap_err().to_string();
     assert!(e.contains("--loss mean, not lazy"), "{e}");
+
+    // A learning rate that blows the head's weights up is a clear error, not a NaN model
+    // with a perfect recall.
+    let blown = dir.join("diverged");
+    let mut o = batched(&blown, 1);
+    o.lr = 1e30;
+    let e = run_sharing_taps(&gpu, &o, &mut taps)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("training diverged"), "{e}");
+    assert!(!blown.join("model.safetensors").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

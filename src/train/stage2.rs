@@ -1198,6 +1198,7 @@ impl<'g> Trainer<'g> {
         let bar = bar(self.val.frames.len(), "validation", progress);
         let desc = self.descriptors(true, &bar)?;
         bar.finish_and_clear();
+        finite_descriptors(&desc, "validation")?;
         let recall = evaluate(&self.val.keyframes(), &desc, self.cfg.descriptor_dim)?;
         Ok(recall.recall[0])
     }
@@ -1684,6 +1685,19 @@ pub fn run_sharing_taps(
 /// (the checkpoint's when resuming inside the epoch); the tuples of every anchor, from
 /// `at.position` on (with the checkpoint's `rng` when resuming inside the epoch), then the
 /// validation recall. Leaves `at` at the start of the next epoch.
+/// An error unless every value of `desc` (the head's descriptors for `what`) is finite: a head
+/// whose weights diverged gives NaN descriptors, which the loss's hinges can hide (a NaN
+/// distance never wins a comparison) and under which every retrieval would count as correct.
+fn finite_descriptors(desc: &[f32], what: &str) -> Result<()> {
+    match desc.iter().find(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(v) => Err(Error::Invalid(format!(
+            "stage 2: training diverged: the head's {what} descriptors hold {v}; lower the \
+             learning rate (--lr)"
+        ))),
+    }
+}
+
 fn train_epoch(
     trainer: &mut Trainer<'_>,
     sampler: &TupleSampler,
@@ -1716,6 +1730,7 @@ fn train_epoch(
             let bar = bar(trainer.taps.train.len(), "mining", opts.progress);
             let descriptors = trainer.descriptors(false, &bar)?;
             bar.finish_and_clear();
+            finite_descriptors(&descriptors, "mining")?;
             Some(Mining {
                 descriptors,
                 dim,
