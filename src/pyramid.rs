@@ -194,8 +194,19 @@ impl Calibration {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
             Err(e) => return Err(crate::Error::io(path, e)),
         };
-        serde_json::from_slice(&bytes).map(Some).map_err(|e| {
-            crate::Error::dataset(path, format!("not a neighbour-limit calibration: {e}"))
-        })
+        let cal: Calibration = serde_json::from_slice(&bytes).map_err(|e| {
+            crate::Error::dataset(&path, format!("not a neighbour-limit calibration: {e}"))
+        })?;
+        if cal.limits.contains(&0) {
+            return Err(crate::Error::dataset(
+                path,
+                format!(
+                    "neighbour limits {:?}: every level needs a limit of at least 1 \
+                     (run aegis calibrate again, or pass --limits)",
+                    cal.limits
+                ),
+            ));
+        }
+        Ok(Some(cal))
     }
 }

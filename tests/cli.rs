@@ -166,6 +166,35 @@ fn synth_then_calibrate_writes_limits_beside_the_data() {
     assert_eq!(cal.max_points, Some(2000));
     // Deformable levels search 6 dl, rigid ones 2.5 dl: their neighbourhoods are larger.
     assert!(cal.limits[2] > cal.limits[0], "{:?}", cal.limits);
+    // No clouds is a usage error that leaves the calibration as it was.
+    let out = aegis(&[
+        "calibrate",
+        "--data",
+        d,
+        "--clouds",
+        "0",
+        "--preset",
+        "tiny",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--clouds 0"));
+    assert_eq!(
+        aegis::pyramid::Calibration::load(&dir).unwrap(),
+        Some(cal.clone())
+    );
+    // A calibration with a limit of 0 is an error naming its file.
+    let file = dir.join(aegis::pyramid::CALIBRATION_FILE);
+    let text = std::fs::read_to_string(&file).unwrap();
+    let zeroed = text.replacen(&format!("{},", cal.limits[0]), "0,", 1);
+    assert_ne!(zeroed, text);
+    std::fs::write(&file, zeroed).unwrap();
+    let e = aegis::pyramid::Calibration::load(&dir)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(aegis::pyramid::CALIBRATION_FILE) && e.contains("at least 1"),
+        "{e}"
+    );
     // A data set without a train split is an error naming the file.
     let out = aegis(&["calibrate", "--data", "/nonexistent-aegis-data"]);
     assert!(!out.status.success());

@@ -663,15 +663,19 @@ fn bad_metadata_is_reported() {
         safetensors::tensor::TensorView::new(safetensors::tensor::Dtype::F32, vec![1], &data)
             .unwrap(),
     )];
-    let meta = [("aegis.limits".to_string(), "1,2,x".to_string())]
-        .into_iter()
-        .collect();
-    std::fs::write(&path, safetensors::serialize(t, Some(meta)).unwrap()).unwrap();
-    let err = Weights::load(&path).unwrap_err().to_string();
-    assert!(
-        err.contains("aegis.limits") && err.contains("m.safetensors"),
-        "{err}"
-    );
+    // Not counts, and a level limited to no neighbour at all.
+    for limits in ["1,2,x", "40,40,0,60,60"] {
+        let meta = [("aegis.limits".to_string(), limits.to_string())]
+            .into_iter()
+            .collect();
+        let bytes = safetensors::serialize(t.clone(), Some(meta)).unwrap();
+        std::fs::write(&path, bytes).unwrap();
+        let err = Weights::load(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("aegis.limits") && err.contains("m.safetensors"),
+            "{limits}: {err}"
+        );
+    }
 }
 
 #[test]

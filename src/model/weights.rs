@@ -427,7 +427,10 @@ impl Meta {
                 META_LIMITS => {
                     meta.limits = Some(
                         parse_limits(value)
-                            .ok_or_else(|| bad(key, value, "five comma-separated counts"))?,
+                            .filter(|l| l.iter().all(|&v| v > 0))
+                            .ok_or_else(|| {
+                                bad(key, value, "five comma-separated positive counts")
+                            })?,
                     )
                 }
                 _ => {

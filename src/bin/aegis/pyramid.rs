@@ -177,6 +177,9 @@ pub fn calibrate(args: &CalibrateArgs) -> anyhow::Result<()> {
     if !(args.ratio > 0.0 && args.ratio <= 1.0) {
         anyhow::bail!("--ratio must be in (0, 1], got {}", args.ratio);
     }
+    if args.clouds == 0 {
+        anyhow::bail!("--clouds 0: the calibration needs at least one cloud");
+    }
     let data = aegis::data::scannetpr::ScanNetPR::open(&args.data)?;
     let set = data.load_split(args.split)?;
     for (scene, why) in &set.skipped {
@@ -184,9 +187,9 @@ pub fn calibrate(args: &CalibrateArgs) -> anyhow::Result<()> {
     }
     if set.frames.is_empty() {
         anyhow::bail!(
-            "{}: the {:?} split has no usable cloud",
+            "{}: the {} split has no usable cloud",
             args.data.display(),
-            args.split
+            args.split.name()
         );
     }
     let mut rng = aegis::rng::Rng::new(args.seed);
