@@ -175,6 +175,8 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
             seed: cfg.seed,
             val_rooms: Some(val_rooms),
             test_rooms: Some(test_rooms),
+            // The demo owns DIR/data: a second demo into the same --out starts afresh.
+            replace: true,
         },
     )?;
 

@@ -59,6 +59,27 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
     assert!(ta.len() > 10, "only {} files", ta.len());
     assert!(ta == tb, "same seed wrote different files");
     assert!(ta != tc, "different seeds wrote the same files");
+    // A second data set into a folder holding one is refused, the first left as it was; with
+    // `replace` it is the data set written alone, without the first one's keyframes.
+    let fewer = SynthConfig {
+        keyframes_per_scan: 2,
+        ..cfg.clone()
+    };
+    let e = generate(&a, &fewer).unwrap_err().to_string();
+    assert!(e.contains("scans") && e.contains("--replace"), "{e}");
+    assert!(tree(&a) == ta, "a refused run changed the folder");
+    let d = scratch("det-d");
+    generate(&d, &fewer).unwrap();
+    let replace = SynthConfig {
+        replace: true,
+        ..fewer
+    };
+    generate(&a, &replace).unwrap();
+    assert!(
+        tree(&a) == tree(&d),
+        "replacing left files of the first data set"
+    );
+    std::fs::remove_dir_all(d).unwrap();
     for d in [a, b, c] {
         std::fs::remove_dir_all(d).unwrap();
     }
@@ -106,6 +127,7 @@ fn split_sizes_can_be_asked_for() {
         seed: 9,
         val_rooms: Some(1),
         test_rooms: Some(3),
+        replace: false,
     };
     let summary = generate(&root, &cfg).unwrap();
     assert_eq!(

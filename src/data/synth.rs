@@ -98,6 +98,9 @@ pub struct SynthConfig {
     pub val_rooms: Option<usize>,
     /// Test rooms (`None`: 20% of the rooms, at least one).
     pub test_rooms: Option<usize>,
+    /// Remove the `scans/` folder an earlier run left in the output first. Without it a
+    /// non-empty `scans/` is an error, so that no stale keyframe mixes into the new set.
+    pub replace: bool,
 }
 
 impl Default for SynthConfig {
@@ -109,6 +112,7 @@ impl Default for SynthConfig {
             seed: 0,
             val_rooms: None,
             test_rooms: None,
+            replace: false,
         }
     }
 }
@@ -1159,6 +1163,17 @@ pub fn generate_with_progress(
             "synth: {} rooms cannot hold {} val rooms, {} test rooms and a train room",
             cfg.rooms, val, test
         )));
+    }
+    let scans = out.join("scans");
+    let holds_scenes = std::fs::read_dir(&scans).is_ok_and(|mut e| e.next().is_some());
+    if holds_scenes && cfg.replace {
+        std::fs::remove_dir_all(&scans).map_err(|e| Error::io(&scans, e))?;
+    } else if holds_scenes {
+        return Err(Error::dataset(
+            &scans,
+            "already holds scenes: synth writes a data set into an empty folder (pass \
+             --replace to remove them first, or choose another --out)",
+        ));
     }
     let root_rng = Rng::new(cfg.seed);
     let splits = assign_splits(cfg.rooms, val, test, &mut root_rng.fork(u64::MAX));

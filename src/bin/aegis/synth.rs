@@ -31,6 +31,10 @@ pub struct Args {
     /// Random seed; the same seed writes the same bytes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Remove the scans/ folder of an earlier data set in --out first (without it, a
+    /// non-empty scans/ is an error: stale keyframes would mix into the new set).
+    #[arg(long)]
+    pub replace: bool,
 }
 
 /// Runs `aegis synth`.
@@ -42,6 +46,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         seed: args.seed,
         val_rooms: args.val_rooms,
         test_rooms: args.test_rooms,
+        replace: args.replace,
     };
     let start = Instant::now();
     eprintln!(
@@ -60,6 +65,21 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         bar.set_position(done as u64);
     })?;
     bar.finish_and_clear();
+    let mut seen = std::collections::HashSet::new();
+    let shared = s
+        .scenes
+        .iter()
+        .flatten()
+        .filter(|x| !seen.insert(*x))
+        .count();
+    if shared > 0 {
+        eprintln!(
+            "note: {} rooms are too few for three disjoint splits; rooms are shared between \
+             train, val and test, so recall on them does not measure recognition of unseen \
+             rooms (use --rooms 3 or more)",
+            cfg.rooms
+        );
+    }
     println!("{:<6} {:>6} {:>10}", "split", "scans", "keyframes");
     for (i, name) in ["train", "val", "test"].iter().enumerate() {
         println!(
