@@ -143,6 +143,22 @@ fn subsample_then_pyramid_json() {
     }
     assert!(v["time_ms"].as_f64().unwrap() > 0.0);
     assert!(levels[0]["points"].as_u64().unwrap() <= 2000);
+    // Cells too small for the cloud's extent: an error naming the file, nothing written.
+    let tiny_cells = dir.join("tiny-cells.ply");
+    let input = fixture("redwood_frame0_raw_open3d_ascii.ply");
+    let o = aegis(&[
+        "subsample",
+        &input,
+        tiny_cells.to_str().unwrap(),
+        "--voxel",
+        "1e-9",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("redwood_frame0_raw_open3d_ascii.ply"),
+        "{err}"
+    );
+    assert!(!tiny_cells.exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

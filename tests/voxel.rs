@@ -185,3 +185,58 @@ fn empty_input_gives_empty_output() {
     assert_eq!(l, vec![0]);
     let _ = DType::F32;
 }
+
+/// On a device that binds at most 64 KiB, a batch whose points pass that goes cloud by cloud,
+/// and a cloud whose points alone pass it is subsampled on the host by the reference: the same
+/// clouds as on a device with room for all of them.
+#[test]
+fn clouds_past_the_binding_limit_are_subsampled_all_the_same() {
+    use aegis::ops::pyramid::subsample_clouds;
+    let gpu = common::gpu();
+    let limit = 64 << 10;
+    let small = Gpu::with_options(&aegis::GpuOptions {
+        max_storage_binding: Some(limit),
+        ..Default::default()
+    })
+    .unwrap();
+    let mut rng = Rng::new(77);
+    let lengths = [3000, 2500, 7000];
+    // 12 bytes a point: the first two fit alone but not together, the third not alone.
+    assert!(12 * 3000 < limit && 12 * 5500 > limit && 12 * 7000 > limit);
+    let case = random_case(&mut rng, &lengths, 1.5, 5);
+    let mut clouds = Vec::new();
+    let mut start = 0;
+    for &n in &lengths {
+        let r = start..start + n;
+        clouds.push(aegis::data::Cloud {
+            points: case.points[r.clone()].to_vec(),
+            colors: Some(case.colors[r.clone()].to_vec()),
+            labels: Some(case.labels[r].to_vec()),
+        });
+        start += n;
+    }
+    let want = subsample_clouds(&gpu, &clouds, 0.04).unwrap();
+    let got = subsample_clouds(&small, &clouds, 0.04).unwrap();
+    assert_eq!(got.len(), 3);
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert!(g.len() > 100, "cloud {i}: {} points", g.len());
+        assert_eq!(g.labels, w.labels, "cloud {i}: labels");
+        let flat = |c: &aegis::data::Cloud| c.points.iter().flatten().copied().collect::<Vec<_>>();
+        common::assert_close(&flat(g), &flat(w), 1e-6, 1e-6, &format!("cloud {i} points"));
+        let colors = |c: &aegis::data::Cloud| {
+            c.colors
+                .iter()
+                .flatten()
+                .flatten()
+                .copied()
+                .collect::<Vec<f32>>()
+        };
+        common::assert_close(
+            &colors(g),
+            &colors(w),
+            1e-6,
+            1e-6,
+            &format!("cloud {i} colours"),
+        );
+    }
+}

@@ -77,7 +77,25 @@ fn stack(clouds: &[Cloud]) -> Result<Stacked> {
 }
 
 /// Grid-subsample raw clouds at `dl` on the device and bring them back (one submission).
+///
+/// A batch whose points pass one storage binding is subsampled cloud by cloud, and a cloud
+/// whose points alone pass it (more than about 11 million at 128 MiB) on the host by the
+/// reference ([`crate::cpu::voxel::subsample_cloud`]: the same voxels, means and labels), so a
+/// raw scan of any size reaches the pyramid.
 pub fn subsample_clouds(gpu: &Gpu, clouds: &[Cloud], dl: f32) -> Result<Vec<Cloud>> {
+    match subsample_on_device(gpu, clouds, dl) {
+        Err(Error::TooLarge { .. }) if clouds.len() > 1 => clouds
+            .iter()
+            .map(|c| Ok(subsample_clouds(gpu, std::slice::from_ref(c), dl)?.remove(0)))
+            .collect(),
+        Err(Error::TooLarge { .. }) if clouds.len() == 1 => {
+            Ok(vec![crate::cpu::voxel::subsample_cloud(&clouds[0], dl)])
+        }
+        done => done,
+    }
+}
+
+fn subsample_on_device(gpu: &Gpu, clouds: &[Cloud], dl: f32) -> Result<Vec<Cloud>> {
     let (pts, lengths, col, lab) = stack(clouds)?;
     let p = Points::upload(gpu, &pts, &lengths)?;
     let ct = col

@@ -398,7 +398,7 @@ pub fn check_grids(gpu: &Gpu, grid: &Tensor, dl: f32) -> Result<()> {
     let g: Vec<u32> = gpu.read(grid)?;
     if let Some(c) = g.chunks(8).position(|c| c[6] == 1) {
         return Err(Error::Invalid(format!(
-            "cloud {c} spans more than 2^32 cells of {dl} m: it is far larger than an indoor scene (check its units)"
+            "cloud {c} spans more than 2^32 cells of {dl} m: the cells are too small for its extent, or it is far larger than an indoor scene (check its units)"
         )));
     }
     if let Some(c) = g.chunks(8).position(|c| c[6] != 0) {

@@ -6,6 +6,7 @@ use std::time::Instant;
 use aegis::data::ply::{read_ply, write_ply, ReadOptions};
 use aegis::ops::pyramid::{build, level0, subsample_clouds, PyramidConfig};
 use aegis::pyramid::{PyramidSpec, LEVELS};
+use anyhow::Context;
 
 use crate::device::AdapterArgs;
 
@@ -67,7 +68,9 @@ pub fn subsample(args: &SubsampleArgs) -> anyhow::Result<()> {
         },
     )?;
     let gpu = args.adapter.open()?;
-    let out = subsample_clouds(&gpu, std::slice::from_ref(&cloud), args.voxel)?.remove(0);
+    let out = subsample_clouds(&gpu, std::slice::from_ref(&cloud), args.voxel)
+        .with_context(|| args.input.display().to_string())?
+        .remove(0);
     write_ply(&args.output, &out)?;
     eprintln!(
         "{} points -> {} voxels of {} m: {}",
@@ -104,8 +107,11 @@ pub fn pyramid(args: &PyramidArgs) -> anyhow::Result<()> {
         seed: 0,
     };
     // Warm-up: shader compilation and device start are not part of the timing.
-    let l0 = level0(&gpu, std::slice::from_ref(&cloud), &cfg)?;
-    build(&gpu, &l0, &cfg)?.download(&gpu)?;
+    let l0 = level0(&gpu, std::slice::from_ref(&cloud), &cfg)
+        .with_context(|| args.input.display().to_string())?;
+    build(&gpu, &l0, &cfg)
+        .and_then(|p| p.download(&gpu))
+        .with_context(|| args.input.display().to_string())?;
     let t = Instant::now();
     let l0 = level0(&gpu, std::slice::from_ref(&cloud), &cfg)?;
     let p = build(&gpu, &l0, &cfg)?;
