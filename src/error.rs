@@ -41,7 +41,7 @@ pub enum Error {
     },
 
     /// The device ran out of memory.
-    #[error("GPU out of memory in {context}: use a smaller --batch, fewer points per cloud, or another adapter (aegis devices)")]
+    #[error("GPU out of memory in {context}: use a smaller batch (--batch where the command takes one), fewer points per cloud, or another adapter (aegis devices)")]
     OutOfMemory {
         /// What aegis was doing.
         context: String,

@@ -426,7 +426,7 @@ fn broken_fixture_files() {
         ),
         (
             "broken_nan.ply",
-            "3 points have NaN or infinite coordinates; pass --drop-invalid to drop them",
+            "3 points have NaN or infinite coordinates; drop them first (`aegis subsample`, `pyramid`, `extract` and `info` take --drop-invalid)",
         ),
         ("broken_truncated_binary.ply", "truncated body"),
     ];
@@ -654,7 +654,7 @@ fn nan_and_infinite_coordinates() {
     let msg = problem(&file("ascii", &el, text), &STRICT);
     assert!(
         msg.ends_with(
-            "2 points have NaN or infinite coordinates; pass --drop-invalid to drop them"
+            "2 points have NaN or infinite coordinates; drop them first (`aegis subsample`, `pyramid`, `extract` and `info` take --drop-invalid)"
         ),
         "{msg}"
     );

@@ -602,7 +602,8 @@ fn rows_to_cloud(
             "points have"
         };
         return Err(format!(
-            "{invalid} {noun} NaN or infinite coordinates; pass --drop-invalid to drop them"
+            "{invalid} {noun} NaN or infinite coordinates; drop them first (`aegis \
+             subsample`, `pyramid`, `extract` and `info` take --drop-invalid)"
         ));
     }
     if valid.is_empty() {

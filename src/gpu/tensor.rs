@@ -143,7 +143,9 @@ impl Gpu {
                 what: what.to_string(),
                 bytes,
                 limit,
-                remedy: "use fewer points per cloud or a smaller --batch".into(),
+                remedy:
+                    "use fewer points per cloud, or a smaller batch where the command takes --batch"
+                        .into(),
             });
         }
         Ok(())
