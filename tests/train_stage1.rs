@@ -380,5 +380,6 @@ fn augmentation_changes_the_run_and_is_checked_on_resume() {
     resume.epochs = 2;
     resume.resume = true;
     let err = run(&gpu, &resume).unwrap_err().to_string();
-    assert!(err.contains("augment"), "{err}");
+    // Said as on and off, not as the settings' Debug text.
+    assert!(err.contains("augment off (asked: on)"), "{err}");
 }

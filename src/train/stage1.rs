@@ -193,6 +193,11 @@ impl EpochSums {
     }
 }
 
+/// A point cap as a message says it.
+fn cap_text(cap: Option<usize>) -> String {
+    cap.map_or("no point cap".into(), |c| format!("a cap of {c} points"))
+}
+
 /// Where a run starts: weights, optimiser state, position and the epoch generator.
 struct Start {
     weights: Weights,
@@ -213,8 +218,12 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<(
     let mut problems = Vec::new();
     if ck.model.meta.preset != Some(cfg.preset) {
         problems.push(format!(
-            "preset {:?} (asked: {})",
-            ck.model.meta.preset, cfg.preset
+            "preset {} (asked: {})",
+            ck.model
+                .meta
+                .preset
+                .map_or("unnamed".into(), |p| p.to_string()),
+            cfg.preset
         ));
     }
     // (key, asked value, value of a checkpoint written before the key existed)
@@ -236,7 +245,14 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<(
     ] {
         let got = ck.extra.get(key).cloned().or(absent);
         if got.as_ref() != Some(&want) {
-            problems.push(format!("{key} {:?} (asked: {want})", ck.extra.get(key)));
+            // Augmentation settings are kept as their Debug text: say on or off instead.
+            let say = |v: &str| match key {
+                "augment" if v == format!("{:?}", Augmentation::NONE) => "off".to_string(),
+                "augment" => "on".to_string(),
+                _ => v.to_string(),
+            };
+            let had = got.as_deref().map_or("none".into(), say);
+            problems.push(format!("{key} {had} (asked: {})", say(&want)));
         }
     }
     if let (Some(l), Some(m)) = (cfg.limits, ck.model.meta.limits) {
@@ -335,9 +351,10 @@ pub fn resolve_limits(
     match &existing {
         Some(c) if c.max_points == max_points => return Ok(c.limits),
         Some(c) => eprintln!(
-            "the calibration beside the data was made with a cap of {:?} points, this run caps \
-             at {max_points:?}: calibrating anew (the file is kept)",
-            c.max_points
+            "the calibration beside the data was made with {}, this run with {}: \
+             calibrating anew (the file is kept)",
+            cap_text(c.max_points),
+            cap_text(max_points)
         ),
         None => {}
     }
