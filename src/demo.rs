@@ -143,9 +143,39 @@ fn evaluate_weights(gpu: &Gpu, set: &SceneSet, weights: &Path, progress: bool) -
     evaluate(&set.keyframes(), &desc, dim)
 }
 
+/// The two heads the demo trains: (attention, run folder).
+const HEADS: [(bool, &str); 2] = [(true, "aegis"), (false, "aegis-no-attention")];
+
+/// Stage 2 of one head on the demo's data and encoder.
+fn stage2_options(
+    cfg: &DemoConfig,
+    data: &Path,
+    stage1_model: &Path,
+    attention: bool,
+    dir: &str,
+) -> Stage2Options {
+    let mut s2 = Stage2Options::new(data.into(), stage1_model.into(), cfg.out.join(dir));
+    s2.preset = Preset::Tiny;
+    s2.attention = attention;
+    s2.epochs = cfg.stage2_epochs;
+    s2.seed = cfg.seed;
+    s2.validate_initial = false;
+    s2.max_points = Some(cfg.max_points);
+    s2.max_tuples = Some(cfg.stage2_tuples);
+    s2.lr = cfg.stage2_lr;
+    s2.hard_negatives = cfg.hard_negatives;
+    s2.tuple_batch = cfg.tuple_batch;
+    s2.progress = cfg.progress;
+    s2
+}
+
 /// Run the whole demo.
 pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     let t0 = Instant::now();
+    // Stage 2's settings are checked before minutes of data and stage 1 are spent.
+    for (attention, dir) in HEADS {
+        stage2_options(cfg, &cfg.out, &cfg.out, attention, dir).check()?;
+    }
     let val_rooms = cfg.val_rooms.unwrap_or(rooms_share(cfg.rooms, 6));
     let test_rooms = cfg.test_rooms.unwrap_or(rooms_share(cfg.rooms, 3));
     // Stage 2's tuples draw n* from a third room (SPEC.md 5).
@@ -199,20 +229,9 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     // Both heads sit on the same frozen encoder: its taps are computed once for the two runs.
     let mut taps = None;
     let mut runs = Vec::new();
-    for (attention, dir) in [(true, "aegis"), (false, "aegis-no-attention")] {
+    for (attention, dir) in HEADS {
         say(cfg, &format!("stage 2: place recognition head ({dir})"));
-        let mut s2 = Stage2Options::new(data.clone(), stage1_model.clone(), cfg.out.join(dir));
-        s2.preset = Preset::Tiny;
-        s2.attention = attention;
-        s2.epochs = cfg.stage2_epochs;
-        s2.seed = cfg.seed;
-        s2.validate_initial = false;
-        s2.max_points = Some(cfg.max_points);
-        s2.max_tuples = Some(cfg.stage2_tuples);
-        s2.lr = cfg.stage2_lr;
-        s2.hard_negatives = cfg.hard_negatives;
-        s2.tuple_batch = cfg.tuple_batch;
-        s2.progress = cfg.progress;
+        let s2 = stage2_options(cfg, &data, &stage1_model, attention, dir);
         runs.push(stage2::run_sharing_taps(gpu, &s2, &mut taps)?.model);
     }
 

@@ -667,6 +667,22 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Stage-2 settings the demo cannot train with stop it before any data or stage 1.
+#[test]
+fn a_demo_with_bad_stage2_settings_stops_at_once() {
+    let dir = std::env::temp_dir().join(format!("aegis-demo-bad-{}", std::process::id()));
+    for (flag, value) in [("--tuple-batch", "0"), ("--hard-negatives", "9")] {
+        let o = aegis(&["demo", "--out", dir.to_str().unwrap(), flag, value]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(flag), "{flag}: {err}");
+        assert!(
+            !dir.join("data").exists(),
+            "{flag}: the demo wrote data first"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     let out = std::env::temp_dir().join(format!("aegis-cli-demo-{}", std::process::id()));

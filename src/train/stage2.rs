@@ -962,6 +962,36 @@ impl Stage2Options {
     }
 }
 
+impl Stage2Options {
+    /// The settings' own consistency, before any data is read: a batch of at least one tuple,
+    /// a token share in (0, 1], no more mined negatives than a tuple holds, a positive cap.
+    pub fn check(&self) -> Result<()> {
+        if self.tuple_batch == 0 {
+            return Err(Error::Invalid(
+                "stage 2: --tuple-batch must be at least 1".into(),
+            ));
+        }
+        if !(self.token_keep > 0.0 && self.token_keep <= 1.0) {
+            return Err(Error::Invalid(format!(
+                "stage 2: --token-keep must be in (0, 1], got {}",
+                self.token_keep
+            )));
+        }
+        if self.hard_negatives > NEGATIVES {
+            return Err(Error::Invalid(format!(
+                "stage 2: --hard-negatives {} is more than a tuple's {NEGATIVES} negatives",
+                self.hard_negatives
+            )));
+        }
+        if self.max_points == Some(0) {
+            return Err(Error::Invalid(
+                "stage 2: the point cap must be positive".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One epoch's record (also one line of `log.jsonl`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpochLog {
@@ -1516,18 +1546,7 @@ fn resumed_log(run: &RunDir, done: usize) -> Result<Vec<EpochLog>> {
 /// The model configuration of a run: the preset, the head variant and the point cap.
 fn run_config(opts: &Stage2Options) -> Result<ModelConfig> {
     let mut cfg = ModelConfig::new(opts.preset).with_attention(opts.attention);
-    if opts.hard_negatives > NEGATIVES {
-        return Err(Error::Invalid(format!(
-            "stage 2: --hard-negatives {} is more than a tuple's {NEGATIVES} negatives",
-            opts.hard_negatives
-        )));
-    }
     if let Some(cap) = opts.max_points {
-        if cap == 0 {
-            return Err(Error::Invalid(
-                "stage 2: the point cap must be positive".into(),
-            ));
-        }
         cfg.max_points = cap;
     }
     Ok(cfg)
@@ -1546,17 +1565,7 @@ pub fn run_sharing_taps(
     opts: &Stage2Options,
     taps: &mut Option<SplitTaps>,
 ) -> Result<Stage2Report> {
-    if opts.tuple_batch == 0 {
-        return Err(Error::Invalid(
-            "stage 2: --tuple-batch must be at least 1".into(),
-        ));
-    }
-    if !(opts.token_keep > 0.0 && opts.token_keep <= 1.0) {
-        return Err(Error::Invalid(format!(
-            "stage 2: --token-keep must be in (0, 1], got {}",
-            opts.token_keep
-        )));
-    }
+    opts.check()?;
     let run = RunDir::create(&opts.out)?;
     let cfg = run_config(opts)?;
     let init = Weights::load(&opts.init)?;
