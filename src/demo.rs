@@ -187,6 +187,13 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
             cfg.rooms.saturating_sub(val_rooms + test_rooms)
         )));
     }
+    // The demo owns its run folders: a second demo into the same --out trains afresh.
+    for dir in ["stage1", HEADS[0].1, HEADS[1].1] {
+        let run = cfg.out.join(dir);
+        if run.exists() {
+            std::fs::remove_dir_all(&run).map_err(|e| Error::io(&run, e))?;
+        }
+    }
     let data = cfg.out.join("data");
     say(
         cfg,

@@ -542,6 +542,20 @@ fn mismatches_are_all_listed_in_one_error() {
         assert!(msg.contains(needle), "message lacks {needle:?}:\n{msg}");
     }
     assert!(!msg.contains("num_batches_tracked"), "{msg}");
+    // A file of the other preset fails on every tensor: the report names a dozen of each kind
+    // and counts the rest.
+    let paper = dir.join("paper.safetensors");
+    init_weights(&kpfcnn_keys(&ModelConfig::new(Preset::Paper)), 2)
+        .save(&paper)
+        .unwrap();
+    let msg = Weights::load_checked(&paper, &keys)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("more") && msg.len() < 4000,
+        "{} bytes:\n{msg}",
+        msg.len()
+    );
     // Read as a part of a larger file, the extra tensor is no error, and the count says how
     // many of the part's tensors fail.
     let msg = Weights::load_subset(&path, &keys).unwrap_err().to_string();

@@ -132,6 +132,24 @@ fn stage2_writes_its_run_describes_and_resumes() {
         .iter()
         .any(|k| trained_head.get(&k.name).unwrap().data != initial.get(&k.name).unwrap().data);
     assert!(moved, "the head did not change");
+    // A fresh run into the folder of a finished one is refused, the run left as it was.
+    let (model_before, log_before) = (
+        std::fs::read(&report.model).unwrap(),
+        std::fs::read(out.join(LOG_FILE)).unwrap(),
+    );
+    let e = run(&gpu, &options(&data, &init, &out, 3))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("holds a run") && e.contains("--resume"), "{e}");
+    assert_eq!(std::fs::read(&report.model).unwrap(), model_before);
+    assert_eq!(std::fs::read(out.join(LOG_FILE)).unwrap(), log_before);
+    // A stage-1 model has no head to describe with.
+    let stage1 = Weights::load(&fixture_encoder()).unwrap();
+    let e = Embedder::new(&gpu, &stage1, None, None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("no place-recognition head"), "{e}");
     let log = std::fs::read_to_string(out.join(LOG_FILE)).unwrap();
     assert_eq!(log.lines().count(), 4);
     for l in log.lines() {

@@ -28,6 +28,8 @@ const META_PRESET: &str = "aegis.preset";
 const META_ATTENTION: &str = "aegis.attention";
 const META_SEED: &str = "aegis.seed";
 const META_LIMITS: &str = "aegis.limits";
+/// Tensors a mismatch report names per kind (missing, extra, wrong shape) before it counts.
+const LISTED: usize = 12;
 
 /// One float tensor: shape in PyTorch `size()` order and row-major values.
 #[derive(Clone, Debug, PartialEq)]
@@ -287,7 +289,13 @@ impl Weights {
             ("wrong shape", wrong, "; "),
         ] {
             if !list.is_empty() {
-                msg.push_str(&format!("\n  {what} ({}): {}", list.len(), list.join(sep)));
+                // A file of another preset fails on every tensor: name the first few.
+                let shown = list[..list.len().min(LISTED)].join(sep);
+                let more = match list.len().saturating_sub(LISTED) {
+                    0 => String::new(),
+                    n => format!("{sep}and {n} more"),
+                };
+                msg.push_str(&format!("\n  {what} ({}): {shown}{more}", list.len()));
             }
         }
         msg

@@ -37,6 +37,26 @@ impl RunDir {
         Ok(RunDir { root })
     }
 
+    /// [`RunDir::create`] for a run that starts afresh unless `resume`: a fresh run into a
+    /// folder that already holds a model or a checkpoint is refused, so an earlier run is
+    /// never replaced (nor its log emptied) by accident.
+    pub fn start(root: impl AsRef<Path>, resume: bool) -> Result<RunDir> {
+        let run = RunDir::create(root)?;
+        if !resume {
+            for held in [run.model_path(), run.checkpoint_path()] {
+                if held.exists() {
+                    return Err(Error::Invalid(format!(
+                        "{} holds a run (its {}): pass --resume to continue it, or choose \
+                         another --out (or remove that folder to start again)",
+                        run.root.display(),
+                        held.file_name().and_then(|n| n.to_str()).unwrap_or("files")
+                    )));
+                }
+            }
+        }
+        Ok(run)
+    }
+
     /// The folder.
     pub fn path(&self) -> &Path {
         &self.root

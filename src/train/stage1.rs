@@ -510,7 +510,7 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         ));
     }
     let val = Dataset::open(&cfg.data, Split::Val)?;
-    let run_dir = RunDir::create(&cfg.out)?;
+    let run_dir = RunDir::start(&cfg.out, cfg.resume)?;
     let mut st = start(&run_dir, &model_cfg, cfg)?;
     let limits = resolve_limits(
         gpu,

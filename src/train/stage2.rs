@@ -733,6 +733,13 @@ impl Embedder {
             })?;
         }
         let head = Head::new(&cfg)?;
+        if !head.keys().iter().any(|k| weights.get(&k.name).is_some()) {
+            return Err(Error::Invalid(
+                "the weights hold no place-recognition head (a stage-1 model, or an encoder \
+                 alone): train one with aegis train --stage 2 --init on them"
+                    .into(),
+            ));
+        }
         weights.check(Path::new("the weights"), &head.keys(), true)?;
         Ok(Embedder {
             encoder: Kpfcnn::new(gpu, &cfg, weights)?,
@@ -1566,7 +1573,7 @@ pub fn run_sharing_taps(
     taps: &mut Option<SplitTaps>,
 ) -> Result<Stage2Report> {
     opts.check()?;
-    let run = RunDir::create(&opts.out)?;
+    let run = RunDir::start(&opts.out, opts.resume)?;
     let cfg = run_config(opts)?;
     let init = Weights::load(&opts.init)?;
     let dataset = ScanNetPR::open(&opts.data)?;
