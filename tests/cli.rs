@@ -622,6 +622,84 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A fresh folder for an extract test, named after `tag`, holding `tiny` weights as `aegis init`
+/// writes them (no neighbour limits); the caller removes it.
+fn extract_dir(tag: &str) -> (std::path::PathBuf, String) {
+    let dir = std::env::temp_dir().join(format!("aegis-extract-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let w = dir.join("w.safetensors");
+    aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    (dir, w.to_str().unwrap().to_string())
+}
+
+/// Keyframe `fid` of the ScanNetPR fixture (zero-mean).
+fn frame(fid: u32) -> String {
+    fixture(&format!(
+        "redwood-scannetpr/scans/scene9000_00/input_pcd_0mean/scene9000_00_{fid}_sub.ply"
+    ))
+}
+
+/// `aegis extract --weights w --input inputs... --out out extra...`.
+fn extract(w: &str, inputs: &[&str], out: &std::path::Path, extra: &[&str]) -> (bool, String) {
+    let mut a = vec!["extract", "--weights", w, "--input"];
+    a.extend_from_slice(inputs);
+    a.extend_from_slice(&["--out", out.to_str().unwrap()]);
+    a.extend_from_slice(extra);
+    let o = aegis(&a);
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// The rows of a written `.npy` and the ids beside it (`<out>.ids.txt`), which must agree.
+fn extracted(out: &std::path::Path) -> Vec<String> {
+    let ([rows, _], _) = aegis::data::npy::read_npy_f32(out).unwrap();
+    let ids = aegis::data::npy::read_ids(&out.with_extension("ids.txt")).unwrap();
+    assert_eq!(ids.len(), rows, "{}: rows and ids", out.display());
+    ids
+}
+
+#[test]
+fn extract_says_truly_whether_clouds_go_in_batches() {
+    let (dir, w) = extract_dir("onebyone");
+    // Finite but kilometres wide: its level-0 grid has too many cells, so the device fails it.
+    let huge = dir.join("huge.ply");
+    std::fs::write(
+        &huge,
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
+         property float z\nend_header\n0 0 0\n1e9 0 0\n0 1e9 1e9\n",
+    )
+    .unwrap();
+    let inputs = [frame(0), huge.to_str().unwrap().to_string(), frame(15)];
+    let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+    let out = dir.join("o.npy");
+    // No limits: one at a time, so no batch fails and nothing is described twice.
+    let (ok, err) = extract(&w, &inputs, &out, &["--batch", "8"]);
+    assert!(!ok, "{err}");
+    assert!(err.contains("one at a time"), "{err}");
+    assert!(!err.contains("a batch of"), "{err}");
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with("skipped ") && l.contains("huge.ply")),
+        "{err}"
+    );
+    assert_eq!(extracted(&out), ["scene9000_00/0", "scene9000_00/15"]);
+    // With limits the batch is real, and so is its retry cloud by cloud.
+    let (ok, err) = extract(
+        &w,
+        &inputs,
+        &out,
+        &["--batch", "3", "--limits", "20,30,60,60,30"],
+    );
+    assert!(!ok, "{err}");
+    assert!(!err.contains("one at a time"), "{err}");
+    assert!(err.contains("a batch of 3 clouds failed"), "{err}");
+    assert_eq!(extracted(&out), ["scene9000_00/0", "scene9000_00/15"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     let out = std::env::temp_dir().join(format!("aegis-cli-demo-{}", std::process::id()));

@@ -156,12 +156,20 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     )
     .with_context(|| format!("loading {}", args.weights.display()))?;
     let dim = model.config().descriptor_dim;
-    if model.limits().is_none() && args.batch > 1 {
-        eprintln!(
-            "note: the weights carry no neighbour limits, so clouds are described one at a \
-             time; pass --limits (see aegis calibrate) to batch them"
-        );
-    }
+    // Without limits the model describes the clouds of a batch one by one anyway
+    // (`Embedder::describe_batch`), so a batch would only tie them together: one bad cloud
+    // would fail the rest and have them described again.
+    let batch = if model.limits().is_none() {
+        if args.batch > 1 {
+            eprintln!(
+                "note: the weights carry no neighbour limits, so clouds are described one at a \
+                 time; pass --limits (see aegis calibrate) to batch them"
+            );
+        }
+        1
+    } else {
+        args.batch as usize
+    };
     let opts = ReadOptions {
         drop_invalid: args.drop_invalid,
     };
@@ -182,7 +190,6 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             }
         }
     });
-    let batch = args.batch as usize;
     let mut got = Collected::default();
     let (mut paths, mut clouds) = (Vec::with_capacity(batch), Vec::with_capacity(batch));
     let mut rx = rx.into_iter().peekable();
