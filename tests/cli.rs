@@ -662,6 +662,32 @@ fn extracted(out: &std::path::Path) -> Vec<String> {
 }
 
 #[test]
+fn extract_that_describes_nothing_leaves_the_old_outputs_alone() {
+    let (dir, w) = extract_dir("keep");
+    let out = dir.join("keep.npy");
+    let (ok, err) = extract(&w, &[&frame(0)], &out, &[]);
+    assert!(ok, "{err}");
+    let before = (
+        std::fs::read(&out).unwrap(),
+        std::fs::read(out.with_extension("ids.txt")).unwrap(),
+    );
+    for extra in [&[][..], &["--keep-going"][..]] {
+        let (ok, err) = extract(&w, &[&fixture("broken_zero_points.ply")], &out, extra);
+        assert!(!ok, "nothing described is a failure, {extra:?}: {err}");
+        assert!(
+            err.contains("no cloud was described") && err.contains("nothing was written"),
+            "{err}"
+        );
+        let after = (
+            std::fs::read(&out).unwrap(),
+            std::fs::read(out.with_extension("ids.txt")).unwrap(),
+        );
+        assert!(after == before, "a failed run replaced keep.npy or its ids");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn extract_says_truly_whether_clouds_go_in_batches() {
     let (dir, w) = extract_dir("onebyone");
     // Finite but kilometres wide: its level-0 grid has too many cells, so the device fails it.

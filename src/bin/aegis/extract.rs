@@ -7,7 +7,8 @@
 //! `--batch` and any `--shard I/N` (a disjoint part, for job arrays) give the same bits. A file
 //! that cannot be read is reported and never enters a batch; a batch that fails on the device
 //! is described again cloud by cloud, so only the cloud at fault is lost. Skipped files are
-//! listed at the end and the run exits non-zero unless `--keep-going`.
+//! listed at the end and the run exits non-zero unless `--keep-going`. A run that described no
+//! cloud writes nothing.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -143,6 +144,17 @@ fn rate(bar: &indicatif::ProgressBar, start: Instant) {
     ));
 }
 
+/// The closing list of skipped inputs (nothing when none was).
+fn list_skipped(failed: &[PathBuf]) {
+    if failed.is_empty() {
+        return;
+    }
+    eprintln!("{} input(s) skipped:", failed.len());
+    for f in failed {
+        eprintln!("  {}", f.display());
+    }
+}
+
 /// Runs `aegis extract`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let gpu = args.adapter.open()?;
@@ -220,11 +232,20 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         ids,
         failed,
     } = got;
-    write_npy_f32(&args.out, ids.len(), dim, &values)?;
     let ids_path = args
         .ids
         .clone()
         .unwrap_or_else(|| args.out.with_extension("ids.txt"));
+    if ids.is_empty() {
+        list_skipped(&failed);
+        anyhow::bail!(
+            "no cloud was described (every input was skipped, listed above): nothing was \
+             written, {} and {} are as they were",
+            args.out.display(),
+            ids_path.display()
+        );
+    }
+    write_npy_f32(&args.out, ids.len(), dim, &values)?;
     write_ids(&ids_path, &ids)?;
     eprintln!(
         "{} descriptors of {dim} values in {:.1} s: {} and {}",
@@ -233,14 +254,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         args.out.display(),
         ids_path.display()
     );
-    if failed.is_empty() {
-        return Ok(ExitCode::SUCCESS);
-    }
-    eprintln!("{} input(s) skipped:", failed.len());
-    for f in &failed {
-        eprintln!("  {}", f.display());
-    }
-    Ok(if args.keep_going {
+    list_skipped(&failed);
+    Ok(if failed.is_empty() || args.keep_going {
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
