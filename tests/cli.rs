@@ -688,6 +688,31 @@ fn extract_that_describes_nothing_leaves_the_old_outputs_alone() {
 }
 
 #[test]
+fn extract_skips_a_cloud_whose_descriptor_is_not_finite() {
+    let (dir, w) = extract_dir("nan");
+    let mut weights = aegis::model::Weights::load(std::path::Path::new(&w)).unwrap();
+    let bias = weights
+        .get_mut("vlad_layer.FC_2.bias")
+        .expect("the tiny head has vlad_layer.FC_2.bias");
+    bias.data.fill(f32::NAN);
+    let nan = dir.join("nan.safetensors");
+    weights.save(&nan).unwrap();
+    let out = dir.join("o.npy");
+    let (ok, err) = extract(nan.to_str().unwrap(), &[&frame(0), &frame(15)], &out, &[]);
+    assert!(!ok, "{err}");
+    let skipped: Vec<&str> = err.lines().filter(|l| l.starts_with("skipped ")).collect();
+    assert_eq!(skipped.len(), 2, "{err}");
+    for line in skipped {
+        assert!(
+            line.contains("not finite") && line.contains("diverged"),
+            "{line}"
+        );
+    }
+    assert!(!out.exists(), "a NaN descriptor was written");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn extract_says_truly_whether_clouds_go_in_batches() {
     let (dir, w) = extract_dir("onebyone");
     // Finite but kilometres wide: its level-0 grid has too many cells, so the device fails it.

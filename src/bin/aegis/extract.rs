@@ -6,9 +6,9 @@
 //! ([`Embedder::describe_batch`]); a cloud's descriptor does not depend on its batch, so any
 //! `--batch` and any `--shard I/N` (a disjoint part, for job arrays) give the same bits. A file
 //! that cannot be read is reported and never enters a batch; a batch that fails on the device
-//! is described again cloud by cloud, so only the cloud at fault is lost. Skipped files are
-//! listed at the end and the run exits non-zero unless `--keep-going`. A run that described no
-//! cloud writes nothing.
+//! is described again cloud by cloud, so only the cloud at fault is lost, and a descriptor that
+//! is not finite is not written. Skipped files are listed at the end and the run exits non-zero
+//! unless `--keep-going`. A run that described no cloud writes nothing.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -100,7 +100,8 @@ impl Collected {
     }
 
     /// Describe one batch and keep its rows. When the batch fails as a whole, each cloud is
-    /// described alone (same bits), so one bad cloud does not take its batch-mates down.
+    /// described alone (same bits), so one bad cloud does not take its batch-mates down. A
+    /// descriptor with a NaN or an infinity is the cloud's failure, not a row.
     fn describe(
         &mut self,
         gpu: &aegis::Gpu,
@@ -111,8 +112,14 @@ impl Collected {
         match model.describe_batch(gpu, clouds) {
             Ok(descriptors) => {
                 for (path, d) in paths.iter().zip(descriptors) {
-                    self.values.extend(d);
-                    self.ids.push(cloud_id(path));
+                    if d.iter().all(|x| x.is_finite()) {
+                        self.values.extend(d);
+                        self.ids.push(cloud_id(path));
+                    } else {
+                        let why = "its descriptor is not finite (NaN or infinite values): \
+                                   the weights may have diverged";
+                        self.skip(bar, path, &why);
+                    }
                 }
             }
             Err(e) if clouds.len() > 1 => {
