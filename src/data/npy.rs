@@ -12,6 +12,12 @@ const MAGIC: &[u8] = b"\x93NUMPY";
 
 /// Writes `data` (`rows * cols` values, row-major) as a `[rows, cols]` float32 `.npy` file.
 pub fn write_npy_f32(path: &Path, rows: usize, cols: usize, data: &[f32]) -> Result<()> {
+    stage_npy_f32(path, rows, cols, data)?.commit()
+}
+
+/// [`write_npy_f32`] up to the rename: the file is written in full beside `path` and put in
+/// place by [`Staged::commit`].
+pub fn stage_npy_f32(path: &Path, rows: usize, cols: usize, data: &[f32]) -> Result<Staged> {
     if rows * cols != data.len() {
         return Err(Error::Invalid(format!(
             "write_npy_f32 {}: shape [{rows}, {cols}] needs {} values, got {}",
@@ -34,7 +40,7 @@ pub fn write_npy_f32(path: &Path, rows: usize, cols: usize, data: &[f32]) -> Res
     for v in data {
         bytes.extend_from_slice(&v.to_le_bytes());
     }
-    write_atomic(path, &bytes)
+    stage(path, &bytes)
 }
 
 /// Reads a 2-D float32 `.npy` file: `([rows, cols], values in row-major order)`.
@@ -124,17 +130,29 @@ fn parse_shape(header: &str) -> Option<Vec<usize>> {
 
 /// Writes one id per line (for example `scene0707_00/15`), atomically.
 pub fn write_ids(path: &Path, ids: &[String]) -> Result<()> {
+    stage_ids(path, ids)?.commit()
+}
+
+/// [`write_ids`] up to the rename: the file is written in full beside `path` and put in place
+/// by [`Staged::commit`].
+pub fn stage_ids(path: &Path, ids: &[String]) -> Result<Staged> {
     let mut text = String::with_capacity(ids.len() * 16);
     for id in ids {
-        if id.contains('\n') || id.is_empty() {
-            return Err(Error::Invalid(format!(
-                "id {id:?} is empty or has a newline"
-            )));
-        }
+        check_id(id)?;
         text.push_str(id);
         text.push('\n');
     }
-    write_atomic(path, text.as_bytes())
+    stage(path, text.as_bytes())
+}
+
+/// Whether `id` can be one line of an ids file: not empty and without a newline.
+pub fn check_id(id: &str) -> Result<()> {
+    if id.contains('\n') || id.is_empty() {
+        return Err(Error::Invalid(format!(
+            "id {id:?} is empty or has a newline"
+        )));
+    }
+    Ok(())
 }
 
 /// Reads one id per line; surrounding whitespace is trimmed and blank lines are skipped.
@@ -150,17 +168,52 @@ pub fn read_ids(path: &Path) -> Result<Vec<String>> {
 
 /// Writes `bytes` to a temporary file beside `path`, syncs it, and renames it over `path`.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = temp_path(path);
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
+    stage(path, bytes)?.commit()
+}
+
+/// A file written in full (and synced) beside its final name but not yet renamed over it.
+/// Files that belong together (descriptors and their ids) are all staged first and committed
+/// only when every one was written, so a failed write leaves the old files as they were.
+#[must_use = "a staged file is removed unless it is committed"]
+pub struct Staged {
+    tmp: PathBuf,
+    path: PathBuf,
+    committed: bool,
+}
+
+impl Staged {
+    /// Renames the staged file over its final name.
+    pub fn commit(mut self) -> Result<()> {
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        self.committed = true;
+        Ok(())
+    }
+}
+
+impl Drop for Staged {
+    /// An uncommitted file is removed: the final name never sees it.
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// Writes `bytes` to a temporary file beside `path` and syncs it; [`Staged::commit`] puts it in
+/// place.
+pub fn stage(path: &Path, bytes: &[u8]) -> Result<Staged> {
+    let staged = Staged {
+        tmp: temp_path(path),
+        path: path.to_path_buf(),
+        committed: false,
+    };
+    let written = (|| {
+        let mut f = std::fs::File::create(&staged.tmp)?;
         f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
+        f.sync_all()
     })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
+    written.map_err(|e| Error::io(path, e))?;
+    Ok(staged)
 }
 
 /// `path` with `.<pid>.tmp` appended (same folder, so the rename stays on one file system).
