@@ -688,6 +688,58 @@ fn extract_that_describes_nothing_leaves_the_old_outputs_alone() {
 }
 
 #[test]
+fn extract_checks_outputs_and_ids_before_describing_any_cloud() {
+    let (dir, w) = extract_dir("paths");
+    // An id with a newline cannot be a line of the ids file: that input is skipped like a bad
+    // file, and the others' rows and ids are written.
+    let odd = dir.join("two\nlines.ply");
+    std::fs::copy(frame(0), &odd).unwrap();
+    let out = dir.join("odd.npy");
+    let (ok, err) = extract(&w, &[&frame(15), odd.to_str().unwrap()], &out, &[]);
+    assert!(!ok && err.contains("has a newline"), "{err}");
+    assert_eq!(extracted(&out), ["scene9000_00/15"]);
+    let (ok, err) = extract(
+        &w,
+        &[&frame(15), odd.to_str().unwrap()],
+        &out,
+        &["--keep-going"],
+    );
+    assert!(ok, "{err}");
+    // An output that cannot be written fails at once: no input is read (the broken one would
+    // be reported) and nothing is written.
+    let inputs = [frame(0), fixture("broken_truncated_binary.ply")];
+    let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+    let nodir = dir.join("nodir");
+    let ok_out = dir.join("o.npy");
+    let ids = nodir.join("x.txt");
+    for (out, extra) in [
+        (&ok_out, vec!["--ids", ids.to_str().unwrap()]),
+        (&nodir.join("o.npy"), vec![]),
+    ] {
+        let (ok, err) = extract(&w, &inputs, out, &extra);
+        assert!(!ok, "{err}");
+        assert!(
+            err.contains("nodir") && err.contains("does not exist"),
+            "{err}"
+        );
+        assert!(!err.contains("skipped"), "an input was read first: {err}");
+        assert!(!ok_out.exists());
+    }
+    // The ids over the descriptors: a usage error, whichever way the path is spelt.
+    let same = dir.join("same.npy");
+    let mut a = vec!["extract", "--weights", &w, "--input", &inputs[0]];
+    a.extend_from_slice(&["--out", same.to_str().unwrap(), "--ids"]);
+    let spelt = dir.join(".").join("same.npy");
+    a.push(spelt.to_str().unwrap());
+    let o = aegis(&a);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("--ids") && err.contains("--out"), "{err}");
+    assert!(!same.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn extract_skips_a_cloud_whose_descriptor_is_not_finite() {
     let (dir, w) = extract_dir("nan");
     let mut weights = aegis::model::Weights::load(std::path::Path::new(&w)).unwrap();

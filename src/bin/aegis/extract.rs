@@ -8,13 +8,17 @@
 //! that cannot be read is reported and never enters a batch; a batch that fails on the device
 //! is described again cloud by cloud, so only the cloud at fault is lost, and a descriptor that
 //! is not finite is not written. Skipped files are listed at the end and the run exits non-zero
-//! unless `--keep-going`. A run that described no cloud writes nothing.
+//! unless `--keep-going`.
+//!
+//! Nothing is lost to a late failure: both output paths and every input's id are checked before
+//! the first cloud is described, the `.npy` and the ids are written to temporary files and
+//! renamed only when both were written, and a run that described no cloud writes nothing.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use aegis::data::npy::{write_ids, write_npy_f32};
+use aegis::data::npy::{check_id, stage_ids, stage_npy_f32};
 use aegis::data::ply::{read_ply, ReadOptions};
 use aegis::data::scannetpr::parse_frame_id;
 use aegis::data::Cloud;
@@ -151,6 +155,52 @@ fn rate(bar: &indicatif::ProgressBar, start: Instant) {
     ));
 }
 
+/// `path` as an absolute path with its folder resolved (`a.npy`, `./a.npy` and `dir/../a.npy`
+/// are one file), for telling whether two outputs are the same file.
+fn resolved(path: &Path) -> PathBuf {
+    let folder = output_folder(path);
+    let folder = folder
+        .canonicalize()
+        .unwrap_or_else(|_| folder.to_path_buf());
+    folder.join(path.file_name().unwrap_or_default())
+}
+
+/// The folder an output goes in (`.` for a bare file name).
+fn output_folder(path: &Path) -> &Path {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    }
+}
+
+/// Checks that `path` (the output of `flag`) can be written, before any cloud is described:
+/// it names a file, its folder exists, and a file can be created there.
+fn check_output(path: &Path, flag: &str) -> anyhow::Result<()> {
+    let folder = output_folder(path);
+    if path.file_name().is_none() || path.is_dir() {
+        anyhow::bail!("{flag} {}: is a folder, not a file name", path.display());
+    }
+    if !folder.is_dir() {
+        anyhow::bail!(
+            "{flag} {}: the folder {} does not exist; create it first",
+            path.display(),
+            folder.display()
+        );
+    }
+    let mut probe = path.file_name().unwrap_or_default().to_os_string();
+    probe.push(format!(".{}.probe", std::process::id()));
+    let probe = path.with_file_name(probe);
+    std::fs::File::create(&probe).with_context(|| {
+        format!(
+            "{flag} {}: cannot write in {}",
+            path.display(),
+            folder.display()
+        )
+    })?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
 /// The closing list of skipped inputs (nothing when none was).
 fn list_skipped(failed: &[PathBuf]) {
     if failed.is_empty() {
@@ -164,6 +214,21 @@ fn list_skipped(failed: &[PathBuf]) {
 
 /// Runs `aegis extract`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
+    let ids_path = args
+        .ids
+        .clone()
+        .unwrap_or_else(|| args.out.with_extension("ids.txt"));
+    if resolved(&ids_path) == resolved(&args.out) {
+        eprintln!(
+            "error: --ids {} is the --out file: the ids would overwrite the descriptors; give \
+             them another name (or leave --ids out for {})",
+            ids_path.display(),
+            args.out.with_extension("ids.txt").display()
+        );
+        return Ok(ExitCode::from(2));
+    }
+    check_output(&args.out, "--out")?;
+    check_output(&ids_path, "--ids")?;
     let gpu = args.adapter.open()?;
     let weights = Weights::load(&args.weights)
         .with_context(|| format!("reading the weights {}", args.weights.display()))?;
@@ -197,19 +262,31 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         inputs = s.of(&inputs);
     }
     let bar = indicatif::ProgressBar::new(inputs.len() as u64);
+    let mut got = Collected::default();
+    // An id that cannot be one line of the ids file is the input's failure, found now rather
+    // than after every cloud was described.
+    let inputs: Vec<PathBuf> = inputs
+        .into_iter()
+        .filter(|p| match check_id(&cloud_id(p)) {
+            Ok(()) => true,
+            Err(e) => {
+                let why = format!("{e}, so it cannot be a line of {}", ids_path.display());
+                got.skip(&bar, p, &why);
+                false
+            }
+        })
+        .collect();
     let start = Instant::now();
     // Parse PLYs on a reader thread while the device works; the bounded queue caps memory.
     let (tx, rx) = std::sync::mpsc::sync_channel(args.read_ahead.max(1));
-    let to_read = inputs.clone();
     let reader = std::thread::spawn(move || {
-        for p in to_read {
+        for p in inputs {
             let cloud = read_ply(&p, &opts);
             if tx.send((p, cloud)).is_err() {
                 break;
             }
         }
     });
-    let mut got = Collected::default();
     let (mut paths, mut clouds) = (Vec::with_capacity(batch), Vec::with_capacity(batch));
     let mut rx = rx.into_iter().peekable();
     while let Some((path, cloud)) = rx.next() {
@@ -239,10 +316,6 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         ids,
         failed,
     } = got;
-    let ids_path = args
-        .ids
-        .clone()
-        .unwrap_or_else(|| args.out.with_extension("ids.txt"));
     if ids.is_empty() {
         list_skipped(&failed);
         anyhow::bail!(
@@ -252,8 +325,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             ids_path.display()
         );
     }
-    write_npy_f32(&args.out, ids.len(), dim, &values)?;
-    write_ids(&ids_path, &ids)?;
+    // Both files in full before either is renamed into place, so a failed write (a full disk)
+    // leaves the old pair as it was rather than new descriptors beside old ids or none.
+    let npy = stage_npy_f32(&args.out, ids.len(), dim, &values)?;
+    let id_file = stage_ids(&ids_path, &ids)?;
+    npy.commit()?;
+    id_file.commit()?;
     eprintln!(
         "{} descriptors of {dim} values in {:.1} s: {} and {}",
         ids.len(),
