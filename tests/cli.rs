@@ -740,6 +740,44 @@ fn extract_checks_outputs_and_ids_before_describing_any_cloud() {
 }
 
 #[test]
+fn extract_names_the_inputs_that_hold_no_cloud() {
+    let (dir, w) = extract_dir("empty");
+    let empty = dir.join("emptydir");
+    std::fs::create_dir_all(&empty).unwrap();
+    // A ScanNetPR root without its scans/ folder.
+    let root = dir.join("scannetpr");
+    std::fs::create_dir_all(root.join("views")).unwrap();
+    std::fs::write(root.join("views/train.txt"), "scene9000_00\n").unwrap();
+    let out = dir.join("o.npy");
+    for input in [&empty, &root] {
+        let (ok, err) = extract(&w, &[input.to_str().unwrap()], &out, &[]);
+        assert!(!ok, "{err}");
+        assert!(
+            err.contains(input.to_str().unwrap()) && err.contains("no .ply file"),
+            "{err}"
+        );
+        assert!(!out.exists());
+    }
+    // Beside a cloud, a folder without one is a skipped input.
+    let (ok, err) = extract(&w, &[&frame(0), empty.to_str().unwrap()], &out, &[]);
+    assert!(!ok, "{err}");
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("skipped "))
+        .unwrap_or_else(|| panic!("no skipped line in {err}"));
+    assert!(line.contains("emptydir"), "{line}");
+    assert_eq!(extracted(&out), ["scene9000_00/0"]);
+    let (ok, err) = extract(
+        &w,
+        &[&frame(0), empty.to_str().unwrap()],
+        &out,
+        &["--keep-going"],
+    );
+    assert!(ok, "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn extract_skips_a_cloud_whose_descriptor_is_not_finite() {
     let (dir, w) = extract_dir("nan");
     let mut weights = aegis::model::Weights::load(std::path::Path::new(&w)).unwrap();

@@ -7,8 +7,8 @@
 //! `--batch` and any `--shard I/N` (a disjoint part, for job arrays) give the same bits. A file
 //! that cannot be read is reported and never enters a batch; a batch that fails on the device
 //! is described again cloud by cloud, so only the cloud at fault is lost, and a descriptor that
-//! is not finite is not written. Skipped files are listed at the end and the run exits non-zero
-//! unless `--keep-going`.
+//! is not finite is not written. Skipped files (and folders that hold no cloud) are listed at the
+//! end and the run exits non-zero unless `--keep-going`.
 //!
 //! Nothing is lost to a late failure: both output paths and every input's id are checked before
 //! the first cloud is described, the `.npy` and the ids are written to temporary files and
@@ -201,6 +201,39 @@ fn check_output(path: &Path, flag: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The clouds of `args.input` (this shard's), and the inputs that held none.
+fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
+    let (mut inputs, mut empty) = (Vec::new(), Vec::new());
+    for p in &args.input {
+        let found = aegis::data::inputs::expand(std::slice::from_ref(p))?;
+        if found.is_empty() {
+            empty.push(p.clone());
+        }
+        inputs.extend(found);
+    }
+    if inputs.is_empty() {
+        let names: Vec<String> = empty.iter().map(|p| p.display().to_string()).collect();
+        anyhow::bail!(
+            "no cloud to describe: {} held no .ply file (a ScanNetPR root holds them under \
+             scans/); nothing was written",
+            names.join(", ")
+        );
+    }
+    if let Some(s) = args.shard {
+        let n = inputs.len();
+        inputs = s.of(&inputs);
+        if inputs.is_empty() {
+            anyhow::bail!(
+                "--shard {}/{} holds no cloud: there are only {n}, so use at most {n} shards; \
+                 nothing was written",
+                s.index,
+                s.count
+            );
+        }
+    }
+    Ok((inputs, empty))
+}
+
 /// The closing list of skipped inputs (nothing when none was).
 fn list_skipped(failed: &[PathBuf]) {
     if failed.is_empty() {
@@ -229,6 +262,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     }
     check_output(&args.out, "--out")?;
     check_output(&ids_path, "--ids")?;
+    let (inputs, empty) = list_inputs(args)?;
     let gpu = args.adapter.open()?;
     let weights = Weights::load(&args.weights)
         .with_context(|| format!("reading the weights {}", args.weights.display()))?;
@@ -257,12 +291,15 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let opts = ReadOptions {
         drop_invalid: args.drop_invalid,
     };
-    let mut inputs = aegis::data::inputs::expand(&args.input)?;
-    if let Some(s) = args.shard {
-        inputs = s.of(&inputs);
-    }
-    let bar = indicatif::ProgressBar::new(inputs.len() as u64);
+    let bar = indicatif::ProgressBar::new((empty.len() + inputs.len()) as u64);
     let mut got = Collected::default();
+    for p in &empty {
+        got.skip(
+            &bar,
+            p,
+            &"the folder holds no .ply file (a ScanNetPR root holds them under scans/)",
+        );
+    }
     // An id that cannot be one line of the ids file is the input's failure, found now rather
     // than after every cloud was described.
     let inputs: Vec<PathBuf> = inputs
