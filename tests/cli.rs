@@ -683,6 +683,225 @@ fn a_demo_with_bad_stage2_settings_stops_at_once() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A fresh folder for an extract test, named after `tag`, holding `tiny` weights as `aegis init`
+/// writes them (no neighbour limits); the caller removes it.
+fn extract_dir(tag: &str) -> (std::path::PathBuf, String) {
+    let dir = std::env::temp_dir().join(format!("aegis-extract-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let w = dir.join("w.safetensors");
+    aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    (dir, w.to_str().unwrap().to_string())
+}
+
+/// Keyframe `fid` of the ScanNetPR fixture (zero-mean).
+fn frame(fid: u32) -> String {
+    fixture(&format!(
+        "redwood-scannetpr/scans/scene9000_00/input_pcd_0mean/scene9000_00_{fid}_sub.ply"
+    ))
+}
+
+/// `aegis extract --weights w --input inputs... --out out extra...`.
+fn extract(w: &str, inputs: &[&str], out: &std::path::Path, extra: &[&str]) -> (bool, String) {
+    let mut a = vec!["extract", "--weights", w, "--input"];
+    a.extend_from_slice(inputs);
+    a.extend_from_slice(&["--out", out.to_str().unwrap()]);
+    a.extend_from_slice(extra);
+    let o = aegis(&a);
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// The rows of a written `.npy` and the ids beside it (`<out>.ids.txt`), which must agree.
+fn extracted(out: &std::path::Path) -> Vec<String> {
+    let ([rows, _], _) = aegis::data::npy::read_npy_f32(out).unwrap();
+    let ids = aegis::data::npy::read_ids(&out.with_extension("ids.txt")).unwrap();
+    assert_eq!(ids.len(), rows, "{}: rows and ids", out.display());
+    ids
+}
+
+#[test]
+fn extract_that_describes_nothing_leaves_the_old_outputs_alone() {
+    let (dir, w) = extract_dir("keep");
+    let out = dir.join("keep.npy");
+    let (ok, err) = extract(&w, &[&frame(0)], &out, &[]);
+    assert!(ok, "{err}");
+    let before = (
+        std::fs::read(&out).unwrap(),
+        std::fs::read(out.with_extension("ids.txt")).unwrap(),
+    );
+    for extra in [&[][..], &["--keep-going"][..]] {
+        let (ok, err) = extract(&w, &[&fixture("broken_zero_points.ply")], &out, extra);
+        assert!(!ok, "nothing described is a failure, {extra:?}: {err}");
+        assert!(
+            err.contains("no cloud was described") && err.contains("nothing was written"),
+            "{err}"
+        );
+        let after = (
+            std::fs::read(&out).unwrap(),
+            std::fs::read(out.with_extension("ids.txt")).unwrap(),
+        );
+        assert!(after == before, "a failed run replaced keep.npy or its ids");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn extract_checks_outputs_and_ids_before_describing_any_cloud() {
+    let (dir, w) = extract_dir("paths");
+    // An id with a newline cannot be a line of the ids file: that input is skipped like a bad
+    // file, and the others' rows and ids are written.
+    let odd = dir.join("two\nlines.ply");
+    std::fs::copy(frame(0), &odd).unwrap();
+    let out = dir.join("odd.npy");
+    let (ok, err) = extract(&w, &[&frame(15), odd.to_str().unwrap()], &out, &[]);
+    assert!(!ok && err.contains("has a newline"), "{err}");
+    assert_eq!(extracted(&out), ["scene9000_00/15"]);
+    let (ok, err) = extract(
+        &w,
+        &[&frame(15), odd.to_str().unwrap()],
+        &out,
+        &["--keep-going"],
+    );
+    assert!(ok, "{err}");
+    // An output that cannot be written fails at once: no input is read (the broken one would
+    // be reported) and nothing is written.
+    let inputs = [frame(0), fixture("broken_truncated_binary.ply")];
+    let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+    let nodir = dir.join("nodir");
+    let ok_out = dir.join("o.npy");
+    let ids = nodir.join("x.txt");
+    for (out, extra) in [
+        (&ok_out, vec!["--ids", ids.to_str().unwrap()]),
+        (&nodir.join("o.npy"), vec![]),
+    ] {
+        let (ok, err) = extract(&w, &inputs, out, &extra);
+        assert!(!ok, "{err}");
+        assert!(
+            err.contains("nodir") && err.contains("does not exist"),
+            "{err}"
+        );
+        assert!(!err.contains("skipped"), "an input was read first: {err}");
+        assert!(!ok_out.exists());
+    }
+    // The ids over the descriptors: a usage error, whichever way the path is spelt.
+    let same = dir.join("same.npy");
+    let mut a = vec!["extract", "--weights", &w, "--input", &inputs[0]];
+    a.extend_from_slice(&["--out", same.to_str().unwrap(), "--ids"]);
+    let spelt = dir.join(".").join("same.npy");
+    a.push(spelt.to_str().unwrap());
+    let o = aegis(&a);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("--ids") && err.contains("--out"), "{err}");
+    assert!(!same.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn extract_names_the_inputs_that_hold_no_cloud() {
+    let (dir, w) = extract_dir("empty");
+    let empty = dir.join("emptydir");
+    std::fs::create_dir_all(&empty).unwrap();
+    // A ScanNetPR root without its scans/ folder.
+    let root = dir.join("scannetpr");
+    std::fs::create_dir_all(root.join("views")).unwrap();
+    std::fs::write(root.join("views/train.txt"), "scene9000_00\n").unwrap();
+    let out = dir.join("o.npy");
+    for input in [&empty, &root] {
+        let (ok, err) = extract(&w, &[input.to_str().unwrap()], &out, &[]);
+        assert!(!ok, "{err}");
+        assert!(
+            err.contains(input.to_str().unwrap()) && err.contains("no .ply file"),
+            "{err}"
+        );
+        assert!(!out.exists());
+    }
+    // Beside a cloud, a folder without one is a skipped input.
+    let (ok, err) = extract(&w, &[&frame(0), empty.to_str().unwrap()], &out, &[]);
+    assert!(!ok, "{err}");
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("skipped "))
+        .unwrap_or_else(|| panic!("no skipped line in {err}"));
+    assert!(line.contains("emptydir"), "{line}");
+    assert_eq!(extracted(&out), ["scene9000_00/0"]);
+    let (ok, err) = extract(
+        &w,
+        &[&frame(0), empty.to_str().unwrap()],
+        &out,
+        &["--keep-going"],
+    );
+    assert!(ok, "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn extract_skips_a_cloud_whose_descriptor_is_not_finite() {
+    let (dir, w) = extract_dir("nan");
+    let mut weights = aegis::model::Weights::load(std::path::Path::new(&w)).unwrap();
+    let bias = weights
+        .get_mut("vlad_layer.FC_2.bias")
+        .expect("the tiny head has vlad_layer.FC_2.bias");
+    bias.data.fill(f32::NAN);
+    let nan = dir.join("nan.safetensors");
+    weights.save(&nan).unwrap();
+    let out = dir.join("o.npy");
+    let (ok, err) = extract(nan.to_str().unwrap(), &[&frame(0), &frame(15)], &out, &[]);
+    assert!(!ok, "{err}");
+    let skipped: Vec<&str> = err.lines().filter(|l| l.starts_with("skipped ")).collect();
+    assert_eq!(skipped.len(), 2, "{err}");
+    for line in skipped {
+        assert!(
+            line.contains("not finite") && line.contains("diverged"),
+            "{line}"
+        );
+    }
+    assert!(!out.exists(), "a NaN descriptor was written");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn extract_says_truly_whether_clouds_go_in_batches() {
+    let (dir, w) = extract_dir("onebyone");
+    // Finite but kilometres wide: its level-0 grid has too many cells, so the device fails it.
+    let huge = dir.join("huge.ply");
+    std::fs::write(
+        &huge,
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
+         property float z\nend_header\n0 0 0\n1e9 0 0\n0 1e9 1e9\n",
+    )
+    .unwrap();
+    let inputs = [frame(0), huge.to_str().unwrap().to_string(), frame(15)];
+    let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+    let out = dir.join("o.npy");
+    // No limits: one at a time, so no batch fails and nothing is described twice.
+    let (ok, err) = extract(&w, &inputs, &out, &["--batch", "8"]);
+    assert!(!ok, "{err}");
+    assert!(err.contains("one at a time"), "{err}");
+    assert!(!err.contains("a batch of"), "{err}");
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with("skipped ") && l.contains("huge.ply")),
+        "{err}"
+    );
+    assert_eq!(extracted(&out), ["scene9000_00/0", "scene9000_00/15"]);
+    // With limits the batch is real, and so is its retry cloud by cloud.
+    let (ok, err) = extract(
+        &w,
+        &inputs,
+        &out,
+        &["--batch", "3", "--limits", "20,30,60,60,30"],
+    );
+    assert!(!ok, "{err}");
+    assert!(!err.contains("one at a time"), "{err}");
+    assert!(err.contains("a batch of 3 clouds failed"), "{err}");
+    assert_eq!(extracted(&out), ["scene9000_00/0", "scene9000_00/15"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     let out = std::env::temp_dir().join(format!("aegis-cli-demo-{}", std::process::id()));

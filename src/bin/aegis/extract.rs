@@ -6,14 +6,19 @@
 //! ([`Embedder::describe_batch`]); a cloud's descriptor does not depend on its batch, so any
 //! `--batch` and any `--shard I/N` (a disjoint part, for job arrays) give the same bits. A file
 //! that cannot be read is reported and never enters a batch; a batch that fails on the device
-//! is described again cloud by cloud, so only the cloud at fault is lost. Skipped files are
-//! listed at the end and the run exits non-zero unless `--keep-going`.
+//! is described again cloud by cloud, so only the cloud at fault is lost, and a descriptor that
+//! is not finite is not written. Skipped files (and folders that hold no cloud) are listed at the
+//! end and the run exits non-zero unless `--keep-going`.
+//!
+//! Nothing is lost to a late failure: both output paths and every input's id are checked before
+//! the first cloud is described, the `.npy` and the ids are written to temporary files and
+//! renamed only when both were written, and a run that described no cloud writes nothing.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use aegis::data::npy::{write_ids, write_npy_f32};
+use aegis::data::npy::{check_id, stage_ids, stage_npy_f32};
 use aegis::data::ply::{read_ply, ReadOptions};
 use aegis::data::scannetpr::parse_frame_id;
 use aegis::data::Cloud;
@@ -99,7 +104,8 @@ impl Collected {
     }
 
     /// Describe one batch and keep its rows. When the batch fails as a whole, each cloud is
-    /// described alone (same bits), so one bad cloud does not take its batch-mates down.
+    /// described alone (same bits), so one bad cloud does not take its batch-mates down. A
+    /// descriptor with a NaN or an infinity is the cloud's failure, not a row.
     fn describe(
         &mut self,
         gpu: &aegis::Gpu,
@@ -110,8 +116,14 @@ impl Collected {
         match model.describe_batch(gpu, clouds) {
             Ok(descriptors) => {
                 for (path, d) in paths.iter().zip(descriptors) {
-                    self.values.extend(d);
-                    self.ids.push(cloud_id(path));
+                    if d.iter().all(|x| x.is_finite()) {
+                        self.values.extend(d);
+                        self.ids.push(cloud_id(path));
+                    } else {
+                        let why = "its descriptor is not finite (NaN or infinite values): \
+                                   the weights may have diverged";
+                        self.skip(bar, path, &why);
+                    }
                 }
             }
             Err(e) if clouds.len() > 1 => {
@@ -143,8 +155,114 @@ fn rate(bar: &indicatif::ProgressBar, start: Instant) {
     ));
 }
 
+/// `path` as an absolute path with its folder resolved (`a.npy`, `./a.npy` and `dir/../a.npy`
+/// are one file), for telling whether two outputs are the same file.
+fn resolved(path: &Path) -> PathBuf {
+    let folder = output_folder(path);
+    let folder = folder
+        .canonicalize()
+        .unwrap_or_else(|_| folder.to_path_buf());
+    folder.join(path.file_name().unwrap_or_default())
+}
+
+/// The folder an output goes in (`.` for a bare file name).
+fn output_folder(path: &Path) -> &Path {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    }
+}
+
+/// Checks that `path` (the output of `flag`) can be written, before any cloud is described:
+/// it names a file, its folder exists, and a file can be created there.
+fn check_output(path: &Path, flag: &str) -> anyhow::Result<()> {
+    let folder = output_folder(path);
+    if path.file_name().is_none() || path.is_dir() {
+        anyhow::bail!("{flag} {}: is a folder, not a file name", path.display());
+    }
+    if !folder.is_dir() {
+        anyhow::bail!(
+            "{flag} {}: the folder {} does not exist; create it first",
+            path.display(),
+            folder.display()
+        );
+    }
+    let mut probe = path.file_name().unwrap_or_default().to_os_string();
+    probe.push(format!(".{}.probe", std::process::id()));
+    let probe = path.with_file_name(probe);
+    std::fs::File::create(&probe).with_context(|| {
+        format!(
+            "{flag} {}: cannot write in {}",
+            path.display(),
+            folder.display()
+        )
+    })?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// The clouds of `args.input` (this shard's), and the inputs that held none.
+fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
+    let (mut inputs, mut empty) = (Vec::new(), Vec::new());
+    for p in &args.input {
+        let found = aegis::data::inputs::expand(std::slice::from_ref(p))?;
+        if found.is_empty() {
+            empty.push(p.clone());
+        }
+        inputs.extend(found);
+    }
+    if inputs.is_empty() {
+        let names: Vec<String> = empty.iter().map(|p| p.display().to_string()).collect();
+        anyhow::bail!(
+            "no cloud to describe: {} held no .ply file (a ScanNetPR root holds them under \
+             scans/); nothing was written",
+            names.join(", ")
+        );
+    }
+    if let Some(s) = args.shard {
+        let n = inputs.len();
+        inputs = s.of(&inputs);
+        if inputs.is_empty() {
+            anyhow::bail!(
+                "--shard {}/{} holds no cloud: there are only {n}, so use at most {n} shards; \
+                 nothing was written",
+                s.index,
+                s.count
+            );
+        }
+    }
+    Ok((inputs, empty))
+}
+
+/// The closing list of skipped inputs (nothing when none was).
+fn list_skipped(failed: &[PathBuf]) {
+    if failed.is_empty() {
+        return;
+    }
+    eprintln!("{} input(s) skipped:", failed.len());
+    for f in failed {
+        eprintln!("  {}", f.display());
+    }
+}
+
 /// Runs `aegis extract`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
+    let ids_path = args
+        .ids
+        .clone()
+        .unwrap_or_else(|| args.out.with_extension("ids.txt"));
+    if resolved(&ids_path) == resolved(&args.out) {
+        eprintln!(
+            "error: --ids {} is the --out file: the ids would overwrite the descriptors; give \
+             them another name (or leave --ids out for {})",
+            ids_path.display(),
+            args.out.with_extension("ids.txt").display()
+        );
+        return Ok(ExitCode::from(2));
+    }
+    check_output(&args.out, "--out")?;
+    check_output(&ids_path, "--ids")?;
+    let (inputs, empty) = list_inputs(args)?;
     let gpu = args.adapter.open()?;
     let weights = Weights::load(&args.weights)
         .with_context(|| format!("reading the weights {}", args.weights.display()))?;
@@ -156,34 +274,56 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     )
     .with_context(|| format!("loading {}", args.weights.display()))?;
     let dim = model.config().descriptor_dim;
-    if model.limits().is_none() && args.batch > 1 {
-        eprintln!(
-            "note: the weights carry no neighbour limits, so clouds are described one at a \
-             time; pass --limits (see aegis calibrate) to batch them"
-        );
-    }
+    // Without limits the model describes the clouds of a batch one by one anyway
+    // (`Embedder::describe_batch`), so a batch would only tie them together: one bad cloud
+    // would fail the rest and have them described again.
+    let batch = if model.limits().is_none() {
+        if args.batch > 1 {
+            eprintln!(
+                "note: the weights carry no neighbour limits, so clouds are described one at a \
+                 time; pass --limits (see aegis calibrate) to batch them"
+            );
+        }
+        1
+    } else {
+        args.batch as usize
+    };
     let opts = ReadOptions {
         drop_invalid: args.drop_invalid,
     };
-    let mut inputs = aegis::data::inputs::expand(&args.input)?;
-    if let Some(s) = args.shard {
-        inputs = s.of(&inputs);
+    let bar = indicatif::ProgressBar::new((empty.len() + inputs.len()) as u64);
+    let mut got = Collected::default();
+    for p in &empty {
+        got.skip(
+            &bar,
+            p,
+            &"the folder holds no .ply file (a ScanNetPR root holds them under scans/)",
+        );
     }
-    let bar = indicatif::ProgressBar::new(inputs.len() as u64);
+    // An id that cannot be one line of the ids file is the input's failure, found now rather
+    // than after every cloud was described.
+    let inputs: Vec<PathBuf> = inputs
+        .into_iter()
+        .filter(|p| match check_id(&cloud_id(p)) {
+            Ok(()) => true,
+            Err(e) => {
+                let why = format!("{e}, so it cannot be a line of {}", ids_path.display());
+                got.skip(&bar, p, &why);
+                false
+            }
+        })
+        .collect();
     let start = Instant::now();
     // Parse PLYs on a reader thread while the device works; the bounded queue caps memory.
     let (tx, rx) = std::sync::mpsc::sync_channel(args.read_ahead.max(1));
-    let to_read = inputs.clone();
     let reader = std::thread::spawn(move || {
-        for p in to_read {
+        for p in inputs {
             let cloud = read_ply(&p, &opts);
             if tx.send((p, cloud)).is_err() {
                 break;
             }
         }
     });
-    let batch = args.batch as usize;
-    let mut got = Collected::default();
     let (mut paths, mut clouds) = (Vec::with_capacity(batch), Vec::with_capacity(batch));
     let mut rx = rx.into_iter().peekable();
     while let Some((path, cloud)) = rx.next() {
@@ -213,12 +353,21 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         ids,
         failed,
     } = got;
-    write_npy_f32(&args.out, ids.len(), dim, &values)?;
-    let ids_path = args
-        .ids
-        .clone()
-        .unwrap_or_else(|| args.out.with_extension("ids.txt"));
-    write_ids(&ids_path, &ids)?;
+    if ids.is_empty() {
+        list_skipped(&failed);
+        anyhow::bail!(
+            "no cloud was described (every input was skipped, listed above): nothing was \
+             written, {} and {} are as they were",
+            args.out.display(),
+            ids_path.display()
+        );
+    }
+    // Both files in full before either is renamed into place, so a failed write (a full disk)
+    // leaves the old pair as it was rather than new descriptors beside old ids or none.
+    let npy = stage_npy_f32(&args.out, ids.len(), dim, &values)?;
+    let id_file = stage_ids(&ids_path, &ids)?;
+    npy.commit()?;
+    id_file.commit()?;
     eprintln!(
         "{} descriptors of {dim} values in {:.1} s: {} and {}",
         ids.len(),
@@ -226,14 +375,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         args.out.display(),
         ids_path.display()
     );
-    if failed.is_empty() {
-        return Ok(ExitCode::SUCCESS);
-    }
-    eprintln!("{} input(s) skipped:", failed.len());
-    for f in &failed {
-        eprintln!("  {}", f.display());
-    }
-    Ok(if args.keep_going {
+    list_skipped(&failed);
+    Ok(if failed.is_empty() || args.keep_going {
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
