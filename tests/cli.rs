@@ -865,3 +865,57 @@ fn killed_and_resumed(data: &std::path::Path, args: &[String]) {
     );
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// The test split's cloud ids of synthetic data at `dir`, in frame order.
+fn test_ids(dir: &std::path::Path) -> Vec<String> {
+    use aegis::data::scannetpr::{ScanNetPR, Split};
+    let set = ScanNetPR::open(dir)
+        .unwrap()
+        .load_split(Split::Test)
+        .unwrap();
+    set.frames.iter().map(|f| f.id()).collect()
+}
+
+/// `aegis eval --data DIR --descriptors NPY --ids IDS`, which must fail: its stderr.
+fn eval_fails(dir: &std::path::Path, npy: &std::path::Path, ids: &std::path::Path) -> String {
+    let out = aegis(&[
+        "eval",
+        "--data",
+        dir.to_str().unwrap(),
+        "--descriptors",
+        npy.to_str().unwrap(),
+        "--ids",
+        ids.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
+    assert!(!out.status.success(), "{stdout}");
+    assert!(!stdout.contains("R@1"), "a recall was printed: {stdout}");
+    stderr
+}
+
+#[test]
+fn eval_names_the_whole_dtype_it_cannot_read() {
+    let dir = synth("evaldtype", 6, 3);
+    let ids = test_ids(&dir);
+    let (npy, idf) = (dir.join("d.npy"), dir.join("d.ids.txt"));
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    // What numpy writes for np.zeros(n, dtype=[('a', '<f4'), ('b', '<f4')]).
+    let dtype = "[('a', '<f4'), ('b', '<f4')]";
+    let mut header = format!(
+        "{{'descr': {dtype}, 'fortran_order': False, 'shape': ({},), }}",
+        ids.len()
+    );
+    header.push_str(&" ".repeat((64 - (10 + header.len() + 1) % 64) % 64));
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    bytes.resize(bytes.len() + ids.len() * 8, 0);
+    std::fs::write(&npy, bytes).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("d.npy") && e.contains(dtype), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -95,14 +95,31 @@ pub fn read_npy_f32(path: &Path) -> Result<([usize; 2], Vec<f32>)> {
     Ok(([shape[0], shape[1]], data))
 }
 
-/// The raw text after `'key':` in a .npy header dict, up to the next top-level comma.
+/// The raw text after `'key':` in a .npy header dict, up to the next comma or `}` outside
+/// quotes and brackets (a structured dtype such as `[('a', '<f4'), ('b', '<f4')]` is one value).
 fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     let at = header
         .find(&format!("'{key}'"))
         .or_else(|| header.find(&format!("\"{key}\"")))?;
     let rest = &header[at + key.len() + 2..];
     let rest = rest.trim_start().strip_prefix(':')?.trim_start();
-    let end = rest.find([',', '}']).unwrap_or(rest.len());
+    let (mut depth, mut quote) = (0usize, None);
+    let mut end = rest.len();
+    for (i, c) in rest.char_indices() {
+        match (quote, c) {
+            (Some(q), _) if c == q => quote = None,
+            (Some(_), _) => {}
+            (None, '\'' | '"') => quote = Some(c),
+            (None, '[' | '(' | '{') => depth += 1,
+            (None, ']' | ')') if depth > 0 => depth -= 1,
+            (None, '}') if depth > 0 => depth -= 1,
+            (None, ',' | '}') if depth == 0 => {
+                end = i;
+                break;
+            }
+            _ => {}
+        }
+    }
     Some(rest[..end].trim())
 }
 
