@@ -217,6 +217,29 @@ fn scene_without_keyframes_is_reported_not_dropped() {
 }
 
 #[test]
+fn a_scene_listed_twice_is_an_error_naming_the_split_file() {
+    let root = scratch("twice");
+    copy_dir(Path::new(FIXTURE), &root);
+    std::fs::write(
+        root.join("views/Tasks/Benchmark/scannetv2_test.txt"),
+        "scene9000_00\n\nscene9000_00\n",
+    )
+    .unwrap();
+    let e = err_of(&root, Split::Test);
+    assert!(
+        e.contains("scannetv2_test.txt")
+            && e.contains("scene9000_00 is listed twice")
+            && e.contains("lines 1 and 3"),
+        "{e}"
+    );
+    let ds = ScanNetPR::open(&root).unwrap().without_cache();
+    let names = vec!["scene9000_00".to_string(), "scene9000_00".to_string()];
+    let e = ds.load_scenes(&names).unwrap_err().to_string();
+    assert!(e.contains("scene9000_00") && e.contains("twice"), "{e}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
 fn synthetic_data_reads_back_consistently() {
     let root = scratch("synth");
     let cfg = SynthConfig {

@@ -23,6 +23,7 @@ use crate::data::ply::{read_ply, ReadOptions};
 use crate::eval::Keyframe;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
@@ -296,7 +297,8 @@ impl ScanNetPR {
         self.root.join("scans").join(scene)
     }
 
-    /// The scene names listed for `split`.
+    /// The scene names listed for `split`. A scene listed twice is an error: its keyframes
+    /// would count twice.
     pub fn scene_names(&self, split: Split) -> Result<Vec<String>> {
         let path = self.split_file(split);
         let text = std::fs::read_to_string(&path).map_err(|e| {
@@ -305,12 +307,26 @@ impl ScanNetPR {
                 format!("cannot read the {} split list: {e}", split.name()),
             )
         })?;
-        Ok(text
-            .lines()
-            .map(str::trim)
-            .filter(|l| !l.is_empty())
-            .map(String::from)
-            .collect())
+        let mut names: Vec<String> = Vec::new();
+        let mut line_of: HashMap<&str, usize> = HashMap::new();
+        for (i, line) in text.lines().enumerate() {
+            let name = line.trim();
+            if name.is_empty() {
+                continue;
+            }
+            if let Some(first) = line_of.insert(name, i + 1) {
+                return Err(Error::dataset(
+                    &path,
+                    format!(
+                        "scene {name} is listed twice (lines {first} and {}); \
+                         its keyframes would count twice",
+                        i + 1
+                    ),
+                ));
+            }
+            names.push(name.to_string());
+        }
+        Ok(names)
     }
 
     /// Loads every scene of `split`.
@@ -319,10 +335,15 @@ impl ScanNetPR {
         self.load_scenes(&names)
     }
 
-    /// Loads the named scenes (keyframes, poses, centroids).
+    /// Loads the named scenes (keyframes, poses, centroids). A scene named twice is an error.
     pub fn load_scenes(&self, names: &[String]) -> Result<SceneSet> {
         let mut set = SceneSet::default();
-        for name in names {
+        for (i, name) in names.iter().enumerate() {
+            if names[..i].contains(name) {
+                return Err(Error::Invalid(format!(
+                    "scene {name} is asked for twice; its keyframes would count twice"
+                )));
+            }
             let frames = self.load_scene(name, &mut set.skipped)?;
             if frames.is_empty() {
                 set.skipped
