@@ -207,11 +207,42 @@ fn scene_without_keyframes_is_reported_not_dropped() {
         .without_cache()
         .load_split(Split::Test)
         .unwrap();
-    assert_eq!(
-        set.skipped,
-        vec![("scene9001_00".to_string(), "no usable keyframe".to_string())]
+    assert_eq!(set.skipped.len(), 1, "{:?}", set.skipped);
+    let (scene, why) = &set.skipped[0];
+    assert_eq!(scene, "scene9001_00");
+    assert!(
+        why.starts_with("no usable keyframe")
+            && why.contains("scene9001_00/input_pcd_0mean")
+            && why.contains("no .ply"),
+        "{why}"
     );
     assert_eq!(set.scenes.len(), 1);
+    assert_eq!(set.frames.len(), 5);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_scene_without_its_cloud_folder_is_reported_naming_the_folder() {
+    let root = scratch("nofolder");
+    copy_dir(Path::new(FIXTURE), &root);
+    std::fs::create_dir_all(root.join("scans/scene9001_00/pose")).unwrap();
+    std::fs::write(
+        root.join("views/Tasks/Benchmark/scannetv2_test.txt"),
+        "scene9001_00\nscene9000_00\n",
+    )
+    .unwrap();
+    let set = ScanNetPR::open(&root)
+        .unwrap()
+        .without_cache()
+        .load_split(Split::Test)
+        .unwrap();
+    assert_eq!(set.skipped.len(), 1, "{:?}", set.skipped);
+    let (scene, why) = &set.skipped[0];
+    assert_eq!(scene, "scene9001_00");
+    assert!(
+        why.contains("scans/scene9001_00/input_pcd_0mean") && why.contains("missing"),
+        "{why}"
+    );
     assert_eq!(set.frames.len(), 5);
     std::fs::remove_dir_all(&root).unwrap();
 }

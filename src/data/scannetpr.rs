@@ -335,7 +335,8 @@ impl ScanNetPR {
         self.load_scenes(&names)
     }
 
-    /// Loads the named scenes (keyframes, poses, centroids). A scene named twice is an error.
+    /// Loads the named scenes (keyframes, poses, centroids); a scene named twice is an error. A
+    /// scene without a usable keyframe is skipped, with the reason in [`SceneSet::skipped`].
     pub fn load_scenes(&self, names: &[String]) -> Result<SceneSet> {
         let mut set = SceneSet::default();
         for (i, name) in names.iter().enumerate() {
@@ -346,8 +347,8 @@ impl ScanNetPR {
             }
             let frames = self.load_scene(name, &mut set.skipped)?;
             if frames.is_empty() {
-                set.skipped
-                    .push((name.clone(), "no usable keyframe".to_string()));
+                let why = self.why_no_keyframe(name);
+                set.skipped.push((name.clone(), why));
                 continue;
             }
             let start = set.frames.len();
@@ -355,6 +356,27 @@ impl ScanNetPR {
             set.scenes.push((name.clone(), start..set.frames.len()));
         }
         Ok(set)
+    }
+
+    /// Why a scene gave no usable keyframe, naming the folder when it is the folder.
+    fn why_no_keyframe(&self, scene: &str) -> String {
+        let meaned = self.scene_dir(scene).join("input_pcd_0mean");
+        let has_ply = std::fs::read_dir(&meaned).ok().map(|entries| {
+            entries
+                .flatten()
+                .any(|e| e.file_name().to_string_lossy().ends_with(".ply"))
+        });
+        match has_ply {
+            None => format!(
+                "no usable keyframe: the cloud folder {} is missing",
+                meaned.display()
+            ),
+            Some(false) => format!(
+                "no usable keyframe: the cloud folder {} holds no .ply cloud",
+                meaned.display()
+            ),
+            Some(true) => "no usable keyframe: each of its clouds is skipped".to_string(),
+        }
     }
 
     /// The usable frames of one scene, sorted by frame id; unusable ones go to `skipped`.
@@ -414,8 +436,12 @@ impl ScanNetPR {
         skipped: &mut Vec<(String, String)>,
     ) -> Result<Vec<Listing>> {
         let meaned = dir.join("input_pcd_0mean");
-        let Ok(entries) = std::fs::read_dir(&meaned) else {
-            return Ok(Vec::new());
+        // A missing folder leaves the scene without keyframes (reported by `load_scenes`);
+        // one that exists but cannot be read is an error.
+        let entries = match std::fs::read_dir(&meaned) {
+            Ok(entries) => entries,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(Error::io(&meaned, e)),
         };
         let mut paths = entries
             .map(|e| e.map(|e| e.path()))
