@@ -919,3 +919,50 @@ fn eval_names_the_whole_dtype_it_cannot_read() {
     assert!(e.contains("d.npy") && e.contains(dtype), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn eval_without_queries_is_an_error_naming_the_split_and_the_data() {
+    use aegis::data::scannetpr::{ScanNetPR, Split};
+    let dir = synth("evalempty", 6, 3);
+    let d = dir.to_str().unwrap();
+    let ds = ScanNetPR::open(&dir).unwrap();
+    let list = ds.split_file(Split::Test);
+    let scenes = ds.scene_names(Split::Test).unwrap();
+    let handcrafted = || aegis(&["eval", "--data", d, "--method", "handcrafted"]);
+    let fails = || {
+        let out = handcrafted();
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(!out.status.success(), "{stdout}");
+        assert!(!stdout.contains("R@1"), "a recall was printed: {stdout}");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    // A scene listed twice.
+    std::fs::write(&list, format!("{}\n{}\n", scenes[0], scenes[0])).unwrap();
+    let e = fails();
+    assert!(
+        e.contains("scannetv2_test.txt") && e.contains(&format!("{} is listed twice", scenes[0])),
+        "{e}"
+    );
+    // An empty split.
+    std::fs::write(&list, "").unwrap();
+    let e = fails();
+    assert!(
+        e.contains(d) && e.contains("scannetv2_test.txt") && e.contains("no queries"),
+        "{e}"
+    );
+    // A scene without its cloud folder: reported, naming the folder; with nothing else to
+    // evaluate, an error.
+    std::fs::write(&list, format!("{}\n", scenes[0])).unwrap();
+    let folder = ds.scene_dir(&scenes[0]).join("input_pcd_0mean");
+    std::fs::rename(&folder, dir.join("moved")).unwrap();
+    let e = fails();
+    assert!(
+        e.contains(&folder.display().to_string()) && e.contains("missing"),
+        "{e}"
+    );
+    assert!(
+        e.contains("no queries") && e.contains("scannetv2_test.txt"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

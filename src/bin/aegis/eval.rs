@@ -7,7 +7,9 @@ use anyhow::Context;
 
 use aegis::data::npy::{read_ids, read_npy_f32};
 use aegis::data::scannetpr::{ScanNetPR, Split};
-use aegis::eval::{align_descriptors, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
+use aegis::eval::{
+    align_descriptors, build_database, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM,
+};
 
 /// `aegis eval`
 #[derive(clap::Args)]
@@ -92,6 +94,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     for (scene, why) in &set.skipped {
         eprintln!("skipped {scene}: {why}");
     }
+    let keyframes = set.keyframes();
+    // Before any descriptor is read or computed: without queries there is no recall.
+    if build_database(&keyframes).queries.is_empty() {
+        anyhow::bail!("{}", no_queries(args, &data, &set));
+    }
     if let Some(w) = &args.weights {
         let gpu = args.adapter.open()?;
         let weights = aegis::model::Weights::load(w)?;
@@ -103,7 +110,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let desc = aegis::eval::describe_split(&set, dim, true, batch, |c| {
             embedder.describe_batch(&gpu, c)
         })?;
-        return report(args, "aegis", &evaluate(&set.keyframes(), &desc, dim)?);
+        return report(args, "aegis", &evaluate(&keyframes, &desc, dim)?);
     }
     let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
         (Some(d), Some(i), None) => {
@@ -135,7 +142,31 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
         ),
     };
-    report(args, name, &evaluate(&set.keyframes(), &desc, dim)?)
+    report(args, name, &evaluate(&keyframes, &desc, dim)?)
+}
+
+/// Why the split gives no query, naming the split file and the data folder.
+fn no_queries(args: &Args, data: &ScanNetPR, set: &aegis::data::scannetpr::SceneSet) -> String {
+    let split = data.split_file(args.split);
+    let listed = data.scene_names(args.split).map_or(0, |n| n.len());
+    let what = if listed == 0 {
+        "it lists no scene".to_string()
+    } else if set.frames.is_empty() {
+        format!("it lists {listed} scene(s), none with a usable keyframe (see the skipped above)")
+    } else {
+        format!(
+            "its {} keyframes are all database entries (each scan's keyframes are at least \
+             {} m apart)",
+            set.frames.len(),
+            aegis::eval::REVISIT_RADIUS
+        )
+    };
+    format!(
+        "{}: the {} split ({}) has no queries to evaluate: {what}",
+        args.data.display(),
+        args.split.name(),
+        split.display()
+    )
 }
 
 fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {
