@@ -12,6 +12,7 @@
 
 use crate::data::Cloud;
 use crate::{Error, Result};
+use std::path::{Path, PathBuf};
 
 /// Database spacing and correctness radius of the protocol, metres.
 pub const REVISIT_RADIUS: f64 = 3.0;
@@ -250,55 +251,142 @@ pub fn handcrafted_descriptor(cloud: &Cloud) -> Vec<f32> {
     out
 }
 
-/// Descriptors given as rows with ids (`sceneXXXX_YY/<fid>`, e.g. from `aegis extract` or any
-/// other method), reordered to the frame order of `set`. Every frame of the set needs exactly
-/// one row; an id that is not a frame of the set is an error (it would be silently unevaluated).
+/// The first row of `descriptors` (`dim` wide) that holds a NaN or an infinity, if any: such a
+/// row has no distance to anything, and a recall computed with it means nothing.
+pub fn first_non_finite(descriptors: &[f32], dim: usize) -> Option<usize> {
+    descriptors
+        .chunks(dim.max(1))
+        .position(|row| row.iter().any(|v| !v.is_finite()))
+}
+
+/// Descriptor rows with ids, as `aegis extract` (or any other method) writes them: a float32
+/// `[rows, dim]` `.npy` and an ids file whose i-th id (`sceneXXXX_YY/<fid>`) names row i.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DescriptorFile {
+    /// The `.npy` file.
+    pub npy: PathBuf,
+    /// The ids file.
+    pub ids_path: PathBuf,
+    /// One id per row.
+    pub ids: Vec<String>,
+    /// Rows of the `.npy`.
+    pub rows: usize,
+    /// Descriptor dimension (columns of the `.npy`).
+    pub dim: usize,
+    /// `rows * dim` values, row-major.
+    pub values: Vec<f32>,
+}
+
+impl DescriptorFile {
+    /// Reads both files; [`align_descriptors`] checks that they fit together.
+    pub fn read(npy: &Path, ids: &Path) -> Result<Self> {
+        let ([rows, dim], values) = crate::data::npy::read_npy_f32(npy)?;
+        Ok(DescriptorFile {
+            npy: npy.to_path_buf(),
+            ids_path: ids.to_path_buf(),
+            ids: crate::data::npy::read_ids(ids)?,
+            rows,
+            dim,
+            values,
+        })
+    }
+
+    /// The rows as they fit together, or an error that names the file at fault: ids and rows
+    /// that do not pair up, dimension 0, and a non-finite value (with the first such row's id).
+    fn check(&self) -> Result<()> {
+        let (npy, ids) = (&self.npy, self.ids_path.display());
+        if self.dim == 0 {
+            return Err(Error::dataset(
+                npy,
+                format!(
+                    "shape [{}, 0]: descriptors of dimension 0 (the ids in {ids} need rows of \
+                     at least one value)",
+                    self.rows
+                ),
+            ));
+        }
+        if self.rows != self.ids.len() || self.values.len() != self.rows * self.dim {
+            return Err(Error::dataset(
+                &self.ids_path,
+                format!(
+                    "{} ids for {} descriptor rows in {} (one id per row)",
+                    self.ids.len(),
+                    self.values.len() / self.dim,
+                    npy.display()
+                ),
+            ));
+        }
+        if let Some(row) = first_non_finite(&self.values, self.dim) {
+            return Err(Error::dataset(
+                npy,
+                format!(
+                    "row {row} (cloud {} in {ids}) holds NaN or infinite values: no recall can \
+                     be computed from it; check the method that wrote it",
+                    self.ids[row]
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The rows of `file` reordered to the frame order of `set` (what [`evaluate`] takes). Every
+/// frame of the set needs exactly one row; an id that is not a frame of the set is an error (it
+/// would be silently unevaluated).
 pub fn align_descriptors(
     set: &crate::data::scannetpr::SceneSet,
-    ids: &[String],
-    descriptors: &[f32],
-    dim: usize,
+    file: &DescriptorFile,
 ) -> Result<Vec<f32>> {
-    if dim == 0 || descriptors.len() != ids.len() * dim {
-        return Err(Error::Invalid(format!(
-            "{} ids but {} descriptor values of dimension {dim}",
-            ids.len(),
-            descriptors.len()
-        )));
-    }
+    file.check()?;
+    let dim = file.dim;
+    let ids_file = &file.ids_path;
     let mut out = vec![f32::NAN; set.frames.len() * dim];
-    let mut seen = vec![false; set.frames.len()];
+    let mut row_of: Vec<Option<usize>> = vec![None; set.frames.len()];
     let mut unknown = Vec::new();
-    for (row, id) in ids.iter().enumerate() {
+    for (row, id) in file.ids.iter().enumerate() {
         match set.index_of(id) {
-            Some(i) if seen[i] => return Err(Error::Invalid(format!("id {id} appears twice"))),
             Some(i) => {
-                seen[i] = true;
+                if let Some(first) = row_of[i] {
+                    return Err(Error::dataset(
+                        ids_file,
+                        format!(
+                            "id {id} appears twice (rows {first} and {row}); each cloud needs \
+                             one row"
+                        ),
+                    ));
+                }
+                row_of[i] = Some(row);
                 out[i * dim..(i + 1) * dim]
-                    .copy_from_slice(&descriptors[row * dim..(row + 1) * dim]);
+                    .copy_from_slice(&file.values[row * dim..(row + 1) * dim]);
             }
-            None => unknown.push(id.as_str()),
+            None => unknown.push((row, id.as_str())),
         }
     }
-    if !unknown.is_empty() {
-        return Err(Error::Invalid(format!(
-            "{} ids are not clouds of this split (first: {})",
-            unknown.len(),
-            unknown[0]
-        )));
+    if let Some(&(row, first)) = unknown.first() {
+        return Err(Error::dataset(
+            ids_file,
+            format!(
+                "{} ids are not clouds of this split (first: {first}, row {row}): misspelt, \
+                 or descriptors of other clouds",
+                unknown.len()
+            ),
+        ));
     }
-    let missing: Vec<String> = seen
+    let missing: Vec<String> = row_of
         .iter()
         .enumerate()
-        .filter(|(_, &s)| !s)
+        .filter(|(_, r)| r.is_none())
         .map(|(i, _)| set.frames[i].id())
         .collect();
     if !missing.is_empty() {
-        return Err(Error::Invalid(format!(
-            "no descriptor for {} clouds of this split (first: {})",
-            missing.len(),
-            missing[0]
-        )));
+        return Err(Error::dataset(
+            ids_file,
+            format!(
+                "no descriptor for {} clouds of this split (first: {})",
+                missing.len(),
+                missing[0]
+            ),
+        ));
     }
     Ok(out)
 }

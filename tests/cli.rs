@@ -897,6 +897,92 @@ fn eval_fails(dir: &std::path::Path, npy: &std::path::Path, ids: &std::path::Pat
 }
 
 #[test]
+fn eval_of_non_finite_descriptors_is_an_error_naming_the_file_and_the_cloud() {
+    let dir = synth("evalnan", 6, 3);
+    let ids = test_ids(&dir);
+    let (npy, idf) = (dir.join("d.npy"), dir.join("d.ids.txt"));
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    let n = ids.len();
+    assert!(n >= 3);
+    // All NaN: the first row is named.
+    aegis::data::npy::write_npy_f32(&npy, n, 4, &vec![f32::NAN; n * 4]).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("d.npy") && e.contains(&ids[0]), "{e}");
+    // One infinity in row 2.
+    let mut v: Vec<f32> = (0..n * 4).map(|i| i as f32).collect();
+    v[2 * 4 + 1] = f32::INFINITY;
+    aegis::data::npy::write_npy_f32(&npy, n, 4, &v).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("d.npy") && e.contains(&ids[2]), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_with_nan_weights_is_an_error_naming_the_weights_and_the_cloud() {
+    let dir = synth("evalnanw", 6, 3);
+    let w = dir.join("w.safetensors");
+    aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    let mut weights = aegis::model::Weights::load(&w).unwrap();
+    let names: Vec<String> = weights.iter().map(|(n, _)| n.to_string()).collect();
+    for n in &names {
+        weights.get_mut(n).unwrap().data.fill(f32::NAN);
+    }
+    weights.save(&w).unwrap();
+    let out = aegis(&[
+        "eval",
+        "--data",
+        dir.to_str().unwrap(),
+        "--weights",
+        w.to_str().unwrap(),
+    ]);
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    assert!(
+        e.contains("w.safetensors") && e.contains(&test_ids(&dir)[0]),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_alignment_errors_name_the_files() {
+    let dir = synth("evalalign", 6, 3);
+    let ids = test_ids(&dir);
+    let n = ids.len();
+    let (npy, idf) = (dir.join("d.npy"), dir.join("d.ids.txt"));
+    let values: Vec<f32> = (0..(n + 1) * 4).map(|i| i as f32).collect();
+    // One id twice.
+    let mut twice = ids.clone();
+    twice.push(ids[0].clone());
+    aegis::data::npy::write_ids(&idf, &twice).unwrap();
+    aegis::data::npy::write_npy_f32(&npy, n + 1, 4, &values).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(
+        e.contains("d.ids.txt") && e.contains(&ids[0]) && e.contains("twice"),
+        "{e}"
+    );
+    // A misspelt id.
+    let mut misspelt = ids.clone();
+    misspelt.push("scene0000_0/0".into());
+    aegis::data::npy::write_ids(&idf, &misspelt).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(
+        e.contains("d.ids.txt") && e.contains("scene0000_0/0"),
+        "{e}"
+    );
+    // Shape [n, 0].
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    aegis::data::npy::write_npy_f32(&npy, n, 0, &[]).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("d.npy") && e.contains("dimension 0"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn eval_names_the_whole_dtype_it_cannot_read() {
     let dir = synth("evaldtype", 6, 3);
     let ids = test_ids(&dir);

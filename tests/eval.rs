@@ -1,10 +1,12 @@
 //! The place-recognition protocol on hand-built scans with known answers.
 
+use aegis::data::scannetpr::{Frame, SceneSet};
 use aegis::data::Cloud;
 use aegis::eval::{
-    build_database, evaluate, handcrafted_descriptor, paired_difference, Keyframe, Recall,
-    HANDCRAFTED_DIM,
+    align_descriptors, build_database, evaluate, first_non_finite, handcrafted_descriptor,
+    paired_difference, DescriptorFile, Keyframe, Recall, HANDCRAFTED_DIM,
 };
+use std::path::PathBuf;
 
 fn kf(scan: &str, frame: u32, x: f64) -> Keyframe {
     Keyframe {
@@ -259,4 +261,110 @@ fn handcrafted_descriptor_is_normalised_and_separates_colours() {
     assert!(handcrafted_descriptor(&Cloud::default())
         .iter()
         .all(|&v| v == 0.0));
+}
+
+/// A split of hand-built frames (scene, frame id), scenes in the order given.
+fn split_of(frames: &[(&str, u32)]) -> SceneSet {
+    let mut set = SceneSet::default();
+    for &(scene, frame) in frames {
+        if set.scenes.last().is_none_or(|(s, _)| s != scene) {
+            let at = set.frames.len();
+            set.scenes.push((scene.to_string(), at..at));
+        }
+        set.frames.push(Frame {
+            scene: scene.into(),
+            frame,
+            cloud: PathBuf::from(format!("{scene}_{frame}_sub.ply")),
+            raw: PathBuf::new(),
+            pose: [[0.0; 4]; 4],
+            centroid: [0.0; 3],
+        });
+        set.scenes.last_mut().unwrap().1.end += 1;
+    }
+    set
+}
+
+/// Rows of 2-d descriptors `[row, row]` named by `ids`, as read from `d.npy` and `d.ids.txt`.
+fn rows(ids: &[&str]) -> DescriptorFile {
+    DescriptorFile {
+        npy: "/data/d.npy".into(),
+        ids_path: "/data/d.ids.txt".into(),
+        ids: ids.iter().map(|s| s.to_string()).collect(),
+        rows: ids.len(),
+        dim: 2,
+        values: (0..ids.len()).flat_map(|i| [i as f32; 2]).collect(),
+    }
+}
+
+fn align_err(set: &SceneSet, file: &DescriptorFile) -> String {
+    align_descriptors(set, file).unwrap_err().to_string()
+}
+
+#[test]
+fn rows_are_reordered_to_the_frames_of_the_split() {
+    let set = split_of(&[("a", 0), ("a", 5), ("b", 1)]);
+    let got = align_descriptors(&set, &rows(&["b/1", "a/0", "a/5"])).unwrap();
+    assert_eq!(got, [1.0, 1.0, 2.0, 2.0, 0.0, 0.0]);
+}
+
+#[test]
+fn non_finite_rows_are_errors_naming_the_npy_and_the_cloud() {
+    let set = split_of(&[("a", 0), ("a", 5), ("b", 1)]);
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut file = rows(&["a/0", "a/5", "b/1"]);
+        file.values[3] = bad;
+        file.values[5] = bad;
+        assert_eq!(first_non_finite(&file.values, 2), Some(1));
+        let e = align_err(&set, &file);
+        assert!(
+            e.contains("/data/d.npy") && e.contains("a/5") && e.contains("row 1"),
+            "{bad}: {e}"
+        );
+    }
+    // Every value NaN: the first row is named, and no recall comes out.
+    let mut file = rows(&["a/0", "a/5", "b/1"]);
+    file.values.fill(f32::NAN);
+    let e = align_err(&set, &file);
+    assert!(e.contains("/data/d.npy") && e.contains("a/0"), "{e}");
+    assert_eq!(first_non_finite(&[1.0, 2.0, 3.0, 4.0], 2), None);
+}
+
+#[test]
+fn alignment_errors_name_the_files() {
+    let set = split_of(&[("a", 0), ("a", 5), ("b", 1)]);
+    let e = align_err(&set, &rows(&["a/0", "a/5", "b/1", "a/0"]));
+    assert!(
+        e.contains("/data/d.ids.txt") && e.contains("a/0 appears twice"),
+        "{e}"
+    );
+    let e = align_err(&set, &rows(&["a/0", "a/5", "b/1", "b/7"]));
+    assert!(
+        e.contains("/data/d.ids.txt")
+            && e.contains("b/7")
+            && e.contains("not clouds of this split"),
+        "{e}"
+    );
+    let e = align_err(&set, &rows(&["a/0", "b/1"]));
+    assert!(e.contains("/data/d.ids.txt") && e.contains("a/5"), "{e}");
+    // Shape [3, 0]: three ids, no values.
+    let file = DescriptorFile {
+        dim: 0,
+        values: Vec::new(),
+        ..rows(&["a/0", "a/5", "b/1"])
+    };
+    let e = align_err(&set, &file);
+    assert!(
+        e.contains("/data/d.npy") && e.contains("dimension 0"),
+        "{e}"
+    );
+    // More ids than rows.
+    let file = DescriptorFile {
+        ids: vec!["a/0".into(), "a/5".into(), "b/1".into(), "c/0".into()],
+        ..rows(&["a/0", "a/5", "b/1"])
+    };
+    let e = align_err(&set, &file);
+    assert!(
+        e.contains("/data/d.ids.txt") && e.contains("/data/d.npy") && e.contains("4 ids for 3"),
+        "{e}"
+    );
 }

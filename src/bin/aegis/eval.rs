@@ -5,10 +5,10 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use aegis::data::npy::{read_ids, read_npy_f32};
 use aegis::data::scannetpr::{ScanNetPR, Split};
 use aegis::eval::{
-    align_descriptors, build_database, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM,
+    align_descriptors, build_database, evaluate, first_non_finite, handcrafted_descriptor,
+    DescriptorFile, Recall, HANDCRAFTED_DIM,
 };
 
 /// `aegis eval`
@@ -110,34 +110,22 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let desc = aegis::eval::describe_split(&set, dim, true, batch, |c| {
             embedder.describe_batch(&gpu, c)
         })?;
+        check_finite(&set, &desc, dim, &format!("the weights {}", w.display()))?;
         return report(args, "aegis", &evaluate(&keyframes, &desc, dim)?);
     }
     let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
         (Some(d), Some(i), None) => {
-            let ([rows, dim], values) = read_npy_f32(d)?;
-            let ids = read_ids(i)?;
-            if ids.len() != rows {
-                anyhow::bail!(
-                    "{}: {} ids for {} descriptor rows in {}",
-                    i.display(),
-                    ids.len(),
-                    rows,
-                    d.display()
-                );
-            }
-            (
-                "descriptors",
-                dim,
-                align_descriptors(&set, &ids, &values, dim)?,
-            )
+            let file = DescriptorFile::read(d, i)?;
+            let desc = align_descriptors(&set, &file)?;
+            ("descriptors", file.dim, desc)
         }
-        (None, None, Some(_)) => (
-            "handcrafted",
-            HANDCRAFTED_DIM,
-            aegis::eval::describe_split_each(&set, HANDCRAFTED_DIM, true, |c| {
+        (None, None, Some(_)) => {
+            let desc = aegis::eval::describe_split_each(&set, HANDCRAFTED_DIM, true, |c| {
                 Ok(handcrafted_descriptor(c))
-            })?,
-        ),
+            })?;
+            check_finite(&set, &desc, HANDCRAFTED_DIM, "the handcrafted method")?;
+            ("handcrafted", HANDCRAFTED_DIM, desc)
+        }
         _ => anyhow::bail!(
             "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
         ),
@@ -167,6 +155,25 @@ fn no_queries(args: &Args, data: &ScanNetPR, set: &aegis::data::scannetpr::Scene
         args.split.name(),
         split.display()
     )
+}
+
+/// An error naming `source` and the first cloud whose descriptor is not finite.
+fn check_finite(
+    set: &aegis::data::scannetpr::SceneSet,
+    desc: &[f32],
+    dim: usize,
+    source: &str,
+) -> anyhow::Result<()> {
+    if let Some(i) = first_non_finite(desc, dim) {
+        let f = &set.frames[i];
+        anyhow::bail!(
+            "{source} gave a descriptor with NaN or infinite values for cloud {} ({}): no \
+             recall can be computed from it",
+            f.id(),
+            f.cloud.display()
+        );
+    }
+    Ok(())
 }
 
 fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {
