@@ -330,19 +330,32 @@ impl DescriptorFile {
     }
 }
 
-/// The rows of `file` reordered to the frame order of `set` (what [`evaluate`] takes). Every
-/// frame of the set needs exactly one row; an id that is not a frame of the set is an error (it
-/// would be silently unevaluated).
+/// What [`align_descriptors`] gives.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Aligned {
+    /// `set.frames.len() * dim` values in the frame order of the set (what [`evaluate`] takes).
+    pub descriptors: Vec<f32>,
+    /// Rows left out: clouds of the data set that the set does not evaluate (other splits,
+    /// skipped frames).
+    pub ignored: usize,
+}
+
+/// The rows of `file` reordered to the frame order of `set`. Every frame of the set needs
+/// exactly one row. A row whose id is not a frame of the set is left out when `is_cloud` says
+/// it is a cloud of the data set (of another split, say: `aegis extract` on a whole ScanNetPR
+/// root); otherwise it is an error, since a misspelt id would be silently unevaluated.
 pub fn align_descriptors(
     set: &crate::data::scannetpr::SceneSet,
     file: &DescriptorFile,
-) -> Result<Vec<f32>> {
+    mut is_cloud: impl FnMut(&str) -> bool,
+) -> Result<Aligned> {
     file.check()?;
     let dim = file.dim;
     let ids_file = &file.ids_path;
     let mut out = vec![f32::NAN; set.frames.len() * dim];
     let mut row_of: Vec<Option<usize>> = vec![None; set.frames.len()];
     let mut unknown = Vec::new();
+    let mut ignored = 0;
     for (row, id) in file.ids.iter().enumerate() {
         match set.index_of(id) {
             Some(i) => {
@@ -359,6 +372,7 @@ pub fn align_descriptors(
                 out[i * dim..(i + 1) * dim]
                     .copy_from_slice(&file.values[row * dim..(row + 1) * dim]);
             }
+            None if is_cloud(id) => ignored += 1,
             None => unknown.push((row, id.as_str())),
         }
     }
@@ -366,8 +380,8 @@ pub fn align_descriptors(
         return Err(Error::dataset(
             ids_file,
             format!(
-                "{} ids are not clouds of this split (first: {first}, row {row}): misspelt, \
-                 or descriptors of other clouds",
+                "{} ids are clouds of no split of the data set (first: {first}, row {row}): \
+                 misspelt, or descriptors of other clouds",
                 unknown.len()
             ),
         ));
@@ -388,7 +402,10 @@ pub fn align_descriptors(
             ),
         ));
     }
-    Ok(out)
+    Ok(Aligned {
+        descriptors: out,
+        ignored,
+    })
 }
 
 /// Descriptors of every frame of `set` by `describe`, in frame order (the order

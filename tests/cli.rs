@@ -1007,6 +1007,57 @@ fn eval_names_the_whole_dtype_it_cannot_read() {
 }
 
 #[test]
+fn eval_of_a_whole_data_set_extract_ignores_the_other_splits() {
+    let dir = synth("evalall", 6, 3);
+    let d = dir.to_str().unwrap();
+    let w = dir.join("w.safetensors");
+    let (npy, idf) = (dir.join("all.npy"), dir.join("all.ids.txt"));
+    aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    let w = w.to_str().unwrap();
+    aegis_ok(&[
+        "extract",
+        "--weights",
+        w,
+        "--input",
+        d,
+        "--out",
+        npy.to_str().unwrap(),
+    ]);
+    let out = aegis_ok(&[
+        "eval",
+        "--data",
+        d,
+        "--descriptors",
+        npy.to_str().unwrap(),
+        "--ids",
+        idf.to_str().unwrap(),
+        "--json",
+    ]);
+    let all = aegis::data::npy::read_ids(&idf).unwrap();
+    let test = test_ids(&dir);
+    assert!(all.len() > test.len());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains(&format!("ignored {} rows", all.len() - test.len())),
+        "{stderr}"
+    );
+    let from_file: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let direct = aegis_ok(&["eval", "--data", d, "--weights", w, "--json"]);
+    let direct: serde_json::Value = serde_json::from_slice(&direct.stdout).unwrap();
+    assert_eq!(from_file, direct, "the same clouds, the same descriptors");
+    // An id that is no cloud of any split is still an error.
+    let ([rows, dim], mut values) = aegis::data::npy::read_npy_f32(&npy).unwrap();
+    values.extend_from_within(..dim);
+    let mut ids = all.clone();
+    ids.push(format!("{}/999", test[0].split('/').next().unwrap()));
+    aegis::data::npy::write_npy_f32(&npy, rows + 1, dim, &values).unwrap();
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("all.ids.txt") && e.contains(&ids[rows]), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn eval_without_queries_is_an_error_naming_the_split_and_the_data() {
     use aegis::data::scannetpr::{ScanNetPR, Split};
     let dir = synth("evalempty", 6, 3);

@@ -297,14 +297,17 @@ fn rows(ids: &[&str]) -> DescriptorFile {
 }
 
 fn align_err(set: &SceneSet, file: &DescriptorFile) -> String {
-    align_descriptors(set, file).unwrap_err().to_string()
+    align_descriptors(set, file, |_| false)
+        .unwrap_err()
+        .to_string()
 }
 
 #[test]
 fn rows_are_reordered_to_the_frames_of_the_split() {
     let set = split_of(&[("a", 0), ("a", 5), ("b", 1)]);
-    let got = align_descriptors(&set, &rows(&["b/1", "a/0", "a/5"])).unwrap();
-    assert_eq!(got, [1.0, 1.0, 2.0, 2.0, 0.0, 0.0]);
+    let got = align_descriptors(&set, &rows(&["b/1", "a/0", "a/5"]), |_| false).unwrap();
+    assert_eq!(got.descriptors, [1.0, 1.0, 2.0, 2.0, 0.0, 0.0]);
+    assert_eq!(got.ignored, 0);
 }
 
 #[test]
@@ -339,9 +342,7 @@ fn alignment_errors_name_the_files() {
     );
     let e = align_err(&set, &rows(&["a/0", "a/5", "b/1", "b/7"]));
     assert!(
-        e.contains("/data/d.ids.txt")
-            && e.contains("b/7")
-            && e.contains("not clouds of this split"),
+        e.contains("/data/d.ids.txt") && e.contains("b/7") && e.contains("no split"),
         "{e}"
     );
     let e = align_err(&set, &rows(&["a/0", "b/1"]));
@@ -367,4 +368,25 @@ fn alignment_errors_name_the_files() {
         e.contains("/data/d.ids.txt") && e.contains("/data/d.npy") && e.contains("4 ids for 3"),
         "{e}"
     );
+}
+
+#[test]
+fn rows_of_other_clouds_of_the_data_set_are_left_out() {
+    // The rows of a whole data set: "t/*" is another split's scene, "a/9" a frame the split
+    // skips; "x/1" is no cloud at all.
+    let set = split_of(&[("a", 0), ("a", 5), ("b", 1)]);
+    let elsewhere = |id: &str| id.starts_with("t/") || id == "a/9";
+    let file = rows(&["t/0", "a/0", "t/3", "a/5", "a/9", "b/1"]);
+    let got = align_descriptors(&set, &file, elsewhere).unwrap();
+    assert_eq!(got.ignored, 3);
+    assert_eq!(got.descriptors, [1.0, 1.0, 3.0, 3.0, 5.0, 5.0]);
+    // A misspelt id is still an error, and so is a frame of the split without a row.
+    let e = align_descriptors(&set, &rows(&["t/0", "a/0", "a/5", "b/1", "x/1"]), elsewhere)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("x/1") && e.contains("/data/d.ids.txt"), "{e}");
+    let e = align_descriptors(&set, &rows(&["t/0", "a/0", "b/1"]), elsewhere)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("a/5"), "{e}");
 }

@@ -271,6 +271,48 @@ fn a_scene_listed_twice_is_an_error_naming_the_split_file() {
 }
 
 #[test]
+fn the_split_index_knows_the_clouds_of_every_split() {
+    let root = scratch("index");
+    let cfg = SynthConfig {
+        rooms: 6,
+        scans_per_room: 1,
+        keyframes_per_scan: 3,
+        seed: 3,
+        ..Default::default()
+    };
+    generate(&root, &cfg).unwrap();
+    let ds = ScanNetPR::open(&root).unwrap();
+    let mut index = ds.split_index().unwrap();
+    for split in Split::ALL {
+        for f in ds.load_split(split).unwrap().frames {
+            assert!(index.is_cloud(&f.id()), "{}", f.id());
+        }
+    }
+    let scene = ds.scene_names(Split::Test).unwrap()[0].clone();
+    for bad in [
+        format!("{scene}/999"),
+        format!("{scene}/x"),
+        scene.clone(),
+        "scene9999_00/0".to_string(),
+    ] {
+        assert!(!index.is_cloud(&bad), "{bad}");
+    }
+    // A scene in scans/ that no split lists holds no cloud of a split.
+    let listed: Vec<String> = Split::ALL
+        .iter()
+        .flat_map(|s| ds.scene_names(*s).unwrap())
+        .collect();
+    std::fs::write(ds.split_file(Split::Train), "").unwrap();
+    std::fs::write(ds.split_file(Split::Val), "").unwrap();
+    std::fs::write(ds.split_file(Split::Test), format!("{scene}\n")).unwrap();
+    let mut index = ds.split_index().unwrap();
+    assert!(index.is_cloud(&format!("{scene}/0")));
+    let other = listed.iter().find(|s| **s != scene).unwrap();
+    assert!(!index.is_cloud(&format!("{other}/0")), "{other}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
 fn synthetic_data_reads_back_consistently() {
     let root = scratch("synth");
     let cfg = SynthConfig {

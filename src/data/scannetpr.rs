@@ -23,7 +23,7 @@ use crate::data::ply::{read_ply, ReadOptions};
 use crate::eval::Keyframe;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
@@ -236,6 +236,46 @@ impl SceneSet {
     }
 }
 
+/// The scenes that the split files list and the clouds of those scenes (listed lazily, one
+/// scene's `input_pcd_0mean/` at a time): whether an id (`sceneXXXX_YY/<fid>`) names a cloud of
+/// some split, including frames that a split skips.
+#[derive(Clone, Debug)]
+pub struct SplitIndex {
+    scans: PathBuf,
+    listed: HashSet<String>,
+    frames: HashMap<String, HashSet<u32>>,
+}
+
+impl SplitIndex {
+    /// Whether `id` is a cloud in `input_pcd_0mean/` of a scene that some split file lists.
+    pub fn is_cloud(&mut self, id: &str) -> bool {
+        let Some((scene, fid)) = id.rsplit_once('/') else {
+            return false;
+        };
+        let Ok(fid) = fid.parse::<u32>() else {
+            return false;
+        };
+        if !self.listed.contains(scene) {
+            return false;
+        }
+        let scans = &self.scans;
+        self.frames
+            .entry(scene.to_string())
+            .or_insert_with(|| {
+                let dir = scans.join(scene).join("input_pcd_0mean");
+                std::fs::read_dir(dir)
+                    .map(|entries| {
+                        entries
+                            .flatten()
+                            .filter_map(|e| parse_frame_id(scene, e.file_name().to_str()?))
+                            .collect()
+                    })
+                    .unwrap_or_default()
+            })
+            .contains(&fid)
+    }
+}
+
 /// One cached centroid (see the module docs for when it is reused).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 struct CacheEntry {
@@ -327,6 +367,22 @@ impl ScanNetPR {
             names.push(name.to_string());
         }
         Ok(names)
+    }
+
+    /// What tells a cloud of some split of this data set from an id that names none
+    /// ([`SplitIndex`]): reads the split files that exist.
+    pub fn split_index(&self) -> Result<SplitIndex> {
+        let mut listed = HashSet::new();
+        for split in Split::ALL {
+            if self.split_file(split).is_file() {
+                listed.extend(self.scene_names(split)?);
+            }
+        }
+        Ok(SplitIndex {
+            scans: self.root.join("scans"),
+            listed,
+            frames: HashMap::new(),
+        })
     }
 
     /// Loads every scene of `split`.

@@ -23,7 +23,9 @@ pub struct Args {
     /// Descriptors as float32 [N, D] .npy (with --ids).
     #[arg(long, requires = "ids", conflicts_with = "method")]
     descriptors: Option<PathBuf>,
-    /// One cloud id per line (`sceneXXXX_YY/<fid>`), row i naming descriptor row i.
+    /// One cloud id per line (`sceneXXXX_YY/<fid>`), row i naming descriptor row i. Rows of
+    /// clouds that the split does not evaluate (other splits, as from `aegis extract` of the
+    /// whole data set) are left out; an id that is no cloud of the data set is an error.
     #[arg(long, requires = "descriptors")]
     ids: Option<PathBuf>,
     /// Compute the descriptors with a built-in method instead of reading them.
@@ -116,8 +118,18 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
         (Some(d), Some(i), None) => {
             let file = DescriptorFile::read(d, i)?;
-            let desc = align_descriptors(&set, &file)?;
-            ("descriptors", file.dim, desc)
+            let mut index = data.split_index()?;
+            let aligned = align_descriptors(&set, &file, |id| index.is_cloud(id))?;
+            if aligned.ignored > 0 {
+                eprintln!(
+                    "ignored {} rows of {}: clouds of the data set that the {} split does not \
+                     evaluate (other splits, skipped frames)",
+                    aligned.ignored,
+                    d.display(),
+                    args.split.name()
+                );
+            }
+            ("descriptors", file.dim, aligned.descriptors)
         }
         (None, None, Some(_)) => {
             let desc = aegis::eval::describe_split_each(&set, HANDCRAFTED_DIM, true, |c| {
