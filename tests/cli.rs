@@ -1145,3 +1145,241 @@ fn killed_and_resumed(data: &std::path::Path, args: &[String]) {
     );
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// The test split's cloud ids of synthetic data at `dir`, in frame order.
+fn test_ids(dir: &std::path::Path) -> Vec<String> {
+    use aegis::data::scannetpr::{ScanNetPR, Split};
+    let set = ScanNetPR::open(dir)
+        .unwrap()
+        .load_split(Split::Test)
+        .unwrap();
+    set.frames.iter().map(|f| f.id()).collect()
+}
+
+/// `aegis eval --data DIR --descriptors NPY --ids IDS`, which must fail: its stderr.
+fn eval_fails(dir: &std::path::Path, npy: &std::path::Path, ids: &std::path::Path) -> String {
+    let out = aegis(&[
+        "eval",
+        "--data",
+        dir.to_str().unwrap(),
+        "--descriptors",
+        npy.to_str().unwrap(),
+        "--ids",
+        ids.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
+    assert!(!out.status.success(), "{stdout}");
+    assert!(!stdout.contains("R@1"), "a recall was printed: {stdout}");
+    stderr
+}
+
+#[test]
+fn eval_of_non_finite_descriptors_is_an_error_naming_the_file_and_the_cloud() {
+    let dir = synth("evalnan", 6, 3);
+    let ids = test_ids(&dir);
+    let (npy, idf) = (dir.join("d.npy"), dir.join("d.ids.txt"));
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    let n = ids.len();
+    assert!(n >= 3);
+    // All NaN: the first row is named.
+    aegis::data::npy::write_npy_f32(&npy, n, 4, &vec![f32::NAN; n * 4]).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("d.npy") && e.contains(&ids[0]), "{e}");
+    // One infinity in row 2.
+    let mut v: Vec<f32> = (0..n * 4).map(|i| i as f32).collect();
+    v[2 * 4 + 1] = f32::INFINITY;
+    aegis::data::npy::write_npy_f32(&npy, n, 4, &v).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("d.npy") && e.contains(&ids[2]), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_with_nan_weights_is_an_error_naming_the_weights_and_the_cloud() {
+    let dir = synth("evalnanw", 6, 3);
+    let w = dir.join("w.safetensors");
+    aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    let mut weights = aegis::model::Weights::load(&w).unwrap();
+    let names: Vec<String> = weights.iter().map(|(n, _)| n.to_string()).collect();
+    for n in &names {
+        weights.get_mut(n).unwrap().data.fill(f32::NAN);
+    }
+    weights.save(&w).unwrap();
+    let out = aegis(&[
+        "eval",
+        "--data",
+        dir.to_str().unwrap(),
+        "--weights",
+        w.to_str().unwrap(),
+    ]);
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    assert!(
+        e.contains("w.safetensors") && e.contains(&test_ids(&dir)[0]),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_alignment_errors_name_the_files() {
+    let dir = synth("evalalign", 6, 3);
+    let ids = test_ids(&dir);
+    let n = ids.len();
+    let (npy, idf) = (dir.join("d.npy"), dir.join("d.ids.txt"));
+    let values: Vec<f32> = (0..(n + 1) * 4).map(|i| i as f32).collect();
+    // One id twice.
+    let mut twice = ids.clone();
+    twice.push(ids[0].clone());
+    aegis::data::npy::write_ids(&idf, &twice).unwrap();
+    aegis::data::npy::write_npy_f32(&npy, n + 1, 4, &values).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(
+        e.contains("d.ids.txt") && e.contains(&ids[0]) && e.contains("twice"),
+        "{e}"
+    );
+    // A misspelt id.
+    let mut misspelt = ids.clone();
+    misspelt.push("scene0000_0/0".into());
+    aegis::data::npy::write_ids(&idf, &misspelt).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(
+        e.contains("d.ids.txt") && e.contains("scene0000_0/0"),
+        "{e}"
+    );
+    // Shape [n, 0].
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    aegis::data::npy::write_npy_f32(&npy, n, 0, &[]).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("d.npy") && e.contains("dimension 0"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_names_the_whole_dtype_it_cannot_read() {
+    let dir = synth("evaldtype", 6, 3);
+    let ids = test_ids(&dir);
+    let (npy, idf) = (dir.join("d.npy"), dir.join("d.ids.txt"));
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    // What numpy writes for np.zeros(n, dtype=[('a', '<f4'), ('b', '<f4')]).
+    let dtype = "[('a', '<f4'), ('b', '<f4')]";
+    let mut header = format!(
+        "{{'descr': {dtype}, 'fortran_order': False, 'shape': ({},), }}",
+        ids.len()
+    );
+    header.push_str(&" ".repeat((64 - (10 + header.len() + 1) % 64) % 64));
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    bytes.resize(bytes.len() + ids.len() * 8, 0);
+    std::fs::write(&npy, bytes).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("d.npy") && e.contains(dtype), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_of_a_whole_data_set_extract_ignores_the_other_splits() {
+    let dir = synth("evalall", 6, 3);
+    let d = dir.to_str().unwrap();
+    let w = dir.join("w.safetensors");
+    let (npy, idf) = (dir.join("all.npy"), dir.join("all.ids.txt"));
+    aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    let w = w.to_str().unwrap();
+    aegis_ok(&[
+        "extract",
+        "--weights",
+        w,
+        "--input",
+        d,
+        "--out",
+        npy.to_str().unwrap(),
+    ]);
+    let out = aegis_ok(&[
+        "eval",
+        "--data",
+        d,
+        "--descriptors",
+        npy.to_str().unwrap(),
+        "--ids",
+        idf.to_str().unwrap(),
+        "--json",
+    ]);
+    let all = aegis::data::npy::read_ids(&idf).unwrap();
+    let test = test_ids(&dir);
+    assert!(all.len() > test.len());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains(&format!("ignored {} rows", all.len() - test.len())),
+        "{stderr}"
+    );
+    let from_file: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let direct = aegis_ok(&["eval", "--data", d, "--weights", w, "--json"]);
+    let direct: serde_json::Value = serde_json::from_slice(&direct.stdout).unwrap();
+    assert_eq!(from_file, direct, "the same clouds, the same descriptors");
+    // An id that is no cloud of any split is still an error.
+    let ([rows, dim], mut values) = aegis::data::npy::read_npy_f32(&npy).unwrap();
+    values.extend_from_within(..dim);
+    let mut ids = all.clone();
+    ids.push(format!("{}/999", test[0].split('/').next().unwrap()));
+    aegis::data::npy::write_npy_f32(&npy, rows + 1, dim, &values).unwrap();
+    aegis::data::npy::write_ids(&idf, &ids).unwrap();
+    let e = eval_fails(&dir, &npy, &idf);
+    assert!(e.contains("all.ids.txt") && e.contains(&ids[rows]), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_without_queries_is_an_error_naming_the_split_and_the_data() {
+    use aegis::data::scannetpr::{ScanNetPR, Split};
+    let dir = synth("evalempty", 6, 3);
+    let d = dir.to_str().unwrap();
+    let ds = ScanNetPR::open(&dir).unwrap();
+    let list = ds.split_file(Split::Test);
+    let scenes = ds.scene_names(Split::Test).unwrap();
+    let handcrafted = || aegis(&["eval", "--data", d, "--method", "handcrafted"]);
+    let fails = || {
+        let out = handcrafted();
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(!out.status.success(), "{stdout}");
+        assert!(!stdout.contains("R@1"), "a recall was printed: {stdout}");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    // A scene listed twice.
+    std::fs::write(&list, format!("{}\n{}\n", scenes[0], scenes[0])).unwrap();
+    let e = fails();
+    assert!(
+        e.contains("scannetv2_test.txt") && e.contains(&format!("{} is listed twice", scenes[0])),
+        "{e}"
+    );
+    // An empty split.
+    std::fs::write(&list, "").unwrap();
+    let e = fails();
+    assert!(
+        e.contains(d) && e.contains("scannetv2_test.txt") && e.contains("no queries"),
+        "{e}"
+    );
+    // A scene without its cloud folder: reported, naming the folder; with nothing else to
+    // evaluate, an error.
+    std::fs::write(&list, format!("{}\n", scenes[0])).unwrap();
+    let folder = ds.scene_dir(&scenes[0]).join("input_pcd_0mean");
+    std::fs::rename(&folder, dir.join("moved")).unwrap();
+    let e = fails();
+    assert!(
+        e.contains(&folder.display().to_string()) && e.contains("missing"),
+        "{e}"
+    );
+    assert!(
+        e.contains("no queries") && e.contains("scannetv2_test.txt"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

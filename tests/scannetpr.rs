@@ -207,12 +207,108 @@ fn scene_without_keyframes_is_reported_not_dropped() {
         .without_cache()
         .load_split(Split::Test)
         .unwrap();
-    assert_eq!(
-        set.skipped,
-        vec![("scene9001_00".to_string(), "no usable keyframe".to_string())]
+    assert_eq!(set.skipped.len(), 1, "{:?}", set.skipped);
+    let (scene, why) = &set.skipped[0];
+    assert_eq!(scene, "scene9001_00");
+    assert!(
+        why.starts_with("no usable keyframe")
+            && why.contains("scene9001_00/input_pcd_0mean")
+            && why.contains("no .ply"),
+        "{why}"
     );
     assert_eq!(set.scenes.len(), 1);
     assert_eq!(set.frames.len(), 5);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_scene_without_its_cloud_folder_is_reported_naming_the_folder() {
+    let root = scratch("nofolder");
+    copy_dir(Path::new(FIXTURE), &root);
+    std::fs::create_dir_all(root.join("scans/scene9001_00/pose")).unwrap();
+    std::fs::write(
+        root.join("views/Tasks/Benchmark/scannetv2_test.txt"),
+        "scene9001_00\nscene9000_00\n",
+    )
+    .unwrap();
+    let set = ScanNetPR::open(&root)
+        .unwrap()
+        .without_cache()
+        .load_split(Split::Test)
+        .unwrap();
+    assert_eq!(set.skipped.len(), 1, "{:?}", set.skipped);
+    let (scene, why) = &set.skipped[0];
+    assert_eq!(scene, "scene9001_00");
+    assert!(
+        why.contains("scans/scene9001_00/input_pcd_0mean") && why.contains("missing"),
+        "{why}"
+    );
+    assert_eq!(set.frames.len(), 5);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_scene_listed_twice_is_an_error_naming_the_split_file() {
+    let root = scratch("twice");
+    copy_dir(Path::new(FIXTURE), &root);
+    std::fs::write(
+        root.join("views/Tasks/Benchmark/scannetv2_test.txt"),
+        "scene9000_00\n\nscene9000_00\n",
+    )
+    .unwrap();
+    let e = err_of(&root, Split::Test);
+    assert!(
+        e.contains("scannetv2_test.txt")
+            && e.contains("scene9000_00 is listed twice")
+            && e.contains("lines 1 and 3"),
+        "{e}"
+    );
+    let ds = ScanNetPR::open(&root).unwrap().without_cache();
+    let names = vec!["scene9000_00".to_string(), "scene9000_00".to_string()];
+    let e = ds.load_scenes(&names).unwrap_err().to_string();
+    assert!(e.contains("scene9000_00") && e.contains("twice"), "{e}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn the_split_index_knows_the_clouds_of_every_split() {
+    let root = scratch("index");
+    let cfg = SynthConfig {
+        rooms: 6,
+        scans_per_room: 1,
+        keyframes_per_scan: 3,
+        seed: 3,
+        ..Default::default()
+    };
+    generate(&root, &cfg).unwrap();
+    let ds = ScanNetPR::open(&root).unwrap();
+    let mut index = ds.split_index().unwrap();
+    for split in Split::ALL {
+        for f in ds.load_split(split).unwrap().frames {
+            assert!(index.is_cloud(&f.id()), "{}", f.id());
+        }
+    }
+    let scene = ds.scene_names(Split::Test).unwrap()[0].clone();
+    for bad in [
+        format!("{scene}/999"),
+        format!("{scene}/x"),
+        scene.clone(),
+        "scene9999_00/0".to_string(),
+    ] {
+        assert!(!index.is_cloud(&bad), "{bad}");
+    }
+    // A scene in scans/ that no split lists holds no cloud of a split.
+    let listed: Vec<String> = Split::ALL
+        .iter()
+        .flat_map(|s| ds.scene_names(*s).unwrap())
+        .collect();
+    std::fs::write(ds.split_file(Split::Train), "").unwrap();
+    std::fs::write(ds.split_file(Split::Val), "").unwrap();
+    std::fs::write(ds.split_file(Split::Test), format!("{scene}\n")).unwrap();
+    let mut index = ds.split_index().unwrap();
+    assert!(index.is_cloud(&format!("{scene}/0")));
+    let other = listed.iter().find(|s| **s != scene).unwrap();
+    assert!(!index.is_cloud(&format!("{other}/0")), "{other}");
     std::fs::remove_dir_all(&root).unwrap();
 }
 

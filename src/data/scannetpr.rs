@@ -23,6 +23,7 @@ use crate::data::ply::{read_ply, ReadOptions};
 use crate::eval::Keyframe;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, HashSet};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
@@ -235,6 +236,46 @@ impl SceneSet {
     }
 }
 
+/// The scenes that the split files list and the clouds of those scenes (listed lazily, one
+/// scene's `input_pcd_0mean/` at a time): whether an id (`sceneXXXX_YY/<fid>`) names a cloud of
+/// some split, including frames that a split skips.
+#[derive(Clone, Debug)]
+pub struct SplitIndex {
+    scans: PathBuf,
+    listed: HashSet<String>,
+    frames: HashMap<String, HashSet<u32>>,
+}
+
+impl SplitIndex {
+    /// Whether `id` is a cloud in `input_pcd_0mean/` of a scene that some split file lists.
+    pub fn is_cloud(&mut self, id: &str) -> bool {
+        let Some((scene, fid)) = id.rsplit_once('/') else {
+            return false;
+        };
+        let Ok(fid) = fid.parse::<u32>() else {
+            return false;
+        };
+        if !self.listed.contains(scene) {
+            return false;
+        }
+        let scans = &self.scans;
+        self.frames
+            .entry(scene.to_string())
+            .or_insert_with(|| {
+                let dir = scans.join(scene).join("input_pcd_0mean");
+                std::fs::read_dir(dir)
+                    .map(|entries| {
+                        entries
+                            .flatten()
+                            .filter_map(|e| parse_frame_id(scene, e.file_name().to_str()?))
+                            .collect()
+                    })
+                    .unwrap_or_default()
+            })
+            .contains(&fid)
+    }
+}
+
 /// One cached centroid (see the module docs for when it is reused).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 struct CacheEntry {
@@ -296,7 +337,8 @@ impl ScanNetPR {
         self.root.join("scans").join(scene)
     }
 
-    /// The scene names listed for `split`.
+    /// The scene names listed for `split`. A scene listed twice is an error: its keyframes
+    /// would count twice.
     pub fn scene_names(&self, split: Split) -> Result<Vec<String>> {
         let path = self.split_file(split);
         let text = std::fs::read_to_string(&path).map_err(|e| {
@@ -305,12 +347,42 @@ impl ScanNetPR {
                 format!("cannot read the {} split list: {e}", split.name()),
             )
         })?;
-        Ok(text
-            .lines()
-            .map(str::trim)
-            .filter(|l| !l.is_empty())
-            .map(String::from)
-            .collect())
+        let mut names: Vec<String> = Vec::new();
+        let mut line_of: HashMap<&str, usize> = HashMap::new();
+        for (i, line) in text.lines().enumerate() {
+            let name = line.trim();
+            if name.is_empty() {
+                continue;
+            }
+            if let Some(first) = line_of.insert(name, i + 1) {
+                return Err(Error::dataset(
+                    &path,
+                    format!(
+                        "scene {name} is listed twice (lines {first} and {}); \
+                         its keyframes would count twice",
+                        i + 1
+                    ),
+                ));
+            }
+            names.push(name.to_string());
+        }
+        Ok(names)
+    }
+
+    /// What tells a cloud of some split of this data set from an id that names none
+    /// ([`SplitIndex`]): reads the split files that exist.
+    pub fn split_index(&self) -> Result<SplitIndex> {
+        let mut listed = HashSet::new();
+        for split in Split::ALL {
+            if self.split_file(split).is_file() {
+                listed.extend(self.scene_names(split)?);
+            }
+        }
+        Ok(SplitIndex {
+            scans: self.root.join("scans"),
+            listed,
+            frames: HashMap::new(),
+        })
     }
 
     /// Loads every scene of `split`.
@@ -319,14 +391,20 @@ impl ScanNetPR {
         self.load_scenes(&names)
     }
 
-    /// Loads the named scenes (keyframes, poses, centroids).
+    /// Loads the named scenes (keyframes, poses, centroids); a scene named twice is an error. A
+    /// scene without a usable keyframe is skipped, with the reason in [`SceneSet::skipped`].
     pub fn load_scenes(&self, names: &[String]) -> Result<SceneSet> {
         let mut set = SceneSet::default();
-        for name in names {
+        for (i, name) in names.iter().enumerate() {
+            if names[..i].contains(name) {
+                return Err(Error::Invalid(format!(
+                    "scene {name} is asked for twice; its keyframes would count twice"
+                )));
+            }
             let frames = self.load_scene(name, &mut set.skipped)?;
             if frames.is_empty() {
-                set.skipped
-                    .push((name.clone(), "no usable keyframe".to_string()));
+                let why = self.why_no_keyframe(name);
+                set.skipped.push((name.clone(), why));
                 continue;
             }
             let start = set.frames.len();
@@ -334,6 +412,27 @@ impl ScanNetPR {
             set.scenes.push((name.clone(), start..set.frames.len()));
         }
         Ok(set)
+    }
+
+    /// Why a scene gave no usable keyframe, naming the folder when it is the folder.
+    fn why_no_keyframe(&self, scene: &str) -> String {
+        let meaned = self.scene_dir(scene).join("input_pcd_0mean");
+        let has_ply = std::fs::read_dir(&meaned).ok().map(|entries| {
+            entries
+                .flatten()
+                .any(|e| e.file_name().to_string_lossy().ends_with(".ply"))
+        });
+        match has_ply {
+            None => format!(
+                "no usable keyframe: the cloud folder {} is missing",
+                meaned.display()
+            ),
+            Some(false) => format!(
+                "no usable keyframe: the cloud folder {} holds no .ply cloud",
+                meaned.display()
+            ),
+            Some(true) => "no usable keyframe: each of its clouds is skipped".to_string(),
+        }
     }
 
     /// The usable frames of one scene, sorted by frame id; unusable ones go to `skipped`.
@@ -393,8 +492,12 @@ impl ScanNetPR {
         skipped: &mut Vec<(String, String)>,
     ) -> Result<Vec<Listing>> {
         let meaned = dir.join("input_pcd_0mean");
-        let Ok(entries) = std::fs::read_dir(&meaned) else {
-            return Ok(Vec::new());
+        // A missing folder leaves the scene without keyframes (reported by `load_scenes`);
+        // one that exists but cannot be read is an error.
+        let entries = match std::fs::read_dir(&meaned) {
+            Ok(entries) => entries,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(Error::io(&meaned, e)),
         };
         let mut paths = entries
             .map(|e| e.map(|e| e.path()))

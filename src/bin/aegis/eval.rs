@@ -5,9 +5,11 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use aegis::data::npy::{read_ids, read_npy_f32};
 use aegis::data::scannetpr::{ScanNetPR, Split};
-use aegis::eval::{align_descriptors, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM};
+use aegis::eval::{
+    align_descriptors, build_database, evaluate, first_non_finite, handcrafted_descriptor,
+    DescriptorFile, Recall, HANDCRAFTED_DIM,
+};
 
 /// `aegis eval`
 #[derive(clap::Args)]
@@ -21,7 +23,9 @@ pub struct Args {
     /// Descriptors as float32 [N, D] .npy (with --ids).
     #[arg(long, requires = "ids", conflicts_with = "method")]
     descriptors: Option<PathBuf>,
-    /// One cloud id per line (`sceneXXXX_YY/<fid>`), row i naming descriptor row i.
+    /// One cloud id per line (`sceneXXXX_YY/<fid>`), row i naming descriptor row i. Rows of
+    /// clouds that the split does not evaluate (other splits, as from `aegis extract` of the
+    /// whole data set) are left out; an id that is no cloud of the data set is an error.
     #[arg(long, requires = "descriptors")]
     ids: Option<PathBuf>,
     /// Compute the descriptors with a built-in method instead of reading them.
@@ -92,6 +96,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     for (scene, why) in &set.skipped {
         eprintln!("skipped {scene}: {why}");
     }
+    let keyframes = set.keyframes();
+    // Before any descriptor is read or computed: without queries there is no recall.
+    if build_database(&keyframes).queries.is_empty() {
+        anyhow::bail!("{}", no_queries(args, &data, &set));
+    }
     if let Some(w) = &args.weights {
         let gpu = args.adapter.open()?;
         let weights = aegis::model::Weights::load(w)?;
@@ -103,39 +112,80 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let desc = aegis::eval::describe_split(&set, dim, true, batch, |c| {
             embedder.describe_batch(&gpu, c)
         })?;
-        return report(args, "aegis", &evaluate(&set.keyframes(), &desc, dim)?);
+        check_finite(&set, &desc, dim, &format!("the weights {}", w.display()))?;
+        return report(args, "aegis", &evaluate(&keyframes, &desc, dim)?);
     }
     let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
         (Some(d), Some(i), None) => {
-            let ([rows, dim], values) = read_npy_f32(d)?;
-            let ids = read_ids(i)?;
-            if ids.len() != rows {
-                anyhow::bail!(
-                    "{}: {} ids for {} descriptor rows in {}",
-                    i.display(),
-                    ids.len(),
-                    rows,
-                    d.display()
+            let file = DescriptorFile::read(d, i)?;
+            let mut index = data.split_index()?;
+            let aligned = align_descriptors(&set, &file, |id| index.is_cloud(id))?;
+            if aligned.ignored > 0 {
+                eprintln!(
+                    "ignored {} rows of {}: clouds of the data set that the {} split does not \
+                     evaluate (other splits, skipped frames)",
+                    aligned.ignored,
+                    d.display(),
+                    args.split.name()
                 );
             }
-            (
-                "descriptors",
-                dim,
-                align_descriptors(&set, &ids, &values, dim)?,
-            )
+            ("descriptors", file.dim, aligned.descriptors)
         }
-        (None, None, Some(_)) => (
-            "handcrafted",
-            HANDCRAFTED_DIM,
-            aegis::eval::describe_split_each(&set, HANDCRAFTED_DIM, true, |c| {
+        (None, None, Some(_)) => {
+            let desc = aegis::eval::describe_split_each(&set, HANDCRAFTED_DIM, true, |c| {
                 Ok(handcrafted_descriptor(c))
-            })?,
-        ),
+            })?;
+            check_finite(&set, &desc, HANDCRAFTED_DIM, "the handcrafted method")?;
+            ("handcrafted", HANDCRAFTED_DIM, desc)
+        }
         _ => anyhow::bail!(
             "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
         ),
     };
-    report(args, name, &evaluate(&set.keyframes(), &desc, dim)?)
+    report(args, name, &evaluate(&keyframes, &desc, dim)?)
+}
+
+/// Why the split gives no query, naming the split file and the data folder.
+fn no_queries(args: &Args, data: &ScanNetPR, set: &aegis::data::scannetpr::SceneSet) -> String {
+    let split = data.split_file(args.split);
+    let listed = data.scene_names(args.split).map_or(0, |n| n.len());
+    let what = if listed == 0 {
+        "it lists no scene".to_string()
+    } else if set.frames.is_empty() {
+        format!("it lists {listed} scene(s), none with a usable keyframe (see the skipped above)")
+    } else {
+        format!(
+            "its {} keyframes are all database entries (each scan's keyframes are at least \
+             {} m apart)",
+            set.frames.len(),
+            aegis::eval::REVISIT_RADIUS
+        )
+    };
+    format!(
+        "{}: the {} split ({}) has no queries to evaluate: {what}",
+        args.data.display(),
+        args.split.name(),
+        split.display()
+    )
+}
+
+/// An error naming `source` and the first cloud whose descriptor is not finite.
+fn check_finite(
+    set: &aegis::data::scannetpr::SceneSet,
+    desc: &[f32],
+    dim: usize,
+    source: &str,
+) -> anyhow::Result<()> {
+    if let Some(i) = first_non_finite(desc, dim) {
+        let f = &set.frames[i];
+        anyhow::bail!(
+            "{source} gave a descriptor with NaN or infinite values for cloud {} ({}): no \
+             recall can be computed from it",
+            f.id(),
+            f.cloud.display()
+        );
+    }
+    Ok(())
 }
 
 fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {
