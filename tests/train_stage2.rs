@@ -150,6 +150,13 @@ fn stage2_writes_its_run_describes_and_resumes() {
         .unwrap()
         .to_string();
     assert!(e.contains("no place-recognition head"), "{e}");
+    // The weights' own preset wins; asking for another is an error, not a wall of shapes.
+    let trained = Weights::load(&report.model).unwrap();
+    let e = Embedder::new(&gpu, &trained, Some(Preset::Paper), None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("preset tiny, not paper"), "{e}");
     let log = std::fs::read_to_string(out.join(LOG_FILE)).unwrap();
     assert_eq!(log.lines().count(), 4);
     for l in log.lines() {

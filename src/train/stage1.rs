@@ -603,15 +603,22 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
             seconds: sums.seconds + started.elapsed().as_secs_f64(),
         };
         if cfg.progress {
+            // An empty val split has no accuracy: say so rather than NaN%.
+            let val = if record.val_accuracy.is_finite() {
+                format!(
+                    "val acc {:.1}%, val mIoU {:.1}%",
+                    100.0 * record.val_accuracy,
+                    100.0 * record.val_miou
+                )
+            } else {
+                "no validation (no labelled val points)".into()
+            };
             eprintln!(
-                "epoch {}: loss {:.4} (cross-entropy {:.4}), train acc {:.1}%, val acc {:.1}%, \
-                 val mIoU {:.1}% ({:.1} s)",
+                "epoch {}: loss {:.4} (cross-entropy {:.4}), train acc {:.1}%, {val} ({:.1} s)",
                 record.epoch,
                 record.loss,
                 record.cross_entropy,
                 100.0 * record.train_accuracy,
-                100.0 * record.val_accuracy,
-                100.0 * record.val_miou,
                 record.seconds
             );
         }

@@ -717,9 +717,21 @@ impl Embedder {
         preset: Option<Preset>,
         limits: Limits,
     ) -> Result<Embedder> {
-        let preset = preset.or(weights.meta.preset).ok_or_else(|| {
-            Error::Invalid("the weights name no preset: pass --preset paper|tiny".into())
-        })?;
+        let preset = match (weights.meta.preset, preset) {
+            (Some(own), Some(asked)) if own != asked => {
+                return Err(Error::Invalid(format!(
+                    "the weights are of preset {own}, not {asked}: leave --preset out (it is for \
+                     weights that name none)"
+                )))
+            }
+            (Some(own), _) => own,
+            (None, Some(asked)) => asked,
+            (None, None) => {
+                return Err(Error::Invalid(
+                    "the weights name no preset: pass --preset paper|tiny".into(),
+                ))
+            }
+        };
         let attention = weights
             .meta
             .attention
@@ -1579,6 +1591,16 @@ pub fn run_sharing_taps(
     let dataset = ScanNetPR::open(&opts.data)?;
     let train = dataset.load_split(Split::Train)?;
     let val = dataset.load_split(Split::Val)?;
+    if crate::eval::build_database(&val.keyframes())
+        .queries
+        .is_empty()
+    {
+        eprintln!(
+            "note: the val split of {} has no queries: each epoch's val recall@1 is 0 and \
+             says nothing of the head",
+            opts.data.display()
+        );
+    }
     let sampler = TupleSampler::new(&train, opts.other_negative)?;
     let head = Head::new(&cfg)?;
     let pyramid = pyramid_config(&cfg, resolve_limits(opts, &init)?, opts.seed);

@@ -170,11 +170,16 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
     let records = stage1::run(&gpu, &cfg)
         .with_context(|| format!("stage-1 training into {}", args.out.display()))?;
     match records.last() {
-        Some(r) => eprintln!(
+        Some(r) if r.val_accuracy.is_finite() => eprintln!(
             "done: epoch {}, val accuracy {:.1}%, val mIoU {:.1}%; weights in {}",
             r.epoch,
             100.0 * r.val_accuracy,
             100.0 * r.val_miou,
+            args.out.join(aegis::train::MODEL_FILE).display()
+        ),
+        Some(r) => eprintln!(
+            "done: epoch {}, no validation (the val split has no labelled point); weights in {}",
+            r.epoch,
             args.out.join(aegis::train::MODEL_FILE).display()
         ),
         None => eprintln!("nothing to do: {} epochs are done", cfg.epochs),
