@@ -1,5 +1,6 @@
 //! The `aegis` binary as a user runs it: JSON shapes, exit codes, and errors that name the file.
 
+use std::path::Path;
 use std::process::Command;
 
 fn aegis(args: &[&str]) -> std::process::Output {
@@ -19,6 +20,22 @@ fn aegis_ok(args: &[&str]) -> std::process::Output {
         String::from_utf8_lossy(&out.stderr)
     );
     out
+}
+
+/// The arguments of `aegis eval --data DIR --descriptors NPY --ids IDS`, then `extra`.
+fn eval_files<'a>(dir: &'a Path, npy: &'a Path, ids: &'a Path, extra: &[&'a str]) -> Vec<&'a str> {
+    let path = |p: &'a Path| p.to_str().unwrap();
+    let mut a = vec![
+        "eval",
+        "--data",
+        path(dir),
+        "--descriptors",
+        path(npy),
+        "--ids",
+        path(ids),
+    ];
+    a.extend_from_slice(extra);
+    a
 }
 
 /// A fresh synthetic ScanNetPR of `rooms` rooms, one scan each, in a temporary folder named
@@ -257,16 +274,7 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
     let idf = dir.join("ids.txt");
     aegis::data::npy::write_npy_f32(&npy, ids.len(), aegis::eval::HANDCRAFTED_DIM, &rows).unwrap();
     aegis::data::npy::write_ids(&idf, &ids).unwrap();
-    let out = aegis_ok(&[
-        "eval",
-        "--data",
-        d,
-        "--descriptors",
-        npy.to_str().unwrap(),
-        "--ids",
-        idf.to_str().unwrap(),
-        "--json",
-    ]);
+    let out = aegis_ok(&eval_files(Path::new(d), &npy, &idf, &["--json"]));
     let from_file: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(builtin, from_file);
     assert!(from_file["queries"].as_u64().unwrap() > 0);
@@ -280,15 +288,7 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
     )
     .unwrap();
     aegis::data::npy::write_ids(&idf, &ids[1..]).unwrap();
-    let out = aegis(&[
-        "eval",
-        "--data",
-        d,
-        "--descriptors",
-        npy.to_str().unwrap(),
-        "--ids",
-        idf.to_str().unwrap(),
-    ]);
+    let out = aegis(&eval_files(Path::new(d), &npy, &idf, &[]));
     assert!(!out.status.success());
     assert!(
         String::from_utf8_lossy(&out.stderr).contains(&ids[0]),
@@ -1158,15 +1158,7 @@ fn test_ids(dir: &std::path::Path) -> Vec<String> {
 
 /// `aegis eval --data DIR --descriptors NPY --ids IDS`, which must fail: its stderr.
 fn eval_fails(dir: &std::path::Path, npy: &std::path::Path, ids: &std::path::Path) -> String {
-    let out = aegis(&[
-        "eval",
-        "--data",
-        dir.to_str().unwrap(),
-        "--descriptors",
-        npy.to_str().unwrap(),
-        "--ids",
-        ids.to_str().unwrap(),
-    ]);
+    let out = aegis(&eval_files(dir, npy, ids, &[]));
     let (stdout, stderr) = (
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr).into_owned(),
@@ -1303,16 +1295,7 @@ fn eval_of_a_whole_data_set_extract_ignores_the_other_splits() {
         "--out",
         npy.to_str().unwrap(),
     ]);
-    let out = aegis_ok(&[
-        "eval",
-        "--data",
-        d,
-        "--descriptors",
-        npy.to_str().unwrap(),
-        "--ids",
-        idf.to_str().unwrap(),
-        "--json",
-    ]);
+    let out = aegis_ok(&eval_files(Path::new(d), &npy, &idf, &["--json"]));
     let all = aegis::data::npy::read_ids(&idf).unwrap();
     let test = test_ids(&dir);
     assert!(all.len() > test.len());

@@ -1,6 +1,6 @@
 //! The ScanNetPR reader on the real fixture, on synthetic data, and on broken layouts.
 
-use aegis::data::scannetpr::{ScanNetPR, Split, CENTROID_CACHE};
+use aegis::data::scannetpr::{ScanNetPR, SceneSet, Split, CENTROID_CACHE};
 use aegis::data::synth::{generate, SynthConfig};
 use aegis::data::{read_ply, ReadOptions};
 use std::path::{Path, PathBuf};
@@ -192,11 +192,12 @@ fn missing_paths_are_errors_that_name_them() {
     std::fs::remove_dir_all(&nothing).unwrap();
 }
 
-#[test]
-fn scene_without_keyframes_is_reported_not_dropped() {
-    let root = scratch("empty");
+/// The fixture in a scratch folder `tag` with a second test scene, scene9001_00, that holds
+/// only the folder `part` (no clouds), and its test split loaded.
+fn with_a_hollow_scene(tag: &str, part: &str) -> (PathBuf, SceneSet) {
+    let root = scratch(tag);
     copy_dir(Path::new(FIXTURE), &root);
-    std::fs::create_dir_all(root.join("scans/scene9001_00/input_pcd_0mean")).unwrap();
+    std::fs::create_dir_all(root.join("scans/scene9001_00").join(part)).unwrap();
     std::fs::write(
         root.join("views/Tasks/Benchmark/scannetv2_test.txt"),
         "scene9001_00\nscene9000_00\n",
@@ -207,6 +208,12 @@ fn scene_without_keyframes_is_reported_not_dropped() {
         .without_cache()
         .load_split(Split::Test)
         .unwrap();
+    (root, set)
+}
+
+#[test]
+fn scene_without_keyframes_is_reported_not_dropped() {
+    let (root, set) = with_a_hollow_scene("empty", "input_pcd_0mean");
     assert_eq!(set.skipped.len(), 1, "{:?}", set.skipped);
     let (scene, why) = &set.skipped[0];
     assert_eq!(scene, "scene9001_00");
@@ -223,19 +230,7 @@ fn scene_without_keyframes_is_reported_not_dropped() {
 
 #[test]
 fn a_scene_without_its_cloud_folder_is_reported_naming_the_folder() {
-    let root = scratch("nofolder");
-    copy_dir(Path::new(FIXTURE), &root);
-    std::fs::create_dir_all(root.join("scans/scene9001_00/pose")).unwrap();
-    std::fs::write(
-        root.join("views/Tasks/Benchmark/scannetv2_test.txt"),
-        "scene9001_00\nscene9000_00\n",
-    )
-    .unwrap();
-    let set = ScanNetPR::open(&root)
-        .unwrap()
-        .without_cache()
-        .load_split(Split::Test)
-        .unwrap();
+    let (root, set) = with_a_hollow_scene("nofolder", "pose");
     assert_eq!(set.skipped.len(), 1, "{:?}", set.skipped);
     let (scene, why) = &set.skipped[0];
     assert_eq!(scene, "scene9001_00");
