@@ -453,6 +453,14 @@ fn not_a_ply_header() {
     assert!(problem(garbage, &STRICT).contains("bad PLY header"));
     let no_format = b"ply\nelement vertex 1\nproperty float x\nend_header\n1\n";
     assert!(problem(no_format, &STRICT).contains("bad PLY header"));
+    // The line the header parser stopped at, in words, not the grammar's Debug text.
+    let two_names = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x y\nend_header\n1\n";
+    let p = problem(two_names, &STRICT);
+    assert!(
+        p.contains("Line 4: cannot parse 'property float x y") && p.contains("at column 18"),
+        "{p}"
+    );
+    assert!(!p.contains("ParseError") && !p.contains("LineCol"), "{p}");
 }
 
 #[test]

@@ -176,7 +176,7 @@ fn parse_header(bytes: &[u8]) -> std::result::Result<(Header, &[u8], usize), Str
     let mut reader = Reader::new(bytes);
     let header = Parser::<Ignore>::new()
         .read_header(&mut reader)
-        .map_err(|e| format!("bad PLY header: {}", one_line(&e.to_string())))?;
+        .map_err(|e| format!("bad PLY header: {}", header_message(&e.to_string())))?;
     let body = reader.into_inner();
     let header_text = String::from_utf8_lossy(&bytes[..bytes.len() - body.len()]);
     check_unique_names(&header, &header_text)?;
@@ -211,6 +211,26 @@ fn check_unique_names(header: &Header, header_text: &str) -> std::result::Result
 
 fn one_line(message: &str) -> String {
     message.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// ply-rs's header error in words: its message ends with the Debug text of the grammar's
+/// `ParseError { location: LineCol { line, column, offset }, expected: ... }`, which becomes the
+/// column it names.
+fn header_message(message: &str) -> String {
+    let message = one_line(message);
+    let Some(at) = message.find(" Error: ParseError") else {
+        return message;
+    };
+    let column = message[at..]
+        .split("column: ")
+        .nth(1)
+        .and_then(|rest| rest.split(|c: char| !c.is_ascii_digit()).next())
+        .filter(|c| !c.is_empty());
+    let head = message[..at].replace("Couldn't parse line. String:", "cannot parse");
+    match column {
+        Some(c) => format!("{} (at column {c})", head.trim_end()),
+        None => head.trim_end().to_string(),
+    }
 }
 
 /// PLY's canonical name of a property type.
