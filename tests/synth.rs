@@ -74,6 +74,8 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
         replace: true,
         ..fewer
     };
+    // A calibration of the first data set goes with it.
+    std::fs::write(a.join(aegis::pyramid::CALIBRATION_FILE), "{}").unwrap();
     generate(&a, &replace).unwrap();
     assert!(
         tree(&a) == tree(&d),

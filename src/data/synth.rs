@@ -98,8 +98,9 @@ pub struct SynthConfig {
     pub val_rooms: Option<usize>,
     /// Test rooms (`None`: 20% of the rooms, at least one).
     pub test_rooms: Option<usize>,
-    /// Remove the `scans/` folder an earlier run left in the output first. Without it a
-    /// non-empty `scans/` is an error, so that no stale keyframe mixes into the new set.
+    /// Remove the `scans/` folder (and the neighbour-limit calibration) an earlier run left in
+    /// the output first. Without it a non-empty `scans/` is an error, so that no stale keyframe
+    /// mixes into the new set.
     pub replace: bool,
 }
 
@@ -1168,6 +1169,11 @@ pub fn generate_with_progress(
     let holds_scenes = std::fs::read_dir(&scans).is_ok_and(|mut e| e.next().is_some());
     if holds_scenes && cfg.replace {
         std::fs::remove_dir_all(&scans).map_err(|e| Error::io(&scans, e))?;
+        // Neighbour limits measured on the scenes just removed would pass for this data's.
+        let calibration = out.join(crate::pyramid::CALIBRATION_FILE);
+        if calibration.exists() {
+            std::fs::remove_file(&calibration).map_err(|e| Error::io(&calibration, e))?;
+        }
     } else if holds_scenes {
         return Err(Error::dataset(
             &scans,

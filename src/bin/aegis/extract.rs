@@ -264,8 +264,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     check_output(&ids_path, "--ids")?;
     let (inputs, empty) = list_inputs(args)?;
     let gpu = args.adapter.open()?;
-    let weights = Weights::load(&args.weights)
-        .with_context(|| format!("reading the weights {}", args.weights.display()))?;
+    let weights = Weights::load(&args.weights).context("reading the weights")?;
     let model = Embedder::new(
         &gpu,
         &weights,
@@ -355,11 +354,18 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     } = got;
     if ids.is_empty() {
         list_skipped(&failed);
+        let kept = if args.out.exists() || ids_path.exists() {
+            format!(
+                " ({} and {} are as they were)",
+                args.out.display(),
+                ids_path.display()
+            )
+        } else {
+            String::new()
+        };
         anyhow::bail!(
             "no cloud was described (every input was skipped, listed above): nothing was \
-             written, {} and {} are as they were",
-            args.out.display(),
-            ids_path.display()
+             written{kept}"
         );
     }
     // Both files in full before either is renamed into place, so a failed write (a full disk)
