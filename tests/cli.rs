@@ -121,20 +121,18 @@ fn broken_files_are_named_in_the_error() {
             "{f}: error does not name the file"
         );
     }
-    // A file that is not there: named, and the OS's reason said once.
-    let missing = std::env::temp_dir().join("aegis-no-such-descriptors.npy");
-    let out = aegis(&eval_files(
-        Path::new(&fixture("redwood-scannetpr")),
-        &missing,
-        &missing,
-        &[],
-    ));
+    // A file that is not there: named, and the OS's reason said once. (Synthetic data in a
+    // temporary folder: eval writes a centroid cache beside the data it reads.)
+    let data = synth("missing-npy", 3, 3);
+    let missing = data.join("no-such-descriptors.npy");
+    let out = aegis(&eval_files(&data, &missing, &missing, &[]));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("aegis-no-such-descriptors.npy"),
+        !out.status.success() && err.contains("no-such-descriptors.npy"),
         "{err}"
     );
     assert_eq!(err.matches("os error").count(), 1, "{err}");
+    std::fs::remove_dir_all(&data).unwrap();
 }
 
 #[test]
