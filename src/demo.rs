@@ -169,13 +169,19 @@ fn stage2_options(
     s2
 }
 
-/// Run the whole demo.
-pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
-    let t0 = Instant::now();
-    // Stage 2's settings are checked before minutes of data and stage 1 are spent.
+/// Checks the demo's stage-2 settings ([`Stage2Options::check`]), which [`run`] does first:
+/// before minutes of data and stage 1 are spent.
+pub fn check(cfg: &DemoConfig) -> Result<()> {
     for (attention, dir) in HEADS {
         stage2_options(cfg, &cfg.out, &cfg.out, attention, dir).check()?;
     }
+    Ok(())
+}
+
+/// Run the whole demo.
+pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
+    let t0 = Instant::now();
+    check(cfg)?;
     let val_rooms = cfg.val_rooms.unwrap_or(rooms_share(cfg.rooms, 6));
     let test_rooms = cfg.test_rooms.unwrap_or(rooms_share(cfg.rooms, 3));
     // Stage 2's tuples draw n* from a third room (SPEC.md 5).

@@ -243,7 +243,11 @@ fn synth_then_calibrate_writes_limits_beside_the_data() {
     // A data set without a train split is an error naming the file.
     let out = aegis(&["calibrate", "--data", "/nonexistent-aegis-data"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("nonexistent-aegis-data"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("nonexistent-aegis-data: no such folder"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -688,6 +692,10 @@ fn a_demo_with_bad_stage2_settings_stops_at_once() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(flag), "{flag}: {err}");
         assert!(
+            !err.contains("demo on"),
+            "{flag}: the banner came first: {err}"
+        );
+        assert!(
             !dir.join("data").exists(),
             "{flag}: the demo wrote data first"
         );
@@ -770,6 +778,9 @@ fn extract_checks_outputs_and_ids_before_describing_any_cloud() {
     let out = dir.join("odd.npy");
     let (ok, err) = extract(&w, &[&frame(15), odd.to_str().unwrap()], &out, &[]);
     assert!(!ok && err.contains("has a newline"), "{err}");
+    // Its name is shown on one line, the newline escaped.
+    assert!(err.contains("two\\nlines.ply"), "{err}");
+    assert!(!err.contains("two\nlines.ply"), "{err}");
     assert_eq!(extracted(&out), ["scene9000_00/15"]);
     let (ok, err) = extract(
         &w,

@@ -305,6 +305,13 @@ impl ScanNetPR {
     pub fn open(root: impl AsRef<Path>) -> Result<Self> {
         let root = root.as_ref().to_path_buf();
         let scans = root.join("scans");
+        if !root.is_dir() {
+            return Err(Error::dataset(
+                &root,
+                "no such folder (a ScanNetPR root holds scans/ and views/; `aegis synth --out \
+                 DIR` writes one)",
+            ));
+        }
         if !scans.is_dir() {
             return Err(Error::dataset(
                 &scans,

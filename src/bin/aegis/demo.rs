@@ -86,6 +86,7 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
     if cfg.max_points == 0 {
         anyhow::bail!("the demo's point cap must be positive");
     }
+    aegis::demo::check(&cfg)?;
     eprintln!(
         "demo on {} (data and runs in {})",
         gpu.adapter().name,

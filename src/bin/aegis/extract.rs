@@ -95,9 +95,9 @@ impl Collected {
         // Reading errors already start with the file's name; say it once.
         let (name, why) = (path.display().to_string(), why.to_string());
         let line = if why.starts_with(&name) {
-            format!("skipped {why}")
+            format!("skipped {}", one_line(&why))
         } else {
-            format!("skipped {name}: {why}")
+            format!("skipped {}: {}", one_line(&name), one_line(&why))
         };
         bar.suspend(|| eprintln!("{line}"));
         self.failed.push(path.to_path_buf());
@@ -234,6 +234,12 @@ fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
     Ok((inputs, empty))
 }
 
+/// `text` on one line: a file name holding a newline would split a line of the skip list, so
+/// line breaks are shown escaped (`\n`, `\r`).
+fn one_line(text: &str) -> String {
+    text.replace('\n', "\\n").replace('\r', "\\r")
+}
+
 /// The closing list of skipped inputs (nothing when none was).
 fn list_skipped(failed: &[PathBuf]) {
     if failed.is_empty() {
@@ -241,7 +247,7 @@ fn list_skipped(failed: &[PathBuf]) {
     }
     eprintln!("{} input(s) skipped:", failed.len());
     for f in failed {
-        eprintln!("  {}", f.display());
+        eprintln!("  {}", one_line(&f.display().to_string()));
     }
 }
 
