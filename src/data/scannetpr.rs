@@ -402,8 +402,9 @@ impl ScanNetPR {
     /// scene without a usable keyframe is skipped, with the reason in [`SceneSet::skipped`].
     pub fn load_scenes(&self, names: &[String]) -> Result<SceneSet> {
         let mut set = SceneSet::default();
-        for (i, name) in names.iter().enumerate() {
-            if names[..i].contains(name) {
+        let mut seen = HashSet::new();
+        for name in names {
+            if !seen.insert(name.as_str()) {
                 return Err(Error::Invalid(format!(
                     "scene {name} is asked for twice; its keyframes would count twice"
                 )));

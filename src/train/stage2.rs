@@ -979,9 +979,7 @@ impl Stage2Options {
             progress: true,
         }
     }
-}
 
-impl Stage2Options {
     /// The settings' own consistency, before any data is read: a batch of at least one tuple,
     /// a token share in (0, 1], no more mined negatives than a tuple holds, a positive cap.
     pub fn check(&self) -> Result<()> {
@@ -1247,7 +1245,7 @@ impl<'g> Trainer<'g> {
         let bar = bar(self.val.frames.len(), "validation", progress);
         let desc = self.descriptors(true, &bar)?;
         bar.finish_and_clear();
-        finite_descriptors(&desc, "validation")?;
+        finite_descriptors(&desc, self.cfg.descriptor_dim, "validation")?;
         let recall = evaluate(&self.val.keyframes(), &desc, self.cfg.descriptor_dim)?;
         Ok(recall.recall[0])
     }
@@ -1563,12 +1561,12 @@ fn resumed_log(run: &RunDir, done: usize) -> Result<Vec<EpochLog>> {
 }
 
 /// The model configuration of a run: the preset, the head variant and the point cap.
-fn run_config(opts: &Stage2Options) -> Result<ModelConfig> {
+fn run_config(opts: &Stage2Options) -> ModelConfig {
     let mut cfg = ModelConfig::new(opts.preset).with_attention(opts.attention);
     if let Some(cap) = opts.max_points {
         cfg.max_points = cap;
     }
-    Ok(cfg)
+    cfg
 }
 
 /// Trains the head (SPEC.md 5) and writes the run folder; see the module docs.
@@ -1586,7 +1584,7 @@ pub fn run_sharing_taps(
 ) -> Result<Stage2Report> {
     opts.check()?;
     let run = RunDir::start(&opts.out, opts.resume)?;
-    let cfg = run_config(opts)?;
+    let cfg = run_config(opts);
     let init = Weights::load(&opts.init)?;
     let dataset = ScanNetPR::open(&opts.data)?;
     let train = dataset.load_split(Split::Train)?;
@@ -1726,12 +1724,12 @@ pub fn run_sharing_taps(
 /// An error unless every value of `desc` (the head's descriptors for `what`) is finite: a head
 /// whose weights diverged gives NaN descriptors, which the loss's hinges can hide (a NaN
 /// distance never wins a comparison) and under which every retrieval would count as correct.
-fn finite_descriptors(desc: &[f32], what: &str) -> Result<()> {
-    match desc.iter().find(|v| !v.is_finite()) {
+fn finite_descriptors(desc: &[f32], dim: usize, what: &str) -> Result<()> {
+    match crate::eval::first_non_finite(desc, dim) {
         None => Ok(()),
-        Some(v) => Err(Error::Invalid(format!(
-            "stage 2: training diverged: the head's {what} descriptors hold {v}; lower the \
-             learning rate (--lr)"
+        Some(row) => Err(Error::Invalid(format!(
+            "stage 2: training diverged: the head's {what} descriptor of cloud {row} holds NaN \
+             or infinite values; lower the learning rate (--lr)"
         ))),
     }
 }
@@ -1768,7 +1766,7 @@ fn train_epoch(
             let bar = bar(trainer.taps.train.len(), "mining", opts.progress);
             let descriptors = trainer.descriptors(false, &bar)?;
             bar.finish_and_clear();
-            finite_descriptors(&descriptors, "mining")?;
+            finite_descriptors(&descriptors, dim, "mining")?;
             Some(Mining {
                 descriptors,
                 dim,

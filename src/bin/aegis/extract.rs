@@ -95,9 +95,9 @@ impl Collected {
         // Reading errors already start with the file's name; say it once.
         let (name, why) = (path.display().to_string(), why.to_string());
         let line = if why.starts_with(&name) {
-            format!("skipped {}", one_line(&why))
+            format!("skipped {}", escape_breaks(&why))
         } else {
-            format!("skipped {}: {}", one_line(&name), one_line(&why))
+            format!("skipped {}: {}", escape_breaks(&name), escape_breaks(&why))
         };
         bar.suspend(|| eprintln!("{line}"));
         self.failed.push(path.to_path_buf());
@@ -236,7 +236,7 @@ fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
 
 /// `text` on one line: a file name holding a newline would split a line of the skip list, so
 /// line breaks are shown escaped (`\n`, `\r`).
-fn one_line(text: &str) -> String {
+fn escape_breaks(text: &str) -> String {
     text.replace('\n', "\\n").replace('\r', "\\r")
 }
 
@@ -247,7 +247,7 @@ fn list_skipped(failed: &[PathBuf]) {
     }
     eprintln!("{} input(s) skipped:", failed.len());
     for f in failed {
-        eprintln!("  {}", one_line(&f.display().to_string()));
+        eprintln!("  {}", escape_breaks(&f.display().to_string()));
     }
 }
 
