@@ -141,6 +141,16 @@ fn stage2_writes_its_run_describes_and_resumes() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("holds a run") && e.contains("--resume"), "{e}");
+    // A run that fails before writing anything leaves no folder of its own behind.
+    let nowhere = dir.join("failed").join("run");
+    let e = run(
+        &gpu,
+        &options(&data, &dir.join("missing.safetensors"), &nowhere, 1),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("missing.safetensors"), "{e}");
+    assert!(!dir.join("failed").exists(), "an empty run folder was left");
     assert_eq!(std::fs::read(&report.model).unwrap(), model_before);
     assert_eq!(std::fs::read(out.join(LOG_FILE)).unwrap(), log_before);
     // A stage-1 model has no head to describe with.

@@ -24,17 +24,28 @@ pub const MODEL_FILE: &str = "model.safetensors";
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 
 /// A run folder: `log.jsonl`, `model.safetensors`, `checkpoint.safetensors`.
-#[derive(Clone, Debug)]
+///
+/// The folders [`RunDir::create`] made are removed again when the `RunDir` drops if they are
+/// still empty, so a run that fails before writing anything (a missing `--init`, data it
+/// cannot read) leaves no empty `--out` folder behind. A folder holding any file stays.
+#[derive(Debug)]
 pub struct RunDir {
     root: PathBuf,
+    /// The folders this run created, the run folder first, then the parents it needed.
+    created: Vec<PathBuf>,
 }
 
 impl RunDir {
     /// Opens (creating it and its parents if needed) the run folder `root`.
     pub fn create(root: impl AsRef<Path>) -> Result<RunDir> {
         let root = root.as_ref().to_path_buf();
+        let created = root
+            .ancestors()
+            .take_while(|a| !a.as_os_str().is_empty() && !a.exists())
+            .map(Path::to_path_buf)
+            .collect();
         std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
-        Ok(RunDir { root })
+        Ok(RunDir { root, created })
     }
 
     /// [`RunDir::create`] for a run that starts afresh unless `resume`: a fresh run into a
@@ -134,6 +145,17 @@ impl RunDir {
     /// Writes `model.safetensors` atomically.
     pub fn save_model(&self, weights: &Weights) -> Result<()> {
         weights.save(&self.model_path())
+    }
+}
+
+impl Drop for RunDir {
+    fn drop(&mut self) {
+        // remove_dir refuses a folder that holds anything: nothing written is ever lost.
+        for folder in &self.created {
+            if std::fs::remove_dir(folder).is_err() {
+                break;
+            }
+        }
     }
 }
 
@@ -241,4 +263,33 @@ impl Checkpoint {
 /// Whether a checkpoint is due after `step` completed steps with `--checkpoint-every every`.
 pub fn checkpoint_due(step: u64, every: Option<u64>) -> bool {
     every.is_some_and(|e| e > 0 && step.is_multiple_of(e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("aegis-rundir-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn a_run_that_wrote_nothing_leaves_no_folder_it_made() {
+        let dir = scratch("empty");
+        let out = dir.join("runs").join("a");
+        drop(RunDir::start(&out, false).unwrap());
+        assert!(!dir.join("runs").exists(), "the folders it made stay");
+        // A folder that was there before stays, empty or not.
+        drop(RunDir::start(&dir, false).unwrap());
+        assert!(dir.exists());
+        // A folder holding a file stays, and so do the parents above it.
+        let run = RunDir::start(&out, false).unwrap();
+        run.append_log(&serde_json::json!({"epoch": 0})).unwrap();
+        drop(run);
+        assert!(out.join(LOG_FILE).exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
