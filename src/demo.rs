@@ -10,7 +10,8 @@ use crate::data::augment::Augmentation;
 use crate::data::scannetpr::{ScanNetPR, SceneSet, Split};
 use crate::data::synth::{generate, rooms_share, SynthConfig};
 use crate::eval::{
-    describe_split, describe_split_each, evaluate, handcrafted_descriptor, Recall, HANDCRAFTED_DIM,
+    by_turn, describe_split, describe_split_each, evaluate, handcrafted_descriptor, Recall,
+    TurnBin, HANDCRAFTED_DIM,
 };
 use crate::gpu::Gpu;
 use crate::model::{init_model, ModelConfig, Preset, Weights};
@@ -108,6 +109,9 @@ pub struct MethodRecall {
     /// Its result.
     #[serde(skip)]
     pub recall: Recall,
+    /// Its recall grouped by how far each query's camera turned from the view it should find.
+    #[serde(skip)]
+    pub turns: Vec<TurnBin>,
 }
 
 /// What the demo measured.
@@ -271,7 +275,12 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
         ("untrained", &untrained_path),
     ] {
         let recall = evaluate_weights(gpu, &set, path, cfg.progress)?;
-        methods.push(MethodRecall { name, recall });
+        let turns = by_turn(&set.keyframes(), &recall);
+        methods.push(MethodRecall {
+            name,
+            recall,
+            turns,
+        });
     }
     let desc = describe_split_each(&set, HANDCRAFTED_DIM, cfg.progress, |c| {
         Ok(handcrafted_descriptor(c))
@@ -279,6 +288,7 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     let recall = evaluate(&set.keyframes(), &desc, HANDCRAFTED_DIM)?;
     methods.push(MethodRecall {
         name: "handcrafted",
+        turns: by_turn(&set.keyframes(), &recall),
         recall,
     });
     let (queries, database) = (methods[0].recall.queries, methods[0].recall.database);

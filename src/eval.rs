@@ -29,6 +29,86 @@ pub struct Keyframe {
     pub frame: u32,
     /// World centroid, metres.
     pub centroid: [f64; 3],
+    /// The camera's heading in degrees ([`heading_of`]), when its pose gives one: what
+    /// [`by_turn`] groups the queries by.
+    pub heading: Option<f64>,
+}
+
+/// The heading of a camera-to-world `pose` in degrees, (-180, 180]: the direction of its optical
+/// axis (the camera's z, ScanNet's convention) in the world's horizontal plane (ScanNet's world
+/// has z up), measured from the world's x axis. `None` for a camera looking straight up or down,
+/// or a pose that is not finite.
+pub fn heading_of(pose: &[[f64; 4]; 4]) -> Option<f64> {
+    let (x, y) = (pose[0][2], pose[1][2]);
+    let horizontal = x.hypot(y);
+    (horizontal.is_finite() && horizontal > 1e-6).then(|| y.atan2(x).to_degrees())
+}
+
+/// Upper ends, in degrees, of the turns [`by_turn`] groups queries by (the first starts at 0).
+pub const TURN_BINS: [f64; 4] = [30.0, 60.0, 90.0, 180.0];
+
+/// Recall of the queries whose camera turned by a similar angle ([`by_turn`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TurnBin {
+    /// The turn in degrees: at least `from`, less than `to` (the last bin includes 180).
+    pub from: f64,
+    /// See `from`.
+    pub to: f64,
+    /// Queries in the bin.
+    pub queries: usize,
+    /// Recall@1, @2, @3 of those queries in percent (0 when the bin is empty).
+    pub recall: [f64; TOP_K],
+}
+
+/// Per query of `recall` (an [`evaluate`] of `keyframes`), the turn of its camera against the
+/// database entry it should retrieve: the nearest (by centroid) entry of its scan less than
+/// 3 m away, which every query has. Recall grouped by that turn ([`TURN_BINS`]) says how well a
+/// method recognises a place seen from another direction; queries without a heading (or whose
+/// entry has none) are left out of every bin.
+pub fn by_turn(keyframes: &[Keyframe], recall: &Recall) -> Vec<TurnBin> {
+    let db = build_database(keyframes);
+    let mut bins: Vec<TurnBin> = TURN_BINS
+        .iter()
+        .enumerate()
+        .map(|(b, &to)| TurnBin {
+            from: if b == 0 { 0.0 } else { TURN_BINS[b - 1] },
+            to,
+            queries: 0,
+            recall: [0.0; TOP_K],
+        })
+        .collect();
+    for (&q, first) in db.queries.iter().zip(&recall.first_correct) {
+        let query = &keyframes[q];
+        let target = db
+            .entries
+            .iter()
+            .map(|&e| &keyframes[e])
+            .filter(|e| e.scan == query.scan)
+            .map(|e| (distance(&e.centroid, &query.centroid), e))
+            .filter(|(d, _)| *d < REVISIT_RADIUS)
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        let (Some(qh), Some(eh)) = (query.heading, target.and_then(|(_, e)| e.heading)) else {
+            continue;
+        };
+        let turn = (qh - eh).rem_euclid(360.0);
+        let turn = turn.min(360.0 - turn);
+        let Some(bin) = bins.iter_mut().find(|b| turn < b.to || b.to >= 180.0) else {
+            continue;
+        };
+        bin.queries += 1;
+        if let Some(r) = first {
+            for k in *r..TOP_K {
+                bin.recall[k] += 1.0;
+            }
+        }
+    }
+    for b in &mut bins {
+        if b.queries > 0 {
+            let n = b.queries as f64;
+            b.recall.iter_mut().for_each(|v| *v *= 100.0 / n);
+        }
+    }
+    bins
 }
 
 /// The outcome of [`evaluate`].

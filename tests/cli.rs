@@ -314,6 +314,24 @@ fn eval_of_descriptor_files_matches_the_builtin_method() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The recall grouped by the camera's turn covers every query of the synthetic split (each of
+/// its cameras has a heading), and its bins' recalls weighted by their queries give the whole
+/// split's.
+fn check_turns(v: &serde_json::Value) {
+    let bins = v["by_turn"].as_array().unwrap();
+    assert_eq!(bins.len(), 4, "{v}");
+    let n: u64 = bins.iter().map(|b| b["queries"].as_u64().unwrap()).sum();
+    assert_eq!(n, v["queries"].as_u64().unwrap(), "{v}");
+    for k in ["1", "2", "3"] {
+        let hits: f64 = bins
+            .iter()
+            .map(|b| b["recall"][k].as_f64().unwrap() * b["queries"].as_f64().unwrap())
+            .sum();
+        let whole = v["recall"][k].as_f64().unwrap();
+        assert!((hits / n as f64 - whole).abs() < 1e-9, "{k}: {v}");
+    }
+}
+
 #[test]
 fn eval_with_weights_runs_the_whole_model() {
     let dir = synth("evalw", 3, 4);
@@ -336,6 +354,7 @@ fn eval_with_weights_runs_the_whole_model() {
     }
     // Recall is cumulative.
     assert!(v["recall"]["1"].as_f64() <= v["recall"]["3"].as_f64());
+    check_turns(&v);
     // With neighbour limits the clouds are described in batches, to the same result at any
     // batch size (batches of 3 leave a short last one for the split of 4 keyframes).
     let with = |batch: &str| {
@@ -973,6 +992,12 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
             (0.0..=100.0).contains(&r[0]) && r[0] <= r[1] && r[1] <= r[2],
             "{m}"
         );
+        check_turns(&serde_json::json!({
+            "queries": v["methods"][0]["by_turn"].as_array().unwrap().iter()
+                .map(|b| b["queries"].as_u64().unwrap()).sum::<u64>(),
+            "recall": m["recall"],
+            "by_turn": m["by_turn"],
+        }));
     }
     // The trained model against each other method, paired on the same queries.
     let comparisons = v["comparisons"].as_array().unwrap();

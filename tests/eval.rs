@@ -3,8 +3,8 @@
 use aegis::data::scannetpr::{Frame, SceneSet};
 use aegis::data::Cloud;
 use aegis::eval::{
-    align_descriptors, build_database, evaluate, first_non_finite, handcrafted_descriptor,
-    paired_difference, DescriptorFile, Keyframe, Recall, HANDCRAFTED_DIM,
+    align_descriptors, build_database, by_turn, evaluate, first_non_finite, handcrafted_descriptor,
+    heading_of, paired_difference, DescriptorFile, Keyframe, Recall, HANDCRAFTED_DIM,
 };
 use std::path::PathBuf;
 
@@ -13,6 +13,7 @@ fn kf(scan: &str, frame: u32, x: f64) -> Keyframe {
         scan: scan.into(),
         frame,
         centroid: [x, 0.0, 0.0],
+        heading: None,
     }
 }
 
@@ -130,6 +131,67 @@ fn recall_is_cumulative_over_top_three_only() {
 }
 
 /// Three queries of scan "a", right at rank 1, rank 3, and rank 2.
+/// A camera at the origin whose optical axis (its z) has the world direction `axis`.
+fn pose_looking(axis: [f64; 3]) -> [[f64; 4]; 4] {
+    let mut pose = [[0.0; 4]; 4];
+    for (r, v) in axis.iter().enumerate() {
+        pose[r][2] = *v;
+    }
+    pose[3][3] = 1.0;
+    pose
+}
+
+#[test]
+fn heading_is_the_optical_axis_in_the_horizontal_plane() {
+    let h = |axis| heading_of(&pose_looking(axis));
+    assert_eq!(h([1.0, 0.0, 0.0]), Some(0.0));
+    assert!((h([0.0, 2.0, -1.0]).unwrap() - 90.0).abs() < 1e-9);
+    assert!((h([-1.0, -1.0, 0.3]).unwrap() + 135.0).abs() < 1e-9);
+    // Straight down (or up) has no heading, nor has a pose that is not finite.
+    assert_eq!(h([0.0, 0.0, -1.0]), None);
+    assert_eq!(h([f64::NAN, 0.0, 0.0]), None);
+}
+
+#[test]
+fn recall_by_turn_measures_each_query_against_its_nearest_database_view() {
+    let at = |frame, x, heading| Keyframe {
+        heading,
+        ..kf("s", frame, x)
+    };
+    let kfs = vec![
+        at(0, 0.0, Some(170.0)),   // database
+        at(10, 6.0, Some(0.0)),    // database
+        at(20, 1.0, Some(-170.0)), // query near frame 0: turned 20 degrees (across +-180)
+        at(30, 4.0, Some(0.0)),    // query nearer frame 10 (2 m) than frame 0 (4 m): turned 0
+        at(40, 2.5, Some(100.0)),  // query nearer frame 0 (2.5 m): turned 70
+        at(50, 5.5, None),         // query without a heading: in no bin
+    ];
+    // Queries 20 and 40 retrieve frame 0 first, 30 and 50 frame 10 after frame 0.
+    let d: Vec<f32> = [
+        onehot(0),
+        onehot(1),
+        onehot(0),
+        vec![1.0, 0.9, 0.0, 0.0],
+        onehot(0),
+        vec![1.0, 0.9, 0.0, 0.0],
+    ]
+    .concat();
+    let r = evaluate(&kfs, &d, 4).unwrap();
+    assert_eq!(r.first_correct, vec![Some(0), Some(1), Some(0), Some(1)]);
+    let bins = by_turn(&kfs, &r);
+    let counts: Vec<usize> = bins.iter().map(|b| b.queries).collect();
+    assert_eq!(counts, vec![2, 0, 1, 0]);
+    assert_eq!((bins[0].from, bins[0].to), (0.0, 30.0));
+    // 0-30: query 20 right at once, query 30 at its second retrieval.
+    assert_eq!(bins[0].recall, [50.0, 100.0, 100.0]);
+    assert_eq!(bins[2].recall, [100.0, 100.0, 100.0]);
+    assert_eq!(bins[1].recall, [0.0; 3]);
+    // A turn of exactly 180 degrees falls in the last bin.
+    let kfs = vec![at(0, 0.0, Some(90.0)), at(1, 1.0, Some(-90.0))];
+    let r = evaluate(&kfs, &[onehot(0), onehot(0)].concat(), 4).unwrap();
+    assert_eq!(by_turn(&kfs, &r)[3].queries, 1);
+}
+
 fn mixed() -> Recall {
     let kfs = vec![
         kf("a", 0, 0.0),

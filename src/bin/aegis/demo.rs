@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use aegis::demo::{run, DemoConfig};
 
 use crate::device::AdapterArgs;
-use crate::eval::{at_k, print_standard_error, print_table, recall_json};
+use crate::eval::{at_k, print_standard_error, print_table, print_turns, recall_json, turns_json};
 use aegis::eval::{paired_difference, Difference};
 
 /// `aegis demo`
@@ -112,6 +112,7 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
                     "name": m.name,
                     "recall": r["recall"],
                     "standard_error": r["standard_error"],
+                    "by_turn": turns_json(&m.turns),
                 })
             })
             .collect();
@@ -165,6 +166,12 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
             cell(2)
         );
     }
+    let turns: Vec<(&str, &[aegis::eval::TurnBin])> = report
+        .methods
+        .iter()
+        .map(|m| (m.name, m.turns.as_slice()))
+        .collect();
+    print_turns(&turns);
     println!("({:.0} s in all)", report.seconds);
     Ok(())
 }

@@ -7,8 +7,8 @@ use anyhow::Context;
 
 use aegis::data::scannetpr::{ScanNetPR, Split};
 use aegis::eval::{
-    align_descriptors, build_database, evaluate, first_non_finite, handcrafted_descriptor,
-    DescriptorFile, Recall, HANDCRAFTED_DIM,
+    align_descriptors, build_database, by_turn, evaluate, first_non_finite, handcrafted_descriptor,
+    DescriptorFile, Keyframe, Recall, TurnBin, HANDCRAFTED_DIM,
 };
 
 /// `aegis eval`
@@ -45,7 +45,10 @@ pub struct Args {
     #[command(flatten)]
     adapter: crate::device::AdapterArgs,
     /// Print JSON: {"queries", "database", "recall": {"1", "2", "3"}, "standard_error": {"1",
-    /// "2", "3"}} (percentages and points; one binomial standard error of each recall).
+    /// "2", "3"}, "by_turn": [{"degrees": [from, to], "queries", "recall": {"1", "2", "3"}},
+    /// ...]} (percentages and points; one binomial standard error of each recall; by_turn
+    /// groups the queries by how far the camera turned from the database view they should
+    /// retrieve).
     #[arg(long)]
     json: bool,
 }
@@ -68,6 +71,48 @@ pub fn recall_json(r: &Recall) -> serde_json::Value {
         "recall": at_k(r.recall),
         "standard_error": at_k(standard_errors(r)),
     })
+}
+
+/// JSON form of [`by_turn`]'s bins.
+pub fn turns_json(bins: &[TurnBin]) -> serde_json::Value {
+    bins.iter()
+        .map(|b| {
+            serde_json::json!({
+                "degrees": [b.from, b.to],
+                "queries": b.queries,
+                "recall": at_k(b.recall),
+            })
+        })
+        .collect()
+}
+
+/// Recall@1 of each row grouped by the camera's turn ([`by_turn`]), the bins' query counts in
+/// the header.
+pub fn print_turns(rows: &[(&str, &[TurnBin])]) {
+    let Some((_, first)) = rows.first() else {
+        return;
+    };
+    println!("R@1 by the camera's turn from the database view a query should retrieve:");
+    let mut header = format!("{:<24}", "degrees (queries)");
+    for b in first.iter() {
+        header.push_str(&format!(
+            " {:>14}",
+            format!("{}-{} ({})", b.from, b.to, b.queries)
+        ));
+    }
+    println!("{header}");
+    for (name, bins) in rows {
+        let mut line = format!("{name:<24}");
+        for b in bins.iter() {
+            let cell = if b.queries == 0 {
+                "-".to_string()
+            } else {
+                format!("{:.1}", b.recall[0])
+            };
+            line.push_str(&format!(" {cell:>14}"));
+        }
+        println!("{line}");
+    }
 }
 
 /// The paper-style table rows.
@@ -113,7 +158,12 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             embedder.describe_batch(&gpu, c)
         })?;
         check_finite(&set, &desc, dim, &format!("the weights {}", w.display()))?;
-        return report(args, "aegis", &evaluate(&keyframes, &desc, dim)?);
+        return report(
+            args,
+            "aegis",
+            &keyframes,
+            &evaluate(&keyframes, &desc, dim)?,
+        );
     }
     let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
         (Some(d), Some(i), None) => {
@@ -142,7 +192,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
         ),
     };
-    report(args, name, &evaluate(&keyframes, &desc, dim)?)
+    report(args, name, &keyframes, &evaluate(&keyframes, &desc, dim)?)
 }
 
 /// Why the split gives no query, naming the split file and the data folder.
@@ -188,9 +238,12 @@ fn check_finite(
     Ok(())
 }
 
-fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {
+fn report(args: &Args, name: &str, keyframes: &[Keyframe], r: &Recall) -> anyhow::Result<()> {
+    let turns = by_turn(keyframes, r);
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&recall_json(r))?);
+        let mut v = recall_json(r);
+        v["by_turn"] = turns_json(&turns);
+        println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         println!(
             "{} split of {}: {} queries, {} database entries",
@@ -201,6 +254,7 @@ fn report(args: &Args, name: &str, r: &Recall) -> anyhow::Result<()> {
         );
         print_table(&[(name, r.clone())]);
         print_standard_error(r);
+        print_turns(&[(name, &turns)]);
     }
     Ok(())
 }
