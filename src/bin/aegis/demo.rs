@@ -18,9 +18,10 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Print JSON: {"seconds", "methods": [{"name", "recall": {"1", "2", "3"},
-    /// "standard_error": {...}}, ...], "comparisons": [{"a": "aegis", "b", "difference":
-    /// {...}, "standard_error": {...}}, ...]} (percentages; differences and their paired
-    /// standard errors in points).
+    /// "standard_error": {...}, "by_turn": [{"degrees", "queries", "recall"}, ...]}, ...],
+    /// "comparisons": [{"a": "aegis", "b", "difference": {...}, "standard_error": {...}},
+    /// ...]} (percentages; differences and their paired standard errors in points; by_turn
+    /// groups the queries by the camera's turn from the database view they should retrieve).
     #[arg(long)]
     json: bool,
     /// Synthetic rooms (default 72: a sixth val rooms, a third test rooms, the rest train
