@@ -29,19 +29,95 @@ pub struct Keyframe {
     pub frame: u32,
     /// World centroid, metres.
     pub centroid: [f64; 3],
-    /// The camera's heading in degrees ([`heading_of`]), when its pose gives one: what
-    /// [`by_turn`] groups the queries by.
-    pub heading: Option<f64>,
+    /// The camera's axes in the world ([`camera_axes`]), when its pose gives them: what
+    /// [`by_turn`] measures turns with.
+    pub camera: Option<CameraAxes>,
 }
 
-/// The heading of a camera-to-world `pose` in degrees, (-180, 180]: the direction of its optical
-/// axis (the camera's z, ScanNet's convention) in the world's horizontal plane (ScanNet's world
-/// has z up), measured from the world's x axis. `None` for a camera looking straight up or down,
-/// or a pose that is not finite.
-pub fn heading_of(pose: &[[f64; 4]; 4]) -> Option<f64> {
-    let (x, y) = (pose[0][2], pose[1][2]);
-    let horizontal = x.hypot(y);
-    (horizontal.is_finite() && horizontal > 1e-6).then(|| y.atan2(x).to_degrees())
+/// Where a camera looks, which way is right and which way is down for it, in world
+/// coordinates (unit vectors).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CameraAxes {
+    /// Its image's right direction (the camera's x).
+    pub right: [f64; 3],
+    /// Its image's down direction (the camera's y, ScanNet's convention).
+    pub down: [f64; 3],
+    /// Its optical axis (the camera's z).
+    pub forward: [f64; 3],
+}
+
+/// The axes of a camera-to-world `pose` (the columns of its rotation), or `None` for a pose
+/// that is not finite or whose columns are degenerate.
+pub fn camera_axes(pose: &[[f64; 4]; 4]) -> Option<CameraAxes> {
+    let column = |c: usize| unit([pose[0][c], pose[1][c], pose[2][c]]);
+    Some(CameraAxes {
+        right: column(0)?,
+        down: column(1)?,
+        forward: column(2)?,
+    })
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+/// The world's up direction as a scan's cameras see it. A camera held level (no roll) has a
+/// horizontal right axis whatever its pitch, so the vertical is perpendicular to the right
+/// axes of all of them: the sum of the cross products of their pairs, each signed to point
+/// against the cameras' mean down axis, weighs every pair by how far apart their headings are.
+/// When the cameras all face about one way (no pair spans the horizontal plane) it falls back
+/// to their mean up axis, which a pitched camera tilts. `None` without cameras.
+pub fn scan_up(cameras: &[CameraAxes]) -> Option<[f64; 3]> {
+    let mut down = [0.0; 3];
+    for c in cameras {
+        (0..3).for_each(|i| down[i] += c.down[i]);
+    }
+    let rough = unit(down.map(|x| -x))?;
+    let mut up = [0.0; 3];
+    for (i, a) in cameras.iter().enumerate() {
+        for b in &cameras[i + 1..] {
+            let c = cross(a.right, b.right);
+            let sign = dot(c, rough).signum();
+            (0..3).for_each(|k| up[k] += sign * c[k]);
+        }
+    }
+    // Pairs under about 5 degrees apart on average say little about the vertical.
+    let pairs = (cameras.len() * cameras.len().saturating_sub(1) / 2).max(1) as f64;
+    if dot(up, up).sqrt() / pairs > 0.08 {
+        unit(up)
+    } else {
+        Some(rough)
+    }
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// `v` scaled to length 1, or `None` when it is (nearly) zero or not finite.
+fn unit(v: [f64; 3]) -> Option<[f64; 3]> {
+    let n = dot(v, v).sqrt();
+    (n.is_finite() && n > 1e-6).then(|| v.map(|x| x / n))
+}
+
+/// The angle in degrees, [0, 180], by which a camera looking along `a` would turn about the
+/// vertical `up` to look along `b`: the angle between the two axes projected onto the plane
+/// perpendicular to `up`. `None` when either looks (nearly) straight along `up`.
+pub fn turn_about(up: [f64; 3], a: [f64; 3], b: [f64; 3]) -> Option<f64> {
+    let flat = |v: [f64; 3]| {
+        let along = dot(v, up);
+        unit([
+            v[0] - along * up[0],
+            v[1] - along * up[1],
+            v[2] - along * up[2],
+        ])
+    };
+    let (a, b) = (flat(a)?, flat(b)?);
+    Some(dot(a, b).clamp(-1.0, 1.0).acos().to_degrees())
 }
 
 /// Upper ends, in degrees, of the turns [`by_turn`] groups queries by (the first starts at 0).
@@ -62,9 +138,12 @@ pub struct TurnBin {
 
 /// Per query of `recall` (an [`evaluate`] of `keyframes`), the turn of its camera against the
 /// database entry it should retrieve: the nearest (by centroid) entry of its scan less than
-/// 3 m away, which every query has. Recall grouped by that turn ([`TURN_BINS`]) says how well a
-/// method recognises a place seen from another direction; queries without a heading (or whose
-/// entry has none) are left out of every bin.
+/// 3 m away, which every query has. The turn is about the scan's vertical as its cameras give
+/// it ([`scan_up`]: hand-held and robot RGB-D cameras are held about level, and the world
+/// frame's own up axis differs between data sets), so it is how far the camera turned on the
+/// spot, whatever its pitch. Recall grouped by that turn ([`TURN_BINS`]) says how well a method recognises
+/// a place seen from another direction; queries without camera axes (or whose entry has
+/// none, or whose scan has no vertical) are left out of every bin.
 pub fn by_turn(keyframes: &[Keyframe], recall: &Recall) -> Vec<TurnBin> {
     let db = build_database(keyframes);
     let mut bins: Vec<TurnBin> = TURN_BINS
@@ -77,6 +156,16 @@ pub fn by_turn(keyframes: &[Keyframe], recall: &Recall) -> Vec<TurnBin> {
             recall: [0.0; TOP_K],
         })
         .collect();
+    let mut cameras: std::collections::HashMap<&str, Vec<CameraAxes>> = Default::default();
+    for k in keyframes {
+        if let Some(c) = k.camera {
+            cameras.entry(k.scan.as_str()).or_default().push(c);
+        }
+    }
+    let ups: std::collections::HashMap<&str, [f64; 3]> = cameras
+        .iter()
+        .filter_map(|(scan, c)| Some((*scan, scan_up(c)?)))
+        .collect();
     for (&q, first) in db.queries.iter().zip(&recall.first_correct) {
         let query = &keyframes[q];
         let target = db
@@ -87,11 +176,14 @@ pub fn by_turn(keyframes: &[Keyframe], recall: &Recall) -> Vec<TurnBin> {
             .map(|e| (distance(&e.centroid, &query.centroid), e))
             .filter(|(d, _)| *d < REVISIT_RADIUS)
             .min_by(|a, b| a.0.total_cmp(&b.0));
-        let (Some(qh), Some(eh)) = (query.heading, target.and_then(|(_, e)| e.heading)) else {
+        let up = ups.get(query.scan.as_str());
+        let turn = match (up, query.camera, target.and_then(|(_, e)| e.camera)) {
+            (Some(&up), Some(qc), Some(ec)) => turn_about(up, qc.forward, ec.forward),
+            _ => None,
+        };
+        let Some(turn) = turn else {
             continue;
         };
-        let turn = (qh - eh).rem_euclid(360.0);
-        let turn = turn.min(360.0 - turn);
         let Some(bin) = bins.iter_mut().find(|b| turn < b.to || b.to >= 180.0) else {
             continue;
         };

@@ -3,8 +3,9 @@
 use aegis::data::scannetpr::{Frame, SceneSet};
 use aegis::data::Cloud;
 use aegis::eval::{
-    align_descriptors, build_database, by_turn, evaluate, first_non_finite, handcrafted_descriptor,
-    heading_of, paired_difference, DescriptorFile, Keyframe, Recall, HANDCRAFTED_DIM,
+    align_descriptors, build_database, by_turn, camera_axes, evaluate, first_non_finite,
+    handcrafted_descriptor, paired_difference, scan_up, turn_about, CameraAxes, DescriptorFile,
+    Keyframe, Recall, HANDCRAFTED_DIM,
 };
 use std::path::PathBuf;
 
@@ -13,7 +14,7 @@ fn kf(scan: &str, frame: u32, x: f64) -> Keyframe {
         scan: scan.into(),
         frame,
         centroid: [x, 0.0, 0.0],
-        heading: None,
+        camera: None,
     }
 }
 
@@ -131,65 +132,120 @@ fn recall_is_cumulative_over_top_three_only() {
 }
 
 /// Three queries of scan "a", right at rank 1, rank 3, and rank 2.
-/// A camera at the origin whose optical axis (its z) has the world direction `axis`.
-fn pose_looking(axis: [f64; 3]) -> [[f64; 4]; 4] {
+#[test]
+fn camera_axes_come_from_the_pose_and_turns_are_about_the_vertical() {
+    // A camera looking along world x with its image's down along -z (ScanNet's z-up world).
     let mut pose = [[0.0; 4]; 4];
-    for (r, v) in axis.iter().enumerate() {
-        pose[r][2] = *v;
-    }
+    pose[0][2] = 2.0; // forward, not yet of unit length
+    pose[2][1] = -1.0; // down
+    pose[0][0] = 1.0;
     pose[3][3] = 1.0;
-    pose
+    let c = camera_axes(&pose).unwrap();
+    assert_eq!(
+        (c.right, c.down, c.forward),
+        ([1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0])
+    );
+    pose[1][2] = f64::NAN;
+    assert_eq!(camera_axes(&pose), None);
+    let up = [0.0, 0.0, 1.0];
+    let close = |a: Option<f64>, b: f64| assert!((a.unwrap() - b).abs() < 1e-9, "{a:?} {b}");
+    // Pitch does not count, only the turn about the vertical; past 180 it turns back.
+    close(turn_about(up, [1.0, 0.0, -0.3], [0.0, 1.0, 0.5]), 90.0);
+    close(
+        turn_about(up, [1.0, 0.0, 0.0], [-1.0, -1e-3, 0.0]),
+        180.0 - 0.057_295_760_7,
+    );
+    close(
+        turn_about([0.0, 1.0, 0.0], [1.0, 0.2, 0.0], [0.0, -0.4, 1.0]),
+        90.0,
+    );
+    // A camera looking straight up or down has no heading to turn from.
+    assert_eq!(turn_about(up, [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]), None);
+}
+
+/// A level camera turned `heading` degrees about the world's up axis (z or y) and pitched
+/// `pitch` degrees down, in ScanNet's convention (x right, y down, z forward).
+fn camera_pitched(heading: f64, pitch: f64, z_up: bool) -> CameraAxes {
+    let (s, c) = heading.to_radians().sin_cos();
+    let (sp, cp) = pitch.to_radians().sin_cos();
+    // In a z-up world: right horizontal, forward tilted down, down = forward x right.
+    let (right, forward, down) = ([s, -c, 0.0], [cp * c, cp * s, -sp], [-sp * c, -sp * s, -cp]);
+    // A y-up world is the same scene with (x, y, z) -> (x, z, -y).
+    let swap = |v: [f64; 3]| if z_up { v } else { [v[0], v[2], -v[1]] };
+    CameraAxes {
+        right: swap(right),
+        down: swap(down),
+        forward: swap(forward),
+    }
+}
+
+fn camera(heading: f64, z_up: bool) -> CameraAxes {
+    camera_pitched(heading, 6.0, z_up)
 }
 
 #[test]
-fn heading_is_the_optical_axis_in_the_horizontal_plane() {
-    let h = |axis| heading_of(&pose_looking(axis));
-    assert_eq!(h([1.0, 0.0, 0.0]), Some(0.0));
-    assert!((h([0.0, 2.0, -1.0]).unwrap() - 90.0).abs() < 1e-9);
-    assert!((h([-1.0, -1.0, 0.3]).unwrap() + 135.0).abs() < 1e-9);
-    // Straight down (or up) has no heading, nor has a pose that is not finite.
-    assert_eq!(h([0.0, 0.0, -1.0]), None);
-    assert_eq!(h([f64::NAN, 0.0, 0.0]), None);
+fn a_scans_vertical_comes_from_its_level_cameras_whatever_their_pitch() {
+    for (z_up, up) in [(true, [0.0, 0.0, 1.0]), (false, [0.0, 1.0, 0.0])] {
+        let cams: Vec<CameraAxes> = [(0.0, 30.0), (40.0, 25.0), (100.0, 35.0)]
+            .iter()
+            .map(|&(h, p)| camera_pitched(h, p, z_up))
+            .collect();
+        let got = scan_up(&cams).unwrap();
+        assert!((0..3).all(|i| (got[i] - up[i]).abs() < 1e-9), "{got:?}");
+        // Turned from one another about that vertical, the pitch does not count.
+        let t = turn_about(got, cams[0].forward, cams[2].forward).unwrap();
+        assert!((t - 100.0).abs() < 1e-9, "{t}");
+    }
+    // Cameras that all face one way fall back to their mean up axis, tilted by their pitch.
+    let one_way = [
+        camera_pitched(10.0, 20.0, true),
+        camera_pitched(11.0, 20.0, true),
+    ];
+    let got = scan_up(&one_way).unwrap();
+    assert!((got[2] - 20f64.to_radians().cos()).abs() < 1e-3, "{got:?}");
+    assert_eq!(scan_up(&[]), None);
 }
 
 #[test]
 fn recall_by_turn_measures_each_query_against_its_nearest_database_view() {
-    let at = |frame, x, heading| Keyframe {
-        heading,
-        ..kf("s", frame, x)
-    };
-    let kfs = vec![
-        at(0, 0.0, Some(170.0)),   // database
-        at(10, 6.0, Some(0.0)),    // database
-        at(20, 1.0, Some(-170.0)), // query near frame 0: turned 20 degrees (across +-180)
-        at(30, 4.0, Some(0.0)),    // query nearer frame 10 (2 m) than frame 0 (4 m): turned 0
-        at(40, 2.5, Some(100.0)),  // query nearer frame 0 (2.5 m): turned 70
-        at(50, 5.5, None),         // query without a heading: in no bin
-    ];
-    // Queries 20 and 40 retrieve frame 0 first, 30 and 50 frame 10 after frame 0.
-    let d: Vec<f32> = [
-        onehot(0),
-        onehot(1),
-        onehot(0),
-        vec![1.0, 0.9, 0.0, 0.0],
-        onehot(0),
-        vec![1.0, 0.9, 0.0, 0.0],
-    ]
-    .concat();
-    let r = evaluate(&kfs, &d, 4).unwrap();
-    assert_eq!(r.first_correct, vec![Some(0), Some(1), Some(0), Some(1)]);
-    let bins = by_turn(&kfs, &r);
-    let counts: Vec<usize> = bins.iter().map(|b| b.queries).collect();
-    assert_eq!(counts, vec![2, 0, 1, 0]);
-    assert_eq!((bins[0].from, bins[0].to), (0.0, 30.0));
-    // 0-30: query 20 right at once, query 30 at its second retrieval.
-    assert_eq!(bins[0].recall, [50.0, 100.0, 100.0]);
-    assert_eq!(bins[2].recall, [100.0, 100.0, 100.0]);
-    assert_eq!(bins[1].recall, [0.0; 3]);
-    // A turn of exactly 180 degrees falls in the last bin.
-    let kfs = vec![at(0, 0.0, Some(90.0)), at(1, 1.0, Some(-90.0))];
-    let r = evaluate(&kfs, &[onehot(0), onehot(0)].concat(), 4).unwrap();
-    assert_eq!(by_turn(&kfs, &r)[3].queries, 1);
+    for z_up in [true, false] {
+        let at = |frame, x, heading: Option<f64>| Keyframe {
+            camera: heading.map(|h| camera(h, z_up)),
+            ..kf("s", frame, x)
+        };
+        let kfs = vec![
+            at(0, 0.0, Some(170.0)),   // database
+            at(10, 6.0, Some(0.0)),    // database
+            at(20, 1.0, Some(-170.0)), // query near frame 0: turned 20 degrees (across +-180)
+            at(30, 4.0, Some(0.0)),    // query nearer frame 10 (2 m) than frame 0 (4 m): turned 0
+            at(40, 2.5, Some(100.0)),  // query nearer frame 0 (2.5 m): turned 70
+            at(50, 5.5, None),         // query without camera axes: in no bin
+        ];
+        // Queries 20 and 40 retrieve frame 0 first, 30 and 50 frame 10 after frame 0.
+        let d: Vec<f32> = [
+            onehot(0),
+            onehot(1),
+            onehot(0),
+            vec![1.0, 0.9, 0.0, 0.0],
+            onehot(0),
+            vec![1.0, 0.9, 0.0, 0.0],
+        ]
+        .concat();
+        let r = evaluate(&kfs, &d, 4).unwrap();
+        assert_eq!(r.first_correct, vec![Some(0), Some(1), Some(0), Some(1)]);
+        let bins = by_turn(&kfs, &r);
+        let counts: Vec<usize> = bins.iter().map(|b| b.queries).collect();
+        assert_eq!(counts, vec![2, 0, 1, 0], "z up: {z_up}");
+        assert_eq!((bins[0].from, bins[0].to), (0.0, 30.0));
+        // 0-30: query 20 right at once, query 30 at its second retrieval.
+        assert_eq!(bins[0].recall, [50.0, 100.0, 100.0]);
+        assert_eq!(bins[2].recall, [100.0, 100.0, 100.0]);
+        assert_eq!(bins[1].recall, [0.0; 3]);
+        // A turn of exactly 180 degrees falls in the last bin.
+        let kfs = vec![at(0, 0.0, Some(90.0)), at(1, 1.0, Some(-90.0))];
+        let r = evaluate(&kfs, &[onehot(0), onehot(0)].concat(), 4).unwrap();
+        assert_eq!(by_turn(&kfs, &r)[3].queries, 1);
+    }
 }
 
 fn mixed() -> Recall {

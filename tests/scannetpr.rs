@@ -80,6 +80,13 @@ fn real_fixture_frames_centroids_and_positives() {
     let kfs = set.keyframes();
     assert_eq!(kfs[2].frame, 30);
     assert_eq!(kfs[2].scan, "scene9000_00");
+    // Open3D's Redwood world has y up, not ScanNet's z: the cameras' own axes say so, and the
+    // camera turns less than a degree over these two seconds.
+    let cameras: Vec<_> = kfs.iter().map(|k| k.camera.unwrap()).collect();
+    let up = aegis::eval::scan_up(&cameras).unwrap();
+    assert!(up[1] > 0.99, "{up:?}");
+    let turn = aegis::eval::turn_about(up, cameras[0].forward, cameras[4].forward).unwrap();
+    assert!(turn < 2.0, "{turn}");
 }
 
 #[test]

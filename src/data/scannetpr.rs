@@ -194,7 +194,7 @@ impl SceneSet {
                 scan: f.scene.clone(),
                 frame: f.frame,
                 centroid: f.centroid,
-                heading: crate::eval::heading_of(&f.pose),
+                camera: crate::eval::camera_axes(&f.pose),
             })
             .collect()
     }
