@@ -74,11 +74,12 @@ impl DemoConfig {
             test_rooms: None,
             scans_per_room: 1,
             keyframes_per_scan: 6,
-            // 5 epochs of 216 clouds are 270 SGD steps. Val mIoU is 7.7% after 2 epochs and
-            // 7.8-8.0% after 5 to 10. A head on an untrained encoder learns little, one on 432
-            // or 810 steps about the same (BENCHMARKS.md, "Recall at the demo's budget"); the
-            // three epochs the demo trained before pay for stage 2's mining.
-            stage1_epochs: 5,
+            // 10 epochs of 216 clouds are 540 SGD steps (val mIoU 11.5%; 9.9% after 5). On the
+            // seed-0 data the attention head on that encoder scored 23.2 / 16.4 / 34.4 R@1 (the
+            // demo's split / 60 unseen rooms' val / test) against 15.2 / 9.0 / 20.0 on the
+            // 5-epoch one, with the same stage 2 (BENCHMARKS.md, "A longer stage 1"); 15 epochs
+            // gained a little more for 70 s more.
+            stage1_epochs: 10,
             stage2_epochs: 3,
             // Alone, a tuple of the attention head costs 10 head passes (1.2-2.2 s on
             // llvmpipe); in shared batches of 6 about 4 (0.5-0.6 s).

@@ -34,7 +34,7 @@ pub struct Args {
     /// Test rooms (the table's queries and database; default a third of the rooms).
     #[arg(long, value_name = "N")]
     test_rooms: Option<usize>,
-    /// Stage-1 epochs (default 5).
+    /// Stage-1 epochs (default 10).
     #[arg(long, value_name = "N")]
     stage1_epochs: Option<u64>,
     /// Stage-2 epochs of each head variant (default 3).
