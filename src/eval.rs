@@ -12,6 +12,7 @@
 
 use crate::data::Cloud;
 use crate::{Error, Result};
+use glam::DVec3;
 use std::path::{Path, PathBuf};
 
 /// Database spacing and correctness radius of the protocol, metres.
@@ -49,20 +50,18 @@ pub struct CameraAxes {
 /// The axes of a camera-to-world `pose` (the columns of its rotation), or `None` for a pose
 /// that is not finite or whose columns are degenerate.
 pub fn camera_axes(pose: &[[f64; 4]; 4]) -> Option<CameraAxes> {
-    let column = |c: usize| unit([pose[0][c], pose[1][c], pose[2][c]]);
+    let column = |c: usize| unit(DVec3::new(pose[0][c], pose[1][c], pose[2][c]));
     Some(CameraAxes {
-        right: column(0)?,
-        down: column(1)?,
-        forward: column(2)?,
+        right: column(0)?.to_array(),
+        down: column(1)?.to_array(),
+        forward: column(2)?.to_array(),
     })
 }
 
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
+/// `v` scaled to length 1, or `None` when it is (nearly) zero or not finite.
+fn unit(v: DVec3) -> Option<DVec3> {
+    let n = v.length();
+    (n.is_finite() && n > 1e-6).then(|| v / n)
 }
 
 /// The world's up direction as a scan's cameras see it. A camera held level (no roll) has a
@@ -72,52 +71,36 @@ fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 /// When the cameras all face about one way (no pair spans the horizontal plane) it falls back
 /// to their mean up axis, which a pitched camera tilts. `None` without cameras.
 pub fn scan_up(cameras: &[CameraAxes]) -> Option<[f64; 3]> {
-    let mut down = [0.0; 3];
-    for c in cameras {
-        (0..3).for_each(|i| down[i] += c.down[i]);
-    }
-    let rough = unit(down.map(|x| -x))?;
-    let mut up = [0.0; 3];
+    let down: DVec3 = cameras.iter().map(|c| DVec3::from(c.down)).sum();
+    let rough = unit(-down)?;
+    let mut up = DVec3::ZERO;
     for (i, a) in cameras.iter().enumerate() {
         for b in &cameras[i + 1..] {
-            let c = cross(a.right, b.right);
-            let sign = dot(c, rough).signum();
-            (0..3).for_each(|k| up[k] += sign * c[k]);
+            let c = DVec3::from(a.right).cross(DVec3::from(b.right));
+            up += c.dot(rough).signum() * c;
         }
     }
     // Pairs under about 5 degrees apart on average say little about the vertical.
     let pairs = (cameras.len() * cameras.len().saturating_sub(1) / 2).max(1) as f64;
-    if dot(up, up).sqrt() / pairs > 0.08 {
-        unit(up)
+    let up = if up.length() / pairs > 0.08 {
+        unit(up)?
     } else {
-        Some(rough)
-    }
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-/// `v` scaled to length 1, or `None` when it is (nearly) zero or not finite.
-fn unit(v: [f64; 3]) -> Option<[f64; 3]> {
-    let n = dot(v, v).sqrt();
-    (n.is_finite() && n > 1e-6).then(|| v.map(|x| x / n))
+        rough
+    };
+    Some(up.to_array())
 }
 
 /// The angle in degrees, [0, 180], by which a camera looking along `a` would turn about the
 /// vertical `up` to look along `b`: the angle between the two axes projected onto the plane
 /// perpendicular to `up`. `None` when either looks (nearly) straight along `up`.
 pub fn turn_about(up: [f64; 3], a: [f64; 3], b: [f64; 3]) -> Option<f64> {
+    let up = DVec3::from(up);
     let flat = |v: [f64; 3]| {
-        let along = dot(v, up);
-        unit([
-            v[0] - along * up[0],
-            v[1] - along * up[1],
-            v[2] - along * up[2],
-        ])
+        let v = DVec3::from(v);
+        unit(v - v.dot(up) * up)
     };
     let (a, b) = (flat(a)?, flat(b)?);
-    Some(dot(a, b).clamp(-1.0, 1.0).acos().to_degrees())
+    Some(a.dot(b).clamp(-1.0, 1.0).acos().to_degrees())
 }
 
 /// Upper ends, in degrees, of the turns [`by_turn`] groups queries by (the first starts at 0).
@@ -141,9 +124,9 @@ pub struct TurnBin {
 /// 3 m away, which every query has. The turn is about the scan's vertical as its cameras give
 /// it ([`scan_up`]: hand-held and robot RGB-D cameras are held about level, and the world
 /// frame's own up axis differs between data sets), so it is how far the camera turned on the
-/// spot, whatever its pitch. Recall grouped by that turn ([`TURN_BINS`]) says how well a method recognises
-/// a place seen from another direction; queries without camera axes (or whose entry has
-/// none, or whose scan has no vertical) are left out of every bin.
+/// spot, whatever its pitch. Recall grouped by that turn ([`TURN_BINS`]) says how well a
+/// method recognises a place seen from another direction; queries without camera axes (or
+/// whose entry has none, or whose scan has no vertical) are left out of every bin.
 pub fn by_turn(keyframes: &[Keyframe], recall: &Recall) -> Vec<TurnBin> {
     let db = build_database(keyframes);
     let mut bins: Vec<TurnBin> = TURN_BINS
