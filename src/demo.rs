@@ -10,8 +10,8 @@ use crate::data::augment::Augmentation;
 use crate::data::scannetpr::{ScanNetPR, SceneSet, Split};
 use crate::data::synth::{generate, rooms_share, SynthConfig};
 use crate::eval::{
-    by_turn, describe_split, describe_split_each, evaluate, handcrafted_descriptor, Recall,
-    TurnBin, HANDCRAFTED_DIM,
+    by_turn, describe_split, describe_split_each, evaluate, handcrafted_descriptor, Keyframe,
+    Recall, TurnBin, HANDCRAFTED_DIM,
 };
 use crate::gpu::Gpu;
 use crate::model::{init_model, ModelConfig, Preset, Weights};
@@ -138,14 +138,20 @@ fn say(cfg: &DemoConfig, msg: &str) {
 /// carry their neighbour limits), in about 0.65x the time for the demo's small clouds.
 const EVAL_BATCH: usize = 16;
 
-fn evaluate_weights(gpu: &Gpu, set: &SceneSet, weights: &Path, progress: bool) -> Result<Recall> {
+fn evaluate_weights(
+    gpu: &Gpu,
+    set: &SceneSet,
+    keyframes: &[Keyframe],
+    weights: &Path,
+    progress: bool,
+) -> Result<Recall> {
     let w = Weights::load(weights)?;
     let embedder = Embedder::new(gpu, &w, Some(Preset::Tiny), None)?;
     let dim = embedder.config().descriptor_dim;
     let desc = describe_split(set, dim, progress, EVAL_BATCH, |c| {
         embedder.describe_batch(gpu, c)
     })?;
-    evaluate(&set.keyframes(), &desc, dim)
+    evaluate(keyframes, &desc, dim)
 }
 
 /// The two heads the demo trains: (attention, run folder).
@@ -269,14 +275,15 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
         cfg,
         &format!("evaluating on the test split ({} clouds)", set.frames.len()),
     );
+    let keyframes = set.keyframes();
     let mut methods = Vec::new();
     for (name, path) in [
         ("aegis", &runs[0]),
         ("aegis-no-attention", &runs[1]),
         ("untrained", &untrained_path),
     ] {
-        let recall = evaluate_weights(gpu, &set, path, cfg.progress)?;
-        let turns = by_turn(&set.keyframes(), &recall);
+        let recall = evaluate_weights(gpu, &set, &keyframes, path, cfg.progress)?;
+        let turns = by_turn(&keyframes, &recall);
         methods.push(MethodRecall {
             name,
             recall,
@@ -286,10 +293,10 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     let desc = describe_split_each(&set, HANDCRAFTED_DIM, cfg.progress, |c| {
         Ok(handcrafted_descriptor(c))
     })?;
-    let recall = evaluate(&set.keyframes(), &desc, HANDCRAFTED_DIM)?;
+    let recall = evaluate(&keyframes, &desc, HANDCRAFTED_DIM)?;
     methods.push(MethodRecall {
         name: "handcrafted",
-        turns: by_turn(&set.keyframes(), &recall),
+        turns: by_turn(&keyframes, &recall),
         recall,
     });
     let (queries, database) = (methods[0].recall.queries, methods[0].recall.database);

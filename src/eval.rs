@@ -129,16 +129,8 @@ pub struct TurnBin {
 /// whose entry has none, or whose scan has no vertical) are left out of every bin.
 pub fn by_turn(keyframes: &[Keyframe], recall: &Recall) -> Vec<TurnBin> {
     let db = build_database(keyframes);
-    let mut bins: Vec<TurnBin> = TURN_BINS
-        .iter()
-        .enumerate()
-        .map(|(b, &to)| TurnBin {
-            from: if b == 0 { 0.0 } else { TURN_BINS[b - 1] },
-            to,
-            queries: 0,
-            recall: [0.0; TOP_K],
-        })
-        .collect();
+    // Per bin, the rank of each of its queries' first correct retrieval.
+    let mut ranks: Vec<Vec<Option<usize>>> = vec![Vec::new(); TURN_BINS.len()];
     let mut cameras: std::collections::HashMap<&str, Vec<CameraAxes>> = Default::default();
     for k in keyframes {
         if let Some(c) = k.camera {
@@ -167,23 +159,21 @@ pub fn by_turn(keyframes: &[Keyframe], recall: &Recall) -> Vec<TurnBin> {
         let Some(turn) = turn else {
             continue;
         };
-        let Some(bin) = bins.iter_mut().find(|b| turn < b.to || b.to >= 180.0) else {
-            continue;
-        };
-        bin.queries += 1;
-        if let Some(r) = first {
-            for k in *r..TOP_K {
-                bin.recall[k] += 1.0;
-            }
+        if let Some(b) = TURN_BINS.iter().position(|&to| turn < to || to >= 180.0) {
+            ranks[b].push(*first);
         }
     }
-    for b in &mut bins {
-        if b.queries > 0 {
-            let n = b.queries as f64;
-            b.recall.iter_mut().for_each(|v| *v *= 100.0 / n);
-        }
-    }
-    bins
+    TURN_BINS
+        .iter()
+        .zip(ranks)
+        .enumerate()
+        .map(|(b, (&to, ranks))| TurnBin {
+            from: if b == 0 { 0.0 } else { TURN_BINS[b - 1] },
+            to,
+            queries: ranks.len(),
+            recall: cumulative_recall(&ranks),
+        })
+        .collect()
 }
 
 /// The outcome of [`evaluate`].
@@ -332,35 +322,40 @@ pub fn evaluate(keyframes: &[Keyframe], descriptors: &[f32], dim: usize) -> Resu
     let db = build_database(keyframes);
     let row = |i: usize| &descriptors[i * dim..(i + 1) * dim];
     let db_rows: Vec<&[f32]> = db.entries.iter().map(|&e| row(e)).collect();
-    let mut hits = [0usize; TOP_K];
-    let mut first = Vec::with_capacity(db.queries.len());
-    for &q in &db.queries {
-        let found = top_k(row(q), &db_rows, TOP_K);
-        let first_correct = found.iter().position(|&pos| {
-            let e = &keyframes[db.entries[pos]];
-            e.scan == keyframes[q].scan
-                && distance(&e.centroid, &keyframes[q].centroid) < REVISIT_RADIUS
-        });
-        if let Some(r) = first_correct {
-            for h in hits.iter_mut().skip(r) {
-                *h += 1;
-            }
-        }
-        first.push(first_correct);
-    }
-    let n = db.queries.len();
-    let recall = hits.map(|h| {
+    let first: Vec<Option<usize>> = db
+        .queries
+        .iter()
+        .map(|&q| {
+            let found = top_k(row(q), &db_rows, TOP_K);
+            found.iter().position(|&pos| {
+                let e = &keyframes[db.entries[pos]];
+                e.scan == keyframes[q].scan
+                    && distance(&e.centroid, &keyframes[q].centroid) < REVISIT_RADIUS
+            })
+        })
+        .collect();
+    Ok(Recall {
+        queries: first.len(),
+        database: db.entries.len(),
+        recall: cumulative_recall(&first),
+        first_correct: first,
+    })
+}
+
+/// Recall@1..=TOP_K in percent of queries whose first correct retrieval has the given rank
+/// (`None`: none in the top [`TOP_K`]); all 0 without queries.
+fn cumulative_recall(first_correct: &[Option<usize>]) -> [f64; TOP_K] {
+    let n = first_correct.len();
+    std::array::from_fn(|k| {
+        let hits = first_correct
+            .iter()
+            .filter(|r| r.is_some_and(|r| r <= k))
+            .count();
         if n == 0 {
             0.0
         } else {
-            100.0 * h as f64 / n as f64
+            100.0 * hits as f64 / n as f64
         }
-    });
-    Ok(Recall {
-        queries: n,
-        database: db.entries.len(),
-        recall,
-        first_correct: first,
     })
 }
 
