@@ -106,6 +106,26 @@ fn info_json_on_a_real_open3d_file() {
         .any(|f| f == "x:double" || f == "x:float"));
 }
 
+/// `aegis info X | head -0`: the reader is gone before the first line. The process must end
+/// as Unix tools do (by SIGPIPE), not panic with exit code 101 and a backtrace.
+#[cfg(unix)]
+#[test]
+fn a_closed_stdout_ends_the_process_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().expect("pipe");
+    drop(reader);
+    let o = Command::new(env!("CARGO_BIN_EXE_aegis"))
+        .args(["info", &fixture("scene9000_00_0_sub.ply")])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("run aegis");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    // 13: SIGPIPE on Linux and the BSDs.
+    assert_eq!(o.status.signal(), Some(13), "{:?}: {stderr}", o.status);
+}
+
 #[test]
 fn broken_files_are_named_in_the_error() {
     for f in [

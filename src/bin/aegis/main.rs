@@ -53,7 +53,24 @@ enum Command {
     Synth(synth::Args),
 }
 
+/// Rust ignores SIGPIPE, so a write to a closed pipe (`aegis eval ... | head -1`) fails and
+/// `println!` panics. Give the signal back its default action, as other Unix tools have it:
+/// the process ends quietly when its reader has gone. Outputs on disk are written to a temp file
+/// and renamed, so none is left half-written by it.
+#[cfg(unix)]
+fn default_sigpipe() {
+    // SAFETY: called first in `main`, before any other thread exists; SIG_DFL is a valid
+    // action for SIGPIPE and no handler of ours is replaced.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+#[cfg(not(unix))]
+fn default_sigpipe() {}
+
 fn main() -> std::process::ExitCode {
+    default_sigpipe();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Demo(a) => demo::run_demo(a).map(|_| std::process::ExitCode::SUCCESS),
