@@ -863,6 +863,51 @@ fn extract_checks_outputs_and_ids_before_describing_any_cloud() {
 }
 
 #[test]
+fn outputs_never_overwrite_the_files_a_command_reads() {
+    let (dir, w) = extract_dir("clobber");
+    let cloud = dir.join("c.ply");
+    std::fs::copy(frame(0), &cloud).unwrap();
+    let (c, d) = (cloud.to_str().unwrap(), dir.to_str().unwrap());
+    let before = (std::fs::read(&cloud).unwrap(), std::fs::read(&w).unwrap());
+    let spelt = dir.join(".").join("c.ply");
+    let spelt = spelt.to_str().unwrap();
+    let x = dir.join("x.npy");
+    let x = x.to_str().unwrap();
+    let clobbering: [&[&str]; 5] = [
+        &["extract", "--weights", &w, "--input", c, "--out", spelt],
+        &["extract", "--weights", &w, "--input", d, "--out", &w],
+        &[
+            "extract",
+            "--weights",
+            &w,
+            "--input",
+            c,
+            "--out",
+            x,
+            "--ids",
+            c,
+        ],
+        &["features", "--weights", &w, "--input", c, "--out", &w],
+        &["features", "--weights", &w, "--input", c, "--out", spelt],
+    ];
+    for args in clobbering {
+        let o = aegis(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?}: {err}");
+        assert!(err.contains("destroy"), "{args:?}: {err}");
+    }
+    let after = (std::fs::read(&cloud).unwrap(), std::fs::read(&w).unwrap());
+    assert!(after == before, "an input or the weights changed");
+    // Overlapping inputs describe each file once.
+    let out = dir.join("o.npy");
+    let (ok, err) = extract(&w, &[d, c, spelt], &out, &[]);
+    assert!(ok, "{err}");
+    assert!(err.contains("described once"), "{err}");
+    assert_eq!(extracted(&out).len(), 1);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn extract_names_the_inputs_that_hold_no_cloud() {
     let (dir, w) = extract_dir("empty");
     let empty = dir.join("emptydir");

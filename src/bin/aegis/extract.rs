@@ -165,6 +165,20 @@ fn resolved(path: &Path) -> PathBuf {
     folder.join(path.file_name().unwrap_or_default())
 }
 
+/// The first of `outputs` (flag, path) that is one of the files `read` names (symbolic links
+/// and `./` resolved), which writing it would destroy.
+pub(crate) fn overwritten<'a, 'b>(
+    outputs: &[(&'a str, &'b Path)],
+    read: impl Iterator<Item = &'b PathBuf>,
+) -> Option<(&'a str, &'b Path)> {
+    let read: std::collections::HashSet<PathBuf> =
+        read.filter_map(|p| p.canonicalize().ok()).collect();
+    outputs
+        .iter()
+        .find(|(_, out)| out.canonicalize().is_ok_and(|o| read.contains(&o)))
+        .copied()
+}
+
 /// The folder an output goes in (`.` for a bare file name).
 fn output_folder(path: &Path) -> &Path {
     match path.parent() {
@@ -210,6 +224,18 @@ fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
             empty.push(p.clone());
         }
         inputs.extend(found);
+    }
+    // Overlapping inputs (a folder and a file inside it, one file named twice) would give one
+    // cloud two rows under one id, which no evaluation accepts: each file is described once.
+    let mut seen = std::collections::HashSet::new();
+    let listed = inputs.len();
+    inputs.retain(|p| seen.insert(p.canonicalize().unwrap_or_else(|_| p.clone())));
+    if inputs.len() < listed {
+        eprintln!(
+            "note: {} input(s) named more than once (by overlapping --input paths) are \
+             described once",
+            listed - inputs.len()
+        );
     }
     if inputs.is_empty() {
         let names: Vec<String> = empty.iter().map(|p| p.display().to_string()).collect();
@@ -269,6 +295,15 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     check_output(&args.out, "--out")?;
     check_output(&ids_path, "--ids")?;
     let (inputs, empty) = list_inputs(args)?;
+    let read = inputs.iter().chain(std::iter::once(&args.weights));
+    if let Some((flag, out)) = overwritten(&[("--out", &args.out), ("--ids", &ids_path)], read) {
+        eprintln!(
+            "error: {flag} {} is one of the files this command reads (an input or the \
+             weights): writing it would destroy them; give the output another name",
+            out.display()
+        );
+        return Ok(ExitCode::from(2));
+    }
     let gpu = args.adapter.open()?;
     let weights = Weights::load(&args.weights).context("reading the weights")?;
     let model = Embedder::new(

@@ -57,6 +57,14 @@ fn put(
 /// Runs `aegis features`.
 pub fn run(args: &Args) -> anyhow::Result<()> {
     let start = Instant::now();
+    let read = [&args.input, &args.weights];
+    if let Some((_, out)) = crate::extract::overwritten(&[("--out", &args.out)], read.into_iter()) {
+        anyhow::bail!(
+            "--out {} is the input cloud or the weights: writing it would destroy them; give \
+             the output another name",
+            out.display()
+        );
+    }
     let weights = Weights::load(&args.weights)?;
     let preset = args.preset.or(weights.meta.preset).with_context(|| {
         format!(
