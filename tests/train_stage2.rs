@@ -215,7 +215,38 @@ fn stage2_writes_its_run_describes_and_resumes() {
     // six negatives to mine.
     o.hard_negatives = 2;
     let e = run(&gpu, &o).unwrap_err().to_string();
-    assert!(e.contains("--hard-negatives 0, not 2"), "{e}");
+    assert!(e.contains("--hard-negatives 0 (asked: 2)"), "{e}");
+    // Nor as another run's seed or the other head, and a checkpoint that is not stage 2's (a
+    // stage-1 run's folder) is named as such, not as missing tensors.
+    o.hard_negatives = 0;
+    o.seed = 6;
+    o.attention = false;
+    let e = run(&gpu, &o).unwrap_err().to_string();
+    assert!(e.contains("seed 5 (asked: 6)"), "{e}");
+    assert!(
+        e.contains("the head with attention (asked: without)"),
+        "{e}"
+    );
+    o.seed = 5;
+    o.attention = true;
+    let ck_path = resumed.join("checkpoint.safetensors");
+    let mut ck = aegis::train::Checkpoint::load(&ck_path).unwrap();
+    ck.extra.retain(|k, _| !k.starts_with("stage2."));
+    let stage1_like = dir.join("stage1-like");
+    std::fs::create_dir_all(&stage1_like).unwrap();
+    ck.save(&stage1_like.join("checkpoint.safetensors"))
+        .unwrap();
+    let mut o1 = short(&stage1_like, 2);
+    o1.resume = true;
+    let e = run(&gpu, &o1).unwrap_err().to_string();
+    assert!(e.contains("not a stage-2 checkpoint"), "{e}");
+    // And stage 1 names a stage-2 checkpoint for what it is.
+    let mut s1 = aegis::train::stage1::Stage1Config::new(&data, Preset::Tiny, &resumed);
+    s1.resume = true;
+    let e = aegis::train::stage1::run(&gpu, &s1)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("is a stage-2 checkpoint"), "{e}");
     o.resume = false;
     o.hard_negatives = 7;
     let e = run(&gpu, &o).unwrap_err().to_string();
@@ -254,7 +285,7 @@ fn stage2_writes_its_run_describes_and_resumes() {
     o.resume = true;
     o.tuple_batch = 1;
     let e = run(&gpu, &o).unwrap_err().to_string();
-    assert!(e.contains("--tuple-batch 2, not 1"), "{e}");
+    assert!(e.contains("--tuple-batch 2 (asked: 1)"), "{e}");
     o.tuple_batch = 2;
     let again = run_sharing_taps(&gpu, &o, &mut taps).unwrap();
     assert_eq!(again.epochs[1].loss, whole.epochs[1].loss);
@@ -266,7 +297,7 @@ fn stage2_writes_its_run_describes_and_resumes() {
     // Nor does it resume as a mining run.
     o.hard_negatives = 2;
     let e = run(&gpu, &o).unwrap_err().to_string();
-    assert!(e.contains("--hard-negatives 0, not 2"), "{e}");
+    assert!(e.contains("--hard-negatives 0 (asked: 2)"), "{e}");
 
     // Steps that keep half of each cloud's tokens train other weights, resume to the same
     // ones, and only with the share they were written with.
@@ -282,7 +313,7 @@ fn stage2_writes_its_run_describes_and_resumes() {
     o.resume = true;
     o.token_keep = 1.0;
     let e = run(&gpu, &o).unwrap_err().to_string();
-    assert!(e.contains("--token-keep 0.5, not 1"), "{e}");
+    assert!(e.contains("--token-keep 0.5 (asked: 1)"), "{e}");
     o.token_keep = 0.5;
     let again = run_sharing_taps(&gpu, &o, &mut taps).unwrap();
     assert_eq!(again.epochs[1].loss, whole_kept.epochs[1].loss);
@@ -309,7 +340,7 @@ fn stage2_writes_its_run_describes_and_resumes() {
     o.resume = true;
     o.loss = Quadruplet::Lazy;
     let e = run(&gpu, &o).unwrap_err().to_string();
-    assert!(e.contains("--loss mean, not lazy"), "{e}");
+    assert!(e.contains("--loss mean (asked: lazy)"), "{e}");
 
     // A learning rate that blows the head's weights up is a clear error, not a NaN model
     // with a perfect recall.

@@ -215,6 +215,13 @@ fn epoch_rng(seed: u64, epoch: u64) -> [u64; 4] {
 
 /// Checks that a checkpoint belongs to this configuration.
 fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<()> {
+    if ck.extra.keys().any(|k| k.starts_with("stage2.")) {
+        return Err(Error::checkpoint(
+            path,
+            "it is a stage-2 checkpoint: resume that run with --stage 2, or give stage 1 \
+             another --out",
+        ));
+    }
     let mut problems = Vec::new();
     if ck.model.meta.preset != Some(cfg.preset) {
         problems.push(format!(

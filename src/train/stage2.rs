@@ -1044,6 +1044,7 @@ const EXTRA_HARD: &str = "stage2.hard_negatives";
 const EXTRA_TUPLE_BATCH: &str = "stage2.tuple_batch";
 const EXTRA_TOKEN_KEEP: &str = "stage2.token_keep";
 const EXTRA_LOSS: &str = "stage2.loss";
+const EXTRA_SEED: &str = "stage2.seed";
 /// Optimiser-state name of the mining descriptors of a checkpoint written inside an epoch.
 const MINING_TENSOR: &str = "stage2.mining.descriptors";
 
@@ -1298,6 +1299,7 @@ impl<'g> Trainer<'g> {
             (EXTRA_TUPLE_BATCH, self.tuple_batch.to_string()),
             (EXTRA_TOKEN_KEEP, self.token_keep.to_string()),
             (EXTRA_LOSS, self.loss.name().to_string()),
+            (EXTRA_SEED, self.seed.to_string()),
         ];
         Ok(Checkpoint {
             model,
@@ -1569,6 +1571,84 @@ fn run_config(opts: &Stage2Options) -> ModelConfig {
     cfg
 }
 
+/// Refuses to resume from `c` (the checkpoint at `path`) a run other than the one `opts` asks
+/// for: a stage-1 checkpoint, another preset or head, another seed, or other settings that
+/// decide the tuples and the steps.
+fn check_resumable(path: &Path, c: &Checkpoint, opts: &Stage2Options) -> Result<()> {
+    if !c.extra.contains_key(EXTRA_POSITION) {
+        return Err(Error::checkpoint(
+            path,
+            "it is not a stage-2 checkpoint (a stage-1 run's?): resume that run with \
+             --stage 1, or give stage 2 another --out",
+        ));
+    }
+    let mut problems = Vec::new();
+    if c.model.meta.preset != Some(opts.preset) {
+        let had = c
+            .model
+            .meta
+            .preset
+            .map_or("unnamed".into(), |p| p.to_string());
+        problems.push(format!("preset {had} (asked: {})", opts.preset));
+    }
+    let head = |attention: bool| if attention { "with" } else { "without" };
+    if let Some(a) = c.model.meta.attention.filter(|a| *a != opts.attention) {
+        problems.push(format!(
+            "the head {} attention (asked: {})",
+            head(a),
+            head(opts.attention)
+        ));
+    }
+    // Checkpoints from before the seed was kept are not checked for it.
+    if let Some(seed) = c
+        .extra
+        .get(EXTRA_SEED)
+        .filter(|s| **s != opts.seed.to_string())
+    {
+        problems.push(format!("seed {seed} (asked: {})", opts.seed));
+    }
+    // Checkpoints from before mining drew every negative at random, those from before
+    // shared batches trained one tuple a step, those from before token keeping kept
+    // every token, and those from before `--loss` followed the lazy loss.
+    let setting = [
+        (
+            EXTRA_HARD,
+            "0",
+            "--hard-negatives",
+            opts.hard_negatives.to_string(),
+        ),
+        (
+            EXTRA_TUPLE_BATCH,
+            "1",
+            "--tuple-batch",
+            opts.tuple_batch.to_string(),
+        ),
+        (
+            EXTRA_TOKEN_KEEP,
+            "1",
+            "--token-keep",
+            opts.token_keep.to_string(),
+        ),
+        (EXTRA_LOSS, "lazy", "--loss", opts.loss.name().to_string()),
+    ];
+    for (key, before, flag, value) in setting {
+        let written = c.extra.get(key).map_or(before, String::as_str);
+        if written != value {
+            problems.push(format!("{flag} {written} (asked: {value})"));
+        }
+    }
+    if problems.is_empty() {
+        return Ok(());
+    }
+    Err(Error::checkpoint(
+        path,
+        format!(
+            "written by a different run: {}; resume with the same settings or start a new run",
+            problems.join(", ")
+        ),
+    ))
+}
+
 /// Trains the head (SPEC.md 5) and writes the run folder; see the module docs.
 pub fn run(gpu: &Gpu, opts: &Stage2Options) -> Result<Stage2Report> {
     run_sharing_taps(gpu, opts, &mut None)
@@ -1628,42 +1708,7 @@ pub fn run_sharing_taps(
     let mut log = Vec::new();
     if opts.resume && run.checkpoint_path().exists() {
         let c = Checkpoint::load(&run.checkpoint_path())?;
-        // Checkpoints from before mining drew every negative at random, those from before
-        // shared batches trained one tuple a step, those from before token keeping kept
-        // every token, and those from before `--loss` followed the lazy loss.
-        let setting = [
-            (
-                EXTRA_HARD,
-                "0",
-                "--hard-negatives",
-                opts.hard_negatives.to_string(),
-            ),
-            (
-                EXTRA_TUPLE_BATCH,
-                "1",
-                "--tuple-batch",
-                opts.tuple_batch.to_string(),
-            ),
-            (
-                EXTRA_TOKEN_KEEP,
-                "1",
-                "--token-keep",
-                opts.token_keep.to_string(),
-            ),
-            (EXTRA_LOSS, "lazy", "--loss", opts.loss.name().to_string()),
-        ];
-        for (key, before, flag, value) in setting {
-            let written = c.extra.get(key).map_or(before, String::as_str);
-            if written != value {
-                return Err(Error::checkpoint(
-                    run.checkpoint_path(),
-                    format!(
-                        "it was written with {flag} {written}, not {value}; \
-                         resume with the same setting or start a new run"
-                    ),
-                ));
-            }
-        }
+        check_resumable(&run.checkpoint_path(), &c, opts)?;
         trainer.params = DeviceParams::upload(gpu, &c.model, &trainer.head.keys())?;
         trainer.params.upload_state(gpu, &c.optimizer)?;
         at = Position::of(&c)?;
