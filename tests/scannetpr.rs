@@ -110,7 +110,22 @@ fn centroid_cache_is_written_reused_and_invalidated() {
         .load_split(Split::Val)
         .unwrap();
     assert!((again.frames[0].centroid[0] - first.frames[0].centroid[0] + 7.0).abs() < 1e-9);
-    // ... and dropped when the frame list changes.
+    // ... dropped when a cloud is rewritten in place at the same size (its modification time
+    // moves) ...
+    let name = first.frames[0].cloud.file_name().unwrap();
+    let raw = std::fs::File::options()
+        .write(true)
+        .open(scene.join("input_pcd").join(name))
+        .unwrap();
+    raw.set_modified(std::time::UNIX_EPOCH + std::time::Duration::from_secs(86_400))
+        .unwrap();
+    drop(raw);
+    let touched = ScanNetPR::open(&root)
+        .unwrap()
+        .load_split(Split::Val)
+        .unwrap();
+    assert_eq!(touched.frames[0].centroid, first.frames[0].centroid);
+    // ... and when the frame list changes.
     for sub in ["input_pcd", "input_pcd_0mean"] {
         std::fs::remove_file(scene.join(sub).join("scene9000_00_60_sub.ply")).unwrap();
     }

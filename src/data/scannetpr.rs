@@ -14,7 +14,8 @@
 //!
 //! Centroid cache: computing a centroid reads a PLY file, so each scene's centroids are stored in
 //! `scans/<scene>/aegis_centroids.json`. An entry is reused only while the scene's frame list is
-//! unchanged and its `input_pcd` file has the same size and its pose the same 16 numbers;
+//! unchanged and its `input_pcd` file has the same size and modification time and its pose the
+//! same 16 numbers;
 //! otherwise the scene is recomputed and the file rewritten. A read-only data set works (the
 //! write failure is ignored, the centroids are just recomputed next time).
 
@@ -282,6 +283,9 @@ impl SplitIndex {
 struct CacheEntry {
     frame: u32,
     bytes: u64,
+    /// Modification time of the `input_pcd` file, nanoseconds since the Unix epoch (0 where the
+    /// file system keeps none): a cloud edited in place keeps its size.
+    modified_ns: u64,
     pose: [f64; 16],
     centroid: [f64; 3],
 }
@@ -299,6 +303,7 @@ struct Listing {
     raw: PathBuf,
     pose: [[f64; 4]; 4],
     bytes: u64,
+    modified_ns: u64,
 }
 
 impl ScanNetPR {
@@ -529,14 +534,18 @@ impl ScanNetPR {
                 )
             })?;
             let raw = dir.join("input_pcd").join(name);
-            let bytes = std::fs::metadata(&raw)
-                .map_err(|_| {
-                    Error::dataset(
-                        &raw,
-                        "missing cloud (input_pcd/ is needed for the centroid)",
-                    )
-                })?
-                .len();
+            let meta = std::fs::metadata(&raw).map_err(|_| {
+                Error::dataset(
+                    &raw,
+                    "missing cloud (input_pcd/ is needed for the centroid)",
+                )
+            })?;
+            let bytes = meta.len();
+            let modified_ns = meta
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_nanos() as u64);
             let pose_path = dir.join("pose").join(format!("{frame}.txt"));
             if !pose_path.is_file() {
                 return Err(Error::dataset(&pose_path, "missing pose"));
@@ -553,6 +562,7 @@ impl ScanNetPR {
                 raw,
                 pose,
                 bytes,
+                modified_ns,
             });
         }
         out.sort_by_key(|l| l.frame);
@@ -568,18 +578,24 @@ fn flat(pose: &[[f64; 4]; 4]) -> [f64; 16] {
     f
 }
 
+/// Version of the cache file (1 had no modification times: such files are recomputed).
+const CACHE_VERSION: u32 = 2;
+
 /// The cached centroids when the cache matches `listing` exactly, else `None`.
 fn read_cache(path: &Path, listing: &[Listing]) -> Option<Vec<Option<[f64; 3]>>> {
     let text = std::fs::read_to_string(path).ok()?;
     let file: CacheFile = serde_json::from_str(&text).ok()?;
-    if file.version != 1 || file.frames.len() != listing.len() {
+    if file.version != CACHE_VERSION || file.frames.len() != listing.len() {
         return None;
     }
     listing
         .iter()
         .zip(&file.frames)
         .map(|(l, e)| {
-            let same = e.frame == l.frame && e.bytes == l.bytes && e.pose == flat(&l.pose);
+            let same = e.frame == l.frame
+                && e.bytes == l.bytes
+                && e.modified_ns == l.modified_ns
+                && e.pose == flat(&l.pose);
             same.then_some(Some(e.centroid))
         })
         .collect()
@@ -597,12 +613,16 @@ fn write_cache(path: &Path, listing: &[Listing], centroids: &[Option<[f64; 3]>])
             c.map(|centroid| CacheEntry {
                 frame: l.frame,
                 bytes: l.bytes,
+                modified_ns: l.modified_ns,
                 pose: flat(&l.pose),
                 centroid,
             })
         })
         .collect();
-    let file = CacheFile { version: 1, frames };
+    let file = CacheFile {
+        version: CACHE_VERSION,
+        frames,
+    };
     if let Ok(text) = serde_json::to_string(&file) {
         // A read-only data set is fine: the centroids are recomputed next time.
         let _ = write_atomic(path, text.as_bytes());
