@@ -1,5 +1,6 @@
 //! Data in and out: point clouds, PLY files, the ScanNetPR layout and synthetic indoor scenes.
 
+pub mod atomic;
 pub mod augment;
 pub mod cloud;
 pub mod inputs;

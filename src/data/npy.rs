@@ -4,9 +4,9 @@
 //! versions 1.0 to 3.0 on reading and 1.0 on writing. Writes are atomic (temporary file in the
 //! same folder, then rename), so a killed run never leaves half a file under the final name.
 
+pub use crate::data::atomic::{commit_all, stage, write_atomic, Staged};
 use crate::{Error, Result};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 const MAGIC: &[u8] = b"\x93NUMPY";
 
@@ -183,66 +183,10 @@ pub fn read_ids(path: &Path) -> Result<Vec<String>> {
         .collect())
 }
 
-/// Writes `bytes` to a temporary file beside `path`, syncs it, and renames it over `path`.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    stage(path, bytes)?.commit()
-}
-
-/// A file written in full (and synced) beside its final name but not yet renamed over it.
-/// Files that belong together (descriptors and their ids) are all staged first and committed
-/// only when every one was written, so a failed write leaves the old files as they were.
-#[must_use = "a staged file is removed unless it is committed"]
-pub struct Staged {
-    tmp: PathBuf,
-    path: PathBuf,
-    committed: bool,
-}
-
-impl Staged {
-    /// Renames the staged file over its final name.
-    pub fn commit(mut self) -> Result<()> {
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
-        self.committed = true;
-        Ok(())
-    }
-}
-
-impl Drop for Staged {
-    /// An uncommitted file is removed: the final name never sees it.
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
-    }
-}
-
-/// Writes `bytes` to a temporary file beside `path` and syncs it; [`Staged::commit`] puts it in
-/// place.
-pub fn stage(path: &Path, bytes: &[u8]) -> Result<Staged> {
-    let staged = Staged {
-        tmp: temp_path(path),
-        path: path.to_path_buf(),
-        committed: false,
-    };
-    let written = (|| {
-        let mut f = std::fs::File::create(&staged.tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()
-    })();
-    written.map_err(|e| Error::io(path, e))?;
-    Ok(staged)
-}
-
-/// `path` with `.<pid>.tmp` appended (same folder, so the rename stays on one file system).
-fn temp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().unwrap_or_default().to_os_string();
-    name.push(format!(".{}.tmp", std::process::id()));
-    path.with_file_name(name)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::PathBuf;
 
     fn tmp(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("aegis-npy-{}", std::process::id()));

@@ -16,8 +16,7 @@
 use std::fmt;
 use std::io::{BufWriter, Write};
 use std::panic::{self, AssertUnwindSafe};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::path::Path;
 
 use ply_rs_bw::parser::{Parser, Reader};
 use ply_rs_bw::ply::{
@@ -670,14 +669,10 @@ fn labels_of(rows: &[Row], k: usize) -> std::result::Result<Vec<i32>, String> {
 /// in the same folder and renamed into place, so a reader never sees half a file.
 pub fn write_ply(path: &Path, cloud: &Cloud) -> Result<()> {
     check_lengths(cloud)?;
-    let tmp = temp_path(path);
-    let written = write_to(&tmp, path, cloud)
-        .and_then(|()| std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e)));
-    if written.is_err() {
-        // Best effort: the temporary file is useless, and its absence is not an error.
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written
+    // Dropped uncommitted (a failed write), the temporary file is removed.
+    let staged = crate::data::atomic::Staged::new(path);
+    write_to(staged.tmp(), path, cloud)?;
+    staged.commit()
 }
 
 fn check_lengths(cloud: &Cloud) -> Result<()> {
@@ -690,17 +685,6 @@ fn check_lengths(cloud: &Cloud) -> Result<()> {
     };
     ragged("colours", cloud.colors.as_ref().map(Vec::len))?;
     ragged("labels", cloud.labels.as_ref().map(Vec::len))
-}
-
-/// `dir/.name.PID-N.tmp`: same folder (so the rename is atomic), hidden, unique per call.
-fn temp_path(path: &Path) -> PathBuf {
-    static CALLS: AtomicU64 = AtomicU64::new(0);
-    let call = CALLS.fetch_add(1, Ordering::Relaxed);
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "cloud.ply".into());
-    path.with_file_name(format!(".{name}.{}-{call}.tmp", std::process::id()))
 }
 
 /// Writes `cloud` to `tmp`; errors name `dest`, the file the user asked for.

@@ -18,8 +18,7 @@ use crate::{Error, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView, View};
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap, HashSet};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Suffix of the BatchNorm step counters that loading accepts and ignores.
 pub const COUNTER_SUFFIX: &str = "num_batches_tracked";
@@ -186,7 +185,7 @@ impl Weights {
         );
         let bytes = safetensors::serialize(views, Some(self.meta.to_map()))
             .map_err(|e| Error::checkpoint(path, format!("cannot serialise the weights: {e}")))?;
-        write_atomic(path, &bytes)
+        crate::data::atomic::write_atomic(path, &bytes)
     }
 
     /// Reads every tensor of a safetensors file, whatever its names.
@@ -467,29 +466,6 @@ fn is_counter(name: &str) -> bool {
 fn shape_str(shape: &[usize]) -> String {
     let s: Vec<String> = shape.iter().map(usize::to_string).collect();
     format!("[{}]", s.join(","))
-}
-
-/// The temporary name `save` writes to before renaming: hidden, beside the target.
-pub fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map_or_else(|| "weights".into(), |n| n.to_string_lossy().into_owned());
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = temp_path(path);
-    let written = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    written.map_err(|e| {
-        // Never leave the temporary behind; the error names the destination.
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
 }
 
 /// IEEE half to single precision (subnormals, infinities and NaN included).

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use aegis::data::npy::{check_id, stage_ids, stage_npy_f32};
+use aegis::data::npy::{check_id, commit_all, stage_ids, stage_npy_f32};
 use aegis::data::ply::{read_ply, ReadOptions};
 use aegis::data::scannetpr::parse_frame_id;
 use aegis::data::Cloud;
@@ -409,12 +409,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
              written{kept}"
         );
     }
-    // Both files in full before either is renamed into place, so a failed write (a full disk)
-    // leaves the old pair as it was rather than new descriptors beside old ids or none.
+    // Both files in full before either is renamed into place, and a failed rename puts the
+    // first back, so a failed write (a full disk) leaves the old pair as it was rather than
+    // new descriptors beside old ids or none.
     let npy = stage_npy_f32(&args.out, ids.len(), dim, &values)?;
     let id_file = stage_ids(&ids_path, &ids)?;
-    npy.commit()?;
-    id_file.commit()?;
+    commit_all(vec![npy, id_file])?;
     eprintln!(
         "{} descriptors of {dim} values in {:.1} s: {} and {}",
         ids.len(),

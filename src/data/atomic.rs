@@ -1,0 +1,284 @@
+//! Atomic file writes, for every file aegis writes (weights, checkpoints, descriptors, ids,
+//! PLY clouds, logs, caches): the bytes go to a hidden temporary file beside the target (same
+//! folder, so the rename stays on one file system), are synced, and the file is renamed over
+//! the target. A reader never sees half a file, and a failed write leaves the old file as it
+//! was.
+//!
+//! A process killed between the write and the rename leaves its temporary file behind; the
+//! next successful write of the same target removes the temporary files of that target whose
+//! process no longer runs (on Linux, where `/proc` tells).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use crate::{Error, Result};
+
+/// `dir/.name.PID-N.tmp`: beside `path`, hidden, unique per call and process.
+fn temp_path(path: &Path) -> PathBuf {
+    sibling(path, "tmp")
+}
+
+fn sibling(path: &Path, ext: &str) -> PathBuf {
+    static CALLS: AtomicU64 = AtomicU64::new(0);
+    let call = CALLS.fetch_add(1, Ordering::Relaxed);
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    path.with_file_name(format!(".{name}.{}-{call}.{ext}", std::process::id()))
+}
+
+/// A file written in full (and synced) beside its final name but not yet renamed over it.
+/// Files that belong together (descriptors and their ids) are all staged first and committed
+/// together by [`commit_all`], so a failed write leaves the old files as they were.
+#[must_use = "a staged file is removed unless it is committed"]
+pub struct Staged {
+    tmp: PathBuf,
+    path: PathBuf,
+    committed: bool,
+}
+
+impl Staged {
+    /// A temporary name for `path`, for a writer that streams into [`Staged::tmp`] itself.
+    pub fn new(path: &Path) -> Staged {
+        Staged {
+            tmp: temp_path(path),
+            path: path.to_path_buf(),
+            committed: false,
+        }
+    }
+
+    /// The temporary file.
+    pub fn tmp(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Renames the staged file over its final name, then removes the temporary files that
+    /// killed writers of the same name left.
+    pub fn commit(mut self) -> Result<()> {
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        self.committed = true;
+        remove_stale(&self.path);
+        Ok(())
+    }
+}
+
+impl Drop for Staged {
+    /// An uncommitted file is removed: the final name never sees it.
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// Writes `bytes` to a temporary file beside `path` and syncs it; [`Staged::commit`] puts it in
+/// place.
+pub fn stage(path: &Path, bytes: &[u8]) -> Result<Staged> {
+    let staged = Staged::new(path);
+    let written = (|| {
+        let mut f = std::fs::File::create(&staged.tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    })();
+    written.map_err(|e| Error::io(path, e))?;
+    Ok(staged)
+}
+
+/// Writes `bytes` to a temporary file beside `path`, syncs it, and renames it over `path`.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    stage(path, bytes)?.commit()
+}
+
+/// Commits files that belong together. Each target that exists is first kept under a hard
+/// link; if a rename fails, the targets already renamed get their old contents back, so the
+/// set stays as it was. (A process killed between two renames can still leave a mixed set:
+/// the window is the time of one rename.)
+pub fn commit_all(files: Vec<Staged>) -> Result<()> {
+    let mut kept: Vec<Option<PathBuf>> = Vec::with_capacity(files.len());
+    for f in &files {
+        let old = f.path.exists().then(|| sibling(&f.path, "old"));
+        if let Some(o) = &old {
+            if let Err(e) = std::fs::hard_link(&f.path, o) {
+                kept.iter().flatten().for_each(|o| {
+                    let _ = std::fs::remove_file(o);
+                });
+                return Err(Error::io(&f.path, e));
+            }
+        }
+        kept.push(old);
+    }
+    let mut done: Vec<(PathBuf, Option<PathBuf>)> = Vec::new();
+    let mut failure = None;
+    for (f, old) in files.into_iter().zip(kept) {
+        let path = f.path.clone();
+        if failure.is_some() {
+            // Not renamed: dropping it removes the temporary file.
+            drop(f);
+            if let Some(o) = old {
+                let _ = std::fs::remove_file(o);
+            }
+            continue;
+        }
+        match f.commit() {
+            Ok(()) => done.push((path, old)),
+            Err(e) => {
+                failure = Some(e);
+                if let Some(o) = old {
+                    let _ = std::fs::remove_file(o);
+                }
+            }
+        }
+    }
+    for (path, old) in done {
+        match (&failure, old) {
+            (Some(_), Some(o)) => {
+                let _ = std::fs::rename(o, &path);
+            }
+            (Some(_), None) => {
+                let _ = std::fs::remove_file(&path);
+            }
+            (None, Some(o)) => {
+                let _ = std::fs::remove_file(o);
+            }
+            (None, None) => {}
+        }
+    }
+    failure.map_or(Ok(()), Err)
+}
+
+/// Removes the temporary files of `path` (`.name.PID-N.tmp` and `.old`, and the `name.PID.tmp`
+/// of earlier versions) whose process is gone. Only where `/proc` lists processes (Linux);
+/// best effort: a file that cannot be removed is left.
+fn remove_stale(path: &Path) {
+    let proc = Path::new("/proc");
+    if !proc.join("self").exists() {
+        return;
+    }
+    let (Some(name), Some(dir)) = (path.file_name(), path.parent()) else {
+        return;
+    };
+    let dir = if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        dir
+    };
+    let name = name.to_string_lossy();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let file = entry.file_name();
+        let file = file.to_string_lossy();
+        let Some(pid) = stale_pid(&file, &name) else {
+            continue;
+        };
+        if pid != std::process::id() && !proc.join(pid.to_string()).exists() {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// The writer's process id when `file` is a temporary file of the target `name`.
+fn stale_pid(file: &str, name: &str) -> Option<u32> {
+    let rest = file.strip_prefix('.').unwrap_or(file).strip_prefix(name)?;
+    let rest = rest.strip_prefix('.')?;
+    let rest = rest
+        .strip_suffix(".tmp")
+        .or_else(|| rest.strip_suffix(".old"))?;
+    let pid = rest.split_once('-').map_or(rest, |(p, call)| {
+        if call.bytes().all(|b| b.is_ascii_digit()) && !call.is_empty() {
+            p
+        } else {
+            ""
+        }
+    });
+    if pid.is_empty() || !pid.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    pid.parse().ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(tag: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("aegis-atomic-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn temporary_names_are_recognised_and_others_are_not() {
+        assert_eq!(stale_pid(".a.npy.123-4.tmp", "a.npy"), Some(123));
+        assert_eq!(stale_pid(".a.npy.123-4.old", "a.npy"), Some(123));
+        assert_eq!(stale_pid("a.npy.123.tmp", "a.npy"), Some(123));
+        assert_eq!(stale_pid(".a.npy.123.tmp", "a.npy"), Some(123));
+        for other in [
+            "a.npy",
+            ".b.npy.123-4.tmp",
+            ".a.npy.x-4.tmp",
+            ".a.npy.123-.tmp",
+            ".a.npy.12a.tmp",
+            ".a.npyx.123.tmp",
+            ".a.npy.123-4.txt",
+        ] {
+            assert_eq!(stale_pid(other, "a.npy"), None, "{other}");
+        }
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_write_removes_what_dead_writers_of_its_target_left() {
+        let dir = scratch("stale");
+        let target = dir.join("x.bin");
+        // Linux process ids stay below 2^22, so 999999999 names no process.
+        let dead = [
+            ".x.bin.999999999-0.tmp",
+            "x.bin.999999999.tmp",
+            ".x.bin.999999999-3.old",
+        ];
+        let alive = format!(".x.bin.{}-9999.tmp", std::process::id());
+        let keep = [alive.as_str(), ".y.bin.999999999-0.tmp"];
+        for f in dead.iter().chain(&keep) {
+            std::fs::write(dir.join(f), b"left").unwrap();
+        }
+        write_atomic(&target, b"new").unwrap();
+        assert_eq!(std::fs::read(&target).unwrap(), b"new");
+        for f in dead {
+            assert!(!dir.join(f).exists(), "{f} was left");
+        }
+        for f in keep {
+            assert!(dir.join(f).exists(), "{f} was removed");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_failed_commit_of_a_set_leaves_the_old_set() {
+        let dir = scratch("set");
+        let (a, b) = (dir.join("a.npy"), dir.join("a.ids.txt"));
+        std::fs::write(&a, b"old a").unwrap();
+        std::fs::write(&b, b"old b").unwrap();
+        let sa = stage(&a, b"new a").unwrap();
+        let sb = stage(&b, b"new b").unwrap();
+        // The second rename fails: its temporary file has gone.
+        std::fs::remove_file(sb.tmp()).unwrap();
+        assert!(commit_all(vec![sa, sb]).is_err());
+        assert_eq!(
+            std::fs::read(&a).unwrap(),
+            b"old a",
+            "the first file was not restored"
+        );
+        assert_eq!(std::fs::read(&b).unwrap(), b"old b");
+        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().collect();
+        assert_eq!(left.len(), 2, "temporary files left: {left:?}");
+        // Both in place when nothing fails, with no file left beside them.
+        let set = vec![stage(&a, b"new a").unwrap(), stage(&b, b"new b").unwrap()];
+        commit_all(set).unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), b"new a");
+        assert_eq!(std::fs::read(&b).unwrap(), b"new b");
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 2);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
