@@ -126,6 +126,43 @@ fn a_closed_stdout_ends_the_process_quietly() {
     assert_eq!(o.status.signal(), Some(13), "{:?}: {stderr}", o.status);
 }
 
+/// A bad flag is named as the problem, not the file it was given with.
+#[test]
+fn bad_flags_are_named_not_the_files_beside_them() {
+    let ply = fixture("scene9000_00_0_sub.ply");
+    let out = std::env::temp_dir().join(format!("aegis-flags-{}.ply", std::process::id()));
+    let out = out.to_str().unwrap();
+    let ids = fixture("redwood-scannetpr/views/Tasks/Benchmark/scannetv2_test.txt");
+    let root = fixture("redwood-scannetpr");
+    let cases: [(&[&str], &str); 4] = [
+        (&["subsample", &ply, out, "--voxel", "0"], "--voxel must be"),
+        (
+            &["subsample", &ply, out, "--voxel", "inf"],
+            "--voxel must be",
+        ),
+        (&["calibrate", "--data", &ply], "a file, not a folder"),
+        (
+            &[
+                "eval",
+                "--data",
+                &root,
+                "--ids",
+                &ids,
+                "--method",
+                "handcrafted",
+            ],
+            "--ids IDS.txt names the rows of a --descriptors",
+        ),
+    ];
+    for (args, says) in cases {
+        let o = aegis(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+    assert!(!Path::new(out).exists());
+}
+
 #[test]
 fn broken_files_are_named_in_the_error() {
     for f in [
@@ -726,7 +763,11 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
 #[test]
 fn a_demo_with_bad_stage2_settings_stops_at_once() {
     let dir = std::env::temp_dir().join(format!("aegis-demo-bad-{}", std::process::id()));
-    for (flag, value) in [("--tuple-batch", "0"), ("--hard-negatives", "9")] {
+    for (flag, value) in [
+        ("--tuple-batch", "0"),
+        ("--hard-negatives", "9"),
+        ("--max-points", "0"),
+    ] {
         let o = aegis(&["demo", "--out", dir.to_str().unwrap(), flag, value]);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(flag), "{flag}: {err}");

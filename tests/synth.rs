@@ -107,7 +107,11 @@ fn bad_configs_are_refused() {
         assert!(generate(&d, &cfg).is_err());
     }
     // Split sizes that leave no train room, or an empty split, are refused by name.
-    for (val, test) in [(Some(2), Some(2)), (Some(0), None), (None, Some(4))] {
+    for (val, test, says) in [
+        (Some(2), Some(2), "cannot hold"),
+        (Some(0), None, "at least 1"),
+        (None, Some(4), "cannot hold"),
+    ] {
         let cfg = SynthConfig {
             rooms: 4,
             val_rooms: val,
@@ -115,7 +119,7 @@ fn bad_configs_are_refused() {
             ..Default::default()
         };
         let e = generate(&d, &cfg).unwrap_err().to_string();
-        assert!(e.contains("cannot hold"), "{e}");
+        assert!(e.contains(says), "{e}");
     }
 }
 

@@ -312,10 +312,17 @@ impl ScanNetPR {
         let root = root.as_ref().to_path_buf();
         let scans = root.join("scans");
         if !root.is_dir() {
+            let what = if root.exists() {
+                "a file, not a folder"
+            } else {
+                "no such folder"
+            };
             return Err(Error::dataset(
                 &root,
-                "no such folder (a ScanNetPR root holds scans/ and views/; `aegis synth --out \
-                 DIR` writes one)",
+                format!(
+                    "{what} (a ScanNetPR root is a folder holding scans/ and views/; `aegis \
+                     synth --out DIR` writes one)"
+                ),
             ));
         }
         if !scans.is_dir() {

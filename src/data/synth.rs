@@ -1159,7 +1159,13 @@ pub fn generate_with_progress(
     let test = cfg.test_rooms.unwrap_or(rooms_share(cfg.rooms, 5));
     // Tiny sets of default sizes put their last room in every split (assign_splits).
     let asked = cfg.val_rooms.is_some() || cfg.test_rooms.is_some();
-    if asked && (val == 0 || test == 0 || val + test >= cfg.rooms) {
+    if asked && (val == 0 || test == 0) {
+        return Err(Error::Invalid(format!(
+            "synth: every split needs a room, so --val-rooms and --test-rooms must be at least 1 \
+             (asked: {val} val, {test} test)"
+        )));
+    }
+    if asked && val + test >= cfg.rooms {
         return Err(Error::Invalid(format!(
             "synth: {} rooms cannot hold {} val rooms, {} test rooms and a train room",
             cfg.rooms, val, test

@@ -502,6 +502,9 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
     if cfg.batch == 0 {
         return Err(Error::Invalid("--batch must be at least 1".into()));
     }
+    if cfg.max_points == Some(0) {
+        return Err(Error::Invalid("--max-points must be at least 1".into()));
+    }
     if !(cfg.class_weight_power.is_finite() && cfg.class_weight_power >= 0.0) {
         return Err(Error::Invalid(format!(
             "--class-weights must be a finite power >= 0, got {}",
@@ -617,6 +620,8 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
                     100.0 * record.val_accuracy,
                     100.0 * record.val_miou
                 )
+            } else if cfg.val_clouds == Some(0) {
+                "no validation (--val-clouds 0)".into()
             } else {
                 "no validation (no labelled val points)".into()
             };

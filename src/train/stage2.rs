@@ -1002,7 +1002,7 @@ impl Stage2Options {
         }
         if self.max_points == Some(0) {
             return Err(Error::Invalid(
-                "stage 2: the point cap must be positive".into(),
+                "stage 2: --max-points (the point cap) must be at least 1".into(),
             ));
         }
         Ok(())

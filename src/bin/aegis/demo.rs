@@ -85,7 +85,7 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
         );
     }
     if cfg.max_points == 0 {
-        anyhow::bail!("the demo's point cap must be positive");
+        anyhow::bail!("--max-points (the demo's point cap) must be at least 1");
     }
     aegis::demo::check(&cfg)?;
     eprintln!(

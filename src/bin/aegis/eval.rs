@@ -188,7 +188,17 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             check_finite(&set, &desc, HANDCRAFTED_DIM, "the handcrafted method")?;
             ("handcrafted", HANDCRAFTED_DIM, desc)
         }
-        _ => anyhow::bail!(
+        (Some(_), None, _) => {
+            anyhow::bail!("--descriptors D.npy needs --ids IDS.txt, the cloud id of each row")
+        }
+        (None, Some(_), _) => anyhow::bail!(
+            "--ids IDS.txt names the rows of a --descriptors D.npy file: give both, or leave \
+             --ids out"
+        ),
+        (Some(_), Some(_), Some(_)) => {
+            anyhow::bail!("give --descriptors D.npy --ids IDS.txt or --method, not both")
+        }
+        (None, None, None) => anyhow::bail!(
             "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
         ),
     };

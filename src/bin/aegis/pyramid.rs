@@ -61,6 +61,12 @@ pub fn limits_arg(v: Option<&[usize]>) -> anyhow::Result<Option<[usize; LEVELS]>
 }
 
 pub fn subsample(args: &SubsampleArgs) -> anyhow::Result<()> {
+    if !(args.voxel.is_finite() && args.voxel > 0.0) {
+        anyhow::bail!(
+            "--voxel must be a positive, finite grid size in metres, got {}",
+            args.voxel
+        );
+    }
     let cloud = read_ply(
         &args.input,
         &ReadOptions {

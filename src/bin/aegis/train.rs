@@ -178,8 +178,13 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
             args.out.join(aegis::train::MODEL_FILE).display()
         ),
         Some(r) => eprintln!(
-            "done: epoch {}, no validation (the val split has no labelled point); weights in {}",
+            "done: epoch {}, no validation ({}); weights in {}",
             r.epoch,
+            if cfg.val_clouds == Some(0) {
+                "--val-clouds 0"
+            } else {
+                "the val split has no labelled point"
+            },
             args.out.join(aegis::train::MODEL_FILE).display()
         ),
         None => eprintln!("nothing to do: {} epochs are done", cfg.epochs),
