@@ -134,7 +134,17 @@ fn bad_flags_are_named_not_the_files_beside_them() {
     let out = out.to_str().unwrap();
     let ids = fixture("redwood-scannetpr/views/Tasks/Benchmark/scannetv2_test.txt");
     let root = fixture("redwood-scannetpr");
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 6] = [
+        (
+            &["pyramid", &ply, "--limits", "100000000,1,1,1,1"],
+            "--limits takes",
+        ),
+        (
+            &[
+                "train", "--stage", "1", "--data", &root, "--out", out, "--limits", "1,2",
+            ],
+            "--limits takes",
+        ),
         (&["subsample", &ply, out, "--voxel", "0"], "--voxel must be"),
         (
             &["subsample", &ply, out, "--voxel", "inf"],

@@ -24,8 +24,8 @@ pub struct Args {
     #[arg(long)]
     pub input: PathBuf,
     /// Neighbour limits "a,b,c,d,e"; default: the limits stored with the weights, else none.
-    #[arg(long, value_name = "A,B,C,D,E")]
-    pub limits: Option<String>,
+    #[arg(long, value_name = "A,B,C,D,E", value_delimiter = ',')]
+    pub limits: Option<Vec<usize>>,
     /// Model size, when the weights do not record it.
     #[arg(long)]
     pub preset: Option<Preset>,
@@ -73,7 +73,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         )
     })?;
     let cfg = ModelConfig::new(preset);
-    let limits = crate::train::limits(args.limits.as_deref())?.or(weights.meta.limits);
+    let limits = crate::pyramid::limits_arg(args.limits.as_deref())?.or(weights.meta.limits);
     let cloud = read_ply(&args.input, &ReadOptions::default())?;
     let gpu = args.adapter.open()?;
     let model = Kpfcnn::new(&gpu, &cfg, &weights)

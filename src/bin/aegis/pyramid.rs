@@ -52,13 +52,21 @@ pub struct PyramidArgs {
 /// A `--limits a,b,c,d,e` value (parsed by clap as a list) as per-level limits.
 pub fn limits_arg(v: Option<&[usize]>) -> anyhow::Result<Option<[usize; LEVELS]>> {
     v.map(|v| {
-        if v.len() != LEVELS || v.contains(&0) {
-            anyhow::bail!("--limits takes {LEVELS} positive numbers, e.g. 40,40,60,60,60");
+        if v.len() != LEVELS || v.iter().any(|&l| l == 0 || l > MAX_LIMIT) {
+            anyhow::bail!(
+                "--limits takes {LEVELS} neighbour counts from 1 to {MAX_LIMIT}, e.g. \
+                 40,40,60,60,60 (got {v:?})"
+            );
         }
         Ok(std::array::from_fn(|i| v[i]))
     })
     .transpose()
 }
+
+/// The largest neighbour limit `--limits` takes: the paper's calibrated limits are below 300,
+/// and a limit is a row width of every neighbour matrix, so a mistyped 40000000 would only
+/// fail each cloud later as too large for the device.
+const MAX_LIMIT: usize = 10_000;
 
 pub fn subsample(args: &SubsampleArgs) -> anyhow::Result<()> {
     if !(args.voxel.is_finite() && args.voxel > 0.0) {

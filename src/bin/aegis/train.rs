@@ -5,9 +5,7 @@
 use std::path::PathBuf;
 
 use aegis::data::augment::Augmentation;
-use aegis::model::weights::parse_limits;
 use aegis::model::Preset;
-use aegis::pyramid::LEVELS;
 use aegis::train::stage1::{self, Stage1Config};
 use anyhow::{bail, Context};
 
@@ -42,8 +40,8 @@ pub struct Args {
     pub resume: bool,
     /// Neighbour limits per level, "a,b,c,d,e"; default: the calibration beside the data, else
     /// one made now on a sample of the training clouds (and saved beside the data).
-    #[arg(long, value_name = "A,B,C,D,E")]
-    pub limits: Option<String>,
+    #[arg(long, value_name = "A,B,C,D,E", value_delimiter = ',')]
+    pub limits: Option<Vec<usize>>,
     /// Also write a checkpoint every this many steps (one is always written per epoch).
     #[arg(long, value_name = "S")]
     pub checkpoint_every: Option<u64>,
@@ -113,16 +111,6 @@ pub struct Args {
     pub adapter: AdapterArgs,
 }
 
-/// Parses `--limits`.
-pub fn limits(text: Option<&str>) -> anyhow::Result<Option<[usize; LEVELS]>> {
-    text.map(|s| {
-        parse_limits(s)
-            .filter(|l| l.iter().all(|&v| v > 0))
-            .with_context(|| format!("--limits {s:?}: expected five positive counts a,b,c,d,e"))
-    })
-    .transpose()
-}
-
 /// Runs `aegis train`.
 pub fn run(args: &Args) -> anyhow::Result<()> {
     if let Some(lr) = args.lr {
@@ -144,7 +132,7 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
         batch: args.batch,
         init: args.init.clone(),
         resume: args.resume,
-        limits: limits(args.limits.as_deref())?,
+        limits: crate::pyramid::limits_arg(args.limits.as_deref())?,
         checkpoint_every: args.checkpoint_every,
         seed: args.seed,
         max_points: args.max_points,
@@ -207,7 +195,7 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         epochs: args.epochs as usize,
         resume: args.resume,
         seed: args.seed,
-        limits: limits(args.limits.as_deref())?,
+        limits: crate::pyramid::limits_arg(args.limits.as_deref())?,
         max_points: args.max_points,
         checkpoint_every: args.checkpoint_every,
         attention: !args.no_attention,
