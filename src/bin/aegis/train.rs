@@ -43,7 +43,7 @@ pub struct Args {
     #[arg(long, value_name = "A,B,C,D,E", value_delimiter = ',')]
     pub limits: Option<Vec<usize>>,
     /// Also write a checkpoint every this many steps (one is always written per epoch).
-    #[arg(long, value_name = "S")]
+    #[arg(long, value_name = "S", value_parser = clap::value_parser!(u64).range(1..))]
     pub checkpoint_every: Option<u64>,
     /// Seed of the initialisation, the data order and the point caps.
     #[arg(long, default_value_t = 0)]
@@ -62,7 +62,7 @@ pub struct Args {
     #[arg(long, default_value = "paper")]
     pub other_negative: aegis::train::stage2::OtherNegative,
     /// Stage 2: tuples per epoch at most (default: one per anchor).
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", value_parser = at_least_one)]
     pub max_tuples: Option<usize>,
     /// Initial learning rate: stage 1's SGD (default: the paper's 1e-2, x 0.1^(1/150) per
     /// epoch), stage 2's Adam (default: the paper's 1e-4, x 0.9 per epoch).
@@ -109,6 +109,15 @@ pub struct Args {
     pub loss: aegis::cpu::loss::Quadruplet,
     #[command(flatten)]
     pub adapter: AdapterArgs,
+}
+
+/// A count of at least 1 (clap's ranged parsers cover fixed-width integers only).
+fn at_least_one(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
 /// Runs `aegis train`.
