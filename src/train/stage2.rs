@@ -1666,6 +1666,9 @@ pub fn run_sharing_taps(
     let run = RunDir::start(&opts.out, opts.resume)?;
     let cfg = run_config(opts);
     let init = Weights::load(&opts.init)?;
+    // The encoder's tensors must be in the --init file: an error that names it, not "the
+    // weights" of the model built from it.
+    init.check(&opts.init, &crate::model::encoder_keys(&cfg), true)?;
     let dataset = ScanNetPR::open(&opts.data)?;
     let train = dataset.load_split(Split::Train)?;
     let val = dataset.load_split(Split::Val)?;
