@@ -135,7 +135,30 @@ pub fn print_standard_error(r: &Recall) {
     );
 }
 
+/// Checks that the flags name one source of descriptors, before any file is read.
+fn sources(args: &Args) -> anyhow::Result<()> {
+    match (&args.weights, &args.descriptors, &args.ids, &args.method) {
+        (Some(_), None, None, None) | (None, Some(_), Some(_), None) => Ok(()),
+        (None, None, None, Some(_)) => Ok(()),
+        (_, Some(_), None, _) => {
+            anyhow::bail!("--descriptors D.npy needs --ids IDS.txt, the cloud id of each row")
+        }
+        (_, None, Some(_), _) => anyhow::bail!(
+            "--ids IDS.txt names the rows of a --descriptors D.npy file: give both, or leave \
+             --ids out"
+        ),
+        (None, None, None, None) => anyhow::bail!(
+            "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
+        ),
+        _ => anyhow::bail!(
+            "give one of --weights W, --descriptors D.npy --ids IDS.txt and --method, not \
+             several"
+        ),
+    }
+}
+
 pub fn run(args: &Args) -> anyhow::Result<()> {
+    sources(args)?;
     let data = ScanNetPR::open(&args.data)?;
     let set = data.load_split(args.split)?;
     for (scene, why) in &set.skipped {
@@ -188,19 +211,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             check_finite(&set, &desc, HANDCRAFTED_DIM, "the handcrafted method")?;
             ("handcrafted", HANDCRAFTED_DIM, desc)
         }
-        (Some(_), None, _) => {
-            anyhow::bail!("--descriptors D.npy needs --ids IDS.txt, the cloud id of each row")
-        }
-        (None, Some(_), _) => anyhow::bail!(
-            "--ids IDS.txt names the rows of a --descriptors D.npy file: give both, or leave \
-             --ids out"
-        ),
-        (Some(_), Some(_), Some(_)) => {
-            anyhow::bail!("give --descriptors D.npy --ids IDS.txt or --method, not both")
-        }
-        (None, None, None) => anyhow::bail!(
-            "give --weights W, --descriptors D.npy --ids IDS.txt, or --method handcrafted"
-        ),
+        _ => unreachable!("sources() admits one source"),
     };
     report(args, name, &keyframes, &evaluate(&keyframes, &desc, dim)?)
 }
