@@ -503,6 +503,11 @@ fn extract_shards_partition_the_inputs_and_agree_bit_for_bit() {
     let mut want = ids.clone();
     want.sort();
     assert_eq!(seen, want, "shards are disjoint and cover the inputs");
+    // A job array wider than the clouds: the shards past them write empty parts.
+    let (o, part) = run("part7.npy", &["--shard", "7/8"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (pids, pv, pd) = read(&part);
+    assert!(pids.is_empty() && pv.is_empty() && pd == d, "{pids:?} {pd}");
     // A broken file is reported and skipped: failure unless --keep-going.
     let bad = fixture("broken_truncated_binary.ply");
     let (o, _) = run("bad.npy", &["--input", &bad]);

@@ -249,11 +249,10 @@ fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
         let n = inputs.len();
         inputs = s.of(&inputs);
         if inputs.is_empty() {
-            anyhow::bail!(
-                "--shard {}/{} holds no cloud: there are only {n}, so use at most {n} shards; \
-                 nothing was written",
-                s.index,
-                s.count
+            // A job array of a fixed width over fewer clouds: its part is empty, not an error.
+            eprintln!(
+                "note: --shard {}/{} holds no cloud (there are {n}): its part is empty",
+                s.index, s.count
             );
         }
     }
@@ -295,6 +294,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     check_output(&args.out, "--out")?;
     check_output(&ids_path, "--ids")?;
     let (inputs, empty) = list_inputs(args)?;
+    // Only a shard can hold no cloud here: list_inputs refuses inputs that hold none.
+    let empty_shard = inputs.is_empty();
     let read = inputs.iter().chain(std::iter::once(&args.weights));
     if let Some((flag, out)) = overwritten(&[("--out", &args.out), ("--ids", &ids_path)], read) {
         eprintln!(
@@ -393,6 +394,17 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         ids,
         failed,
     } = got;
+    if empty_shard && empty.is_empty() {
+        // Zero rows of the model's width, so that the parts still concatenate.
+        let npy = stage_npy_f32(&args.out, 0, dim, &[])?;
+        commit_all(vec![npy, stage_ids(&ids_path, &[])?])?;
+        eprintln!(
+            "0 descriptors of {dim} values: {} and {}",
+            args.out.display(),
+            ids_path.display()
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
     if ids.is_empty() {
         list_skipped(&failed);
         let kept = if args.out.exists() || ids_path.exists() {
