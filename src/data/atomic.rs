@@ -89,60 +89,75 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Commits files that belong together. Each target that exists is first kept under a hard
-/// link; if a rename fails, the targets already renamed get their old contents back, so the
-/// set stays as it was. (A process killed between two renames can still leave a mixed set:
-/// the window is the time of one rename.)
+/// link (or a copy); if a rename fails, the targets already renamed get their old contents
+/// back and the new ones are removed, so the set stays as it was. (A process killed between
+/// two renames can still leave a mixed set: the window is the time of one rename.)
 pub fn commit_all(files: Vec<Staged>) -> Result<()> {
-    let mut kept: Vec<Option<PathBuf>> = Vec::with_capacity(files.len());
-    for f in &files {
-        let old = f.path.exists().then(|| sibling(&f.path, "old"));
-        if let Some(o) = &old {
-            if let Err(e) = std::fs::hard_link(&f.path, o) {
-                kept.iter().flatten().for_each(|o| {
-                    let _ = std::fs::remove_file(o);
-                });
-                return Err(Error::io(&f.path, e));
+    // A file system without hard links gets a copy; one where neither works commits that
+    // file without a way back rather than failing a run whose outputs are all written.
+    let kept: Vec<Before> = files
+        .iter()
+        .map(|f| {
+            if !f.path.exists() {
+                return Before::Absent;
             }
-        }
-        kept.push(old);
-    }
-    let mut done: Vec<(PathBuf, Option<PathBuf>)> = Vec::new();
+            let o = sibling(&f.path, "old");
+            if std::fs::hard_link(&f.path, &o).is_ok() || std::fs::copy(&f.path, &o).is_ok() {
+                Before::Kept(o)
+            } else {
+                Before::Lost
+            }
+        })
+        .collect();
+    let mut done: Vec<(PathBuf, Before)> = Vec::new();
     let mut failure = None;
     for (f, old) in files.into_iter().zip(kept) {
         let path = f.path.clone();
         if failure.is_some() {
             // Not renamed: dropping it removes the temporary file.
             drop(f);
-            if let Some(o) = old {
-                let _ = std::fs::remove_file(o);
-            }
+            old.discard();
             continue;
         }
         match f.commit() {
             Ok(()) => done.push((path, old)),
             Err(e) => {
                 failure = Some(e);
-                if let Some(o) = old {
-                    let _ = std::fs::remove_file(o);
-                }
+                old.discard();
             }
         }
     }
     for (path, old) in done {
-        match (&failure, old) {
-            (Some(_), Some(o)) => {
+        match (failure.is_some(), old) {
+            (true, Before::Kept(o)) => {
                 let _ = std::fs::rename(o, &path);
             }
-            (Some(_), None) => {
+            (true, Before::Absent) => {
                 let _ = std::fs::remove_file(&path);
             }
-            (None, Some(o)) => {
-                let _ = std::fs::remove_file(o);
-            }
-            (None, None) => {}
+            (_, old) => old.discard(),
         }
     }
     failure.map_or(Ok(()), Err)
+}
+
+/// What a target of [`commit_all`] was before the commit.
+enum Before {
+    /// No file.
+    Absent,
+    /// A file, kept under this name until the set is in place.
+    Kept(PathBuf),
+    /// A file that could be neither linked nor copied: it cannot be put back.
+    Lost,
+}
+
+impl Before {
+    /// Removes the kept copy (the set went in, or this file was never renamed).
+    fn discard(self) {
+        if let Before::Kept(o) = self {
+            let _ = std::fs::remove_file(o);
+        }
+    }
 }
 
 /// Removes the temporary files of `path` (`.name.PID-N.tmp` and `.old`, and the `name.PID.tmp`
@@ -273,6 +288,14 @@ mod tests {
         assert_eq!(std::fs::read(&b).unwrap(), b"old b");
         let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().collect();
         assert_eq!(left.len(), 2, "temporary files left: {left:?}");
+        // A target that was absent is absent again.
+        let c = dir.join("c.npy");
+        let sc = stage(&c, b"new c").unwrap();
+        let sb = stage(&b, b"new b").unwrap();
+        std::fs::remove_file(sb.tmp()).unwrap();
+        assert!(commit_all(vec![sc, sb]).is_err());
+        assert!(!c.exists(), "a new file was left from a failed set");
+        assert_eq!(std::fs::read(&b).unwrap(), b"old b");
         // Both in place when nothing fails, with no file left beside them.
         let set = vec![stage(&a, b"new a").unwrap(), stage(&b, b"new b").unwrap()];
         commit_all(set).unwrap();
