@@ -126,6 +126,23 @@ fn a_closed_stdout_ends_the_process_quietly() {
     assert_eq!(o.status.signal(), Some(13), "{:?}: {stderr}", o.status);
 }
 
+/// Same seed, same bytes: the safetensors header (its metadata a `HashMap` in the safetensors
+/// crate) is written in sorted order, so two processes write identical files.
+#[test]
+fn init_writes_the_same_bytes_for_the_same_seed() {
+    let dir = std::env::temp_dir().join(format!("aegis-init-bytes-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let files: Vec<Vec<u8>> = (0..3)
+        .map(|i| {
+            let w = dir.join(format!("w{i}.safetensors"));
+            aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+            std::fs::read(&w).unwrap()
+        })
+        .collect();
+    assert!(files[1] == files[0] && files[2] == files[0]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A bad flag is named as the problem, not the file it was given with.
 #[test]
 fn bad_flags_are_named_not_the_files_beside_them() {

@@ -184,6 +184,8 @@ impl Weights {
                 .map(|(n, &v)| (n.clone(), RawView::i64_scalar(v))),
         );
         let bytes = safetensors::serialize(views, Some(self.meta.to_map()))
+            .map_err(|e| e.to_string())
+            .and_then(|b| sorted_header(&b))
             .map_err(|e| Error::checkpoint(path, format!("cannot serialise the weights: {e}")))?;
         crate::data::atomic::write_atomic(path, &bytes)
     }
@@ -456,6 +458,43 @@ pub fn parse_limits(s: &str) -> Option<[usize; LEVELS]> {
         .map(|x| x.trim().parse().ok())
         .collect::<Option<_>>()?;
     v.try_into().ok()
+}
+
+/// `file` (a serialised safetensors file) with its JSON header's keys in sorted order.
+/// safetensors takes the metadata as a `HashMap`, whose order changes from run to run, so the
+/// same weights would otherwise not give the same bytes. The data section is unchanged (the
+/// header's offsets count from its start); the header is padded with spaces to 8 bytes as
+/// safetensors pads it.
+fn sorted_header(file: &[u8]) -> std::result::Result<Vec<u8>, String> {
+    let bad = || "a malformed safetensors header".to_string();
+    let n = u64::from_le_bytes(
+        file.get(..8)
+            .ok_or_else(bad)?
+            .try_into()
+            .map_err(|_| bad())?,
+    );
+    let end = 8usize.checked_add(n as usize).ok_or_else(bad)?;
+    let header = file.get(8..end).ok_or_else(bad)?;
+    let parsed: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(header).map_err(|_| bad())?;
+    // Nested objects (each tensor's entry, the metadata) sorted too, whatever serde_json's
+    // map type.
+    let sorted: BTreeMap<String, BTreeMap<String, serde_json::Value>> = parsed
+        .into_iter()
+        .map(|(k, v)| match v {
+            serde_json::Value::Object(o) => Ok((k, o.into_iter().collect())),
+            _ => Err(bad()),
+        })
+        .collect::<std::result::Result<_, _>>()?;
+    let mut text = serde_json::to_string(&sorted).map_err(|_| bad())?;
+    while text.len() % 8 != 0 {
+        text.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + file.len() - end);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&file[end..]);
+    Ok(out)
 }
 
 /// A BatchNorm step counter (never compared when loading).
