@@ -946,7 +946,8 @@ fn outputs_never_overwrite_the_files_a_command_reads() {
     let spelt = spelt.to_str().unwrap();
     let x = dir.join("x.npy");
     let x = x.to_str().unwrap();
-    let clobbering: [&[&str]; 5] = [
+    let clobbering: [&[&str]; 6] = [
+        &["subsample", c, spelt],
         &["extract", "--weights", &w, "--input", c, "--out", spelt],
         &["extract", "--weights", &w, "--input", d, "--out", &w],
         &[
@@ -977,6 +978,16 @@ fn outputs_never_overwrite_the_files_a_command_reads() {
     assert!(ok, "{err}");
     assert!(err.contains("described once"), "{err}");
     assert_eq!(extracted(&out).len(), 1);
+    // Two files of one cloud id (a frame's raw and zero-mean twins) are refused before any
+    // cloud is described.
+    let twin = dir.join("twin");
+    std::fs::create_dir_all(&twin).unwrap();
+    let name = Path::new(&frame(0)).file_name().unwrap().to_owned();
+    std::fs::copy(frame(0), twin.join(&name)).unwrap();
+    let dup = dir.join("dup.npy");
+    let (ok, err) = extract(&w, &[&frame(0), twin.to_str().unwrap()], &dup, &[]);
+    assert!(!ok && err.contains("same cloud id scene9000_00/0"), "{err}");
+    assert!(!dup.exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

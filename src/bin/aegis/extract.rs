@@ -14,6 +14,7 @@
 //! the first cloud is described, the `.npy` and the ids are written to temporary files and
 //! renamed only when both were written, and a run that described no cloud writes nothing.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -296,6 +297,22 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let (inputs, empty) = list_inputs(args)?;
     // Only a shard can hold no cloud here: list_inputs refuses inputs that hold none.
     let empty_shard = inputs.is_empty();
+    // One row per id: two files of one id (a frame's input_pcd/ and input_pcd_0mean/ twins,
+    // or two copies of a data set) would make a descriptor file no evaluation accepts.
+    let mut by_id: HashMap<String, &PathBuf> = HashMap::new();
+    for p in &inputs {
+        if let Some(first) = by_id.insert(cloud_id(p), p) {
+            eprintln!(
+                "error: {} and {} have the same cloud id {}: the ids file holds one row per \
+                 id; give one of them (a ScanNetPR root is read from its input_pcd_0mean/ \
+                 clouds only)",
+                first.display(),
+                p.display(),
+                cloud_id(p)
+            );
+            return Ok(ExitCode::from(2));
+        }
+    }
     let read = inputs.iter().chain(std::iter::once(&args.weights));
     if let Some((flag, out)) = overwritten(&[("--out", &args.out), ("--ids", &ids_path)], read) {
         eprintln!(

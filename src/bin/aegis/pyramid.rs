@@ -15,8 +15,8 @@ use crate::device::AdapterArgs;
 pub struct SubsampleArgs {
     /// Input cloud (PLY).
     input: PathBuf,
-    /// Output cloud, written in the ScanNetPR layout (binary PLY, x y z float, red green blue
-    /// uchar, class int).
+    /// Output cloud, written in the ScanNetPR layout (binary PLY: x y z float, then red green
+    /// blue uchar and class int when the input has colours and labels); not the input.
     output: PathBuf,
     /// Voxel side in metres.
     #[arg(long, default_value_t = 0.04)]
@@ -73,6 +73,14 @@ pub fn subsample(args: &SubsampleArgs) -> anyhow::Result<()> {
         anyhow::bail!(
             "--voxel must be a positive, finite grid size in metres, got {}",
             args.voxel
+        );
+    }
+    let read = [&args.input];
+    if crate::extract::overwritten(&[("OUTPUT", &args.output)], read.into_iter()).is_some() {
+        anyhow::bail!(
+            "the output {} is the input cloud: writing it would destroy it; give the output \
+             another name",
+            args.output.display()
         );
     }
     let cloud = read_ply(
