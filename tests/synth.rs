@@ -123,6 +123,29 @@ fn bad_configs_are_refused() {
     }
 }
 
+/// A data set that cannot be finished leaves no scenes behind to block the next run.
+#[test]
+fn a_failed_synth_leaves_no_half_data_set() {
+    let d = scratch("half");
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(d.join("views"), "a file where the split lists go").unwrap();
+    let cfg = SynthConfig {
+        rooms: 4,
+        scans_per_room: 1,
+        keyframes_per_scan: 2,
+        ..Default::default()
+    };
+    let e = generate(&d, &cfg).unwrap_err().to_string();
+    assert!(e.contains("views"), "{e}");
+    assert!(!d.join("scans").exists(), "scenes were written");
+    std::fs::remove_file(d.join("views")).unwrap();
+    generate(&d, &cfg).unwrap();
+    let file = d.join("views/Tasks/Benchmark/scannetv2_train.txt");
+    let e = generate(&file, &cfg).unwrap_err().to_string();
+    assert!(e.contains("is a file"), "{e}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
 #[test]
 fn split_sizes_can_be_asked_for() {
     let root = scratch("split-sizes");

@@ -1187,6 +1187,33 @@ pub fn generate_with_progress(
              --replace to remove them first, or choose another --out)",
         ));
     }
+    if out.exists() && !out.is_dir() {
+        return Err(Error::dataset(
+            out,
+            "is a file, not a folder for the data set",
+        ));
+    }
+    // The split lists' folder first: a place it cannot be made fails before any scene is
+    // written.
+    let views = out.join("views/Tasks/Benchmark");
+    std::fs::create_dir_all(&views).map_err(|e| Error::io(&views, e))?;
+    let written = write_scenes(out, cfg, (val, test), &views, progress);
+    if written.is_err() {
+        // Half a data set would only block the next run ("already holds scenes"): the scenes
+        // folder was empty or absent when this run began, so it goes.
+        let _ = std::fs::remove_dir_all(&scans);
+    }
+    written
+}
+
+/// The scenes and split lists of [`generate`] (into an `out` whose `scans/` holds no scene).
+fn write_scenes(
+    out: &Path,
+    cfg: &SynthConfig,
+    (val, test): (usize, usize),
+    views: &Path,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<SynthSummary> {
     let root_rng = Rng::new(cfg.seed);
     let splits = assign_splits(cfg.rooms, val, test, &mut root_rng.fork(u64::MAX));
     // Jobs: (room, scan, splits the scan is listed in).
@@ -1253,8 +1280,6 @@ pub fn generate_with_progress(
         total_pts += written.iter().map(|w| w.points).sum::<usize>();
     }
     summary.mean_points = total_pts as f64 / total_kf.max(1) as f64;
-    let views = out.join("views/Tasks/Benchmark");
-    std::fs::create_dir_all(&views).map_err(|e| Error::io(&views, e))?;
     for (i, sp) in Split::ALL.iter().enumerate() {
         let text: String = summary.scenes[i].iter().map(|s| format!("{s}\n")).collect();
         write_atomic(
