@@ -406,9 +406,14 @@ fn check_turns(v: &serde_json::Value) {
     assert_eq!(bins.len(), 4, "{v}");
     let n: u64 = bins.iter().map(|b| b["queries"].as_u64().unwrap()).sum();
     assert_eq!(n, v["queries"].as_u64().unwrap(), "{v}");
+    for b in bins {
+        // An empty bin has no recall (null), not a recall of 0.
+        assert_eq!(b["queries"] == 0, b["recall"].is_null(), "{v}");
+    }
     for k in ["1", "2", "3"] {
         let hits: f64 = bins
             .iter()
+            .filter(|b| b["queries"] != 0)
             .map(|b| b["recall"][k].as_f64().unwrap() * b["queries"].as_f64().unwrap())
             .sum();
         let whole = v["recall"][k].as_f64().unwrap();

@@ -73,14 +73,19 @@ pub fn recall_json(r: &Recall) -> serde_json::Value {
     })
 }
 
-/// JSON form of [`by_turn`]'s bins.
+/// JSON form of [`by_turn`]'s bins; an empty bin's recall is `null` (the table's `-`), not 0.
 pub fn turns_json(bins: &[TurnBin]) -> serde_json::Value {
     bins.iter()
         .map(|b| {
+            let recall = if b.queries == 0 {
+                serde_json::Value::Null
+            } else {
+                at_k(b.recall)
+            };
             serde_json::json!({
                 "degrees": [b.from, b.to],
                 "queries": b.queries,
-                "recall": at_k(b.recall),
+                "recall": recall,
             })
         })
         .collect()
