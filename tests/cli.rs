@@ -151,7 +151,35 @@ fn bad_flags_are_named_not_the_files_beside_them() {
     let out = out.to_str().unwrap();
     let ids = fixture("redwood-scannetpr/views/Tasks/Benchmark/scannetv2_test.txt");
     let root = fixture("redwood-scannetpr");
-    let cases: [(&[&str], &str); 6] = [
+    let tiny = fixture("tiny_stage1_synth.safetensors");
+    let cases: [(&[&str], &str); 8] = [
+        (
+            &[
+                "features",
+                "--weights",
+                &tiny,
+                "--input",
+                &ply,
+                "--out",
+                out,
+                "--preset",
+                "paper",
+            ],
+            "of preset tiny, not paper",
+        ),
+        (
+            // The run folder is checked before the data set is read.
+            &[
+                "train",
+                "--stage",
+                "1",
+                "--data",
+                "nonexistent-aegis-data",
+                "--out",
+                &ply,
+            ],
+            "is a file, not a run folder",
+        ),
         (
             &["pyramid", &ply, "--limits", "100000000,1,1,1,1"],
             "--limits takes",

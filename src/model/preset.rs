@@ -60,6 +60,21 @@ pub enum Preset {
 }
 
 impl Preset {
+    /// The preset of weights that record `own`, when a user asked for `asked` (`--preset`,
+    /// which is for weights that name none): a mismatch is an error, not a wall of shapes.
+    pub fn of_weights(own: Option<Preset>, asked: Option<Preset>) -> crate::Result<Preset> {
+        match (own, asked) {
+            (Some(own), Some(asked)) if own != asked => Err(crate::Error::Invalid(format!(
+                "the weights are of preset {own}, not {asked}: leave --preset out (it is for \
+                 weights that name none)"
+            ))),
+            (Some(p), _) | (None, Some(p)) => Ok(p),
+            (None, None) => Err(crate::Error::Invalid(
+                "the weights name no preset: pass --preset paper|tiny".into(),
+            )),
+        }
+    }
+
     /// The name used on the command line and in weight files.
     pub fn name(self) -> &'static str {
         match self {

@@ -39,6 +39,12 @@ impl RunDir {
     /// Opens (creating it and its parents if needed) the run folder `root`.
     pub fn create(root: impl AsRef<Path>) -> Result<RunDir> {
         let root = root.as_ref().to_path_buf();
+        if root.exists() && !root.is_dir() {
+            return Err(Error::dataset(
+                &root,
+                "is a file, not a run folder: give --out a folder (new or a run's)",
+            ));
+        }
         let created = root
             .ancestors()
             .take_while(|a| !a.as_os_str().is_empty() && !a.exists())
@@ -290,6 +296,9 @@ mod tests {
         run.append_log(&serde_json::json!({"epoch": 0})).unwrap();
         drop(run);
         assert!(out.join(LOG_FILE).exists());
+        // A file is no run folder.
+        let e = RunDir::start(out.join(LOG_FILE), false).err().unwrap();
+        assert!(e.to_string().contains("is a file, not a run folder"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

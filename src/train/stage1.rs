@@ -512,6 +512,8 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         )));
     }
     let max_points = Some(cfg.max_points.unwrap_or(model_cfg.max_points));
+    // The run folder first: a bad --out is told before the data set is read.
+    let run_dir = RunDir::start(&cfg.out, cfg.resume)?;
     let train = Dataset::open(&cfg.data, Split::Train)?;
     if train.is_empty() {
         return Err(Error::dataset(
@@ -520,7 +522,6 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         ));
     }
     let val = Dataset::open(&cfg.data, Split::Val)?;
-    let run_dir = RunDir::start(&cfg.out, cfg.resume)?;
     let mut st = start(&run_dir, &model_cfg, cfg)?;
     let limits = resolve_limits(
         gpu,

@@ -717,21 +717,7 @@ impl Embedder {
         preset: Option<Preset>,
         limits: Limits,
     ) -> Result<Embedder> {
-        let preset = match (weights.meta.preset, preset) {
-            (Some(own), Some(asked)) if own != asked => {
-                return Err(Error::Invalid(format!(
-                    "the weights are of preset {own}, not {asked}: leave --preset out (it is for \
-                     weights that name none)"
-                )))
-            }
-            (Some(own), _) => own,
-            (None, Some(asked)) => asked,
-            (None, None) => {
-                return Err(Error::Invalid(
-                    "the weights name no preset: pass --preset paper|tiny".into(),
-                ))
-            }
-        };
+        let preset = Preset::of_weights(weights.meta.preset, preset)?;
         let attention = weights
             .meta
             .attention

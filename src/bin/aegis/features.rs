@@ -66,12 +66,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         );
     }
     let weights = Weights::load(&args.weights)?;
-    let preset = args.preset.or(weights.meta.preset).with_context(|| {
-        format!(
-            "{} does not record its preset: pass --preset paper|tiny",
-            args.weights.display()
-        )
-    })?;
+    let preset = Preset::of_weights(weights.meta.preset, args.preset)
+        .with_context(|| args.weights.display().to_string())?;
     let cfg = ModelConfig::new(preset);
     let limits = crate::pyramid::limits_arg(args.limits.as_deref())?.or(weights.meta.limits);
     let cloud = read_ply(&args.input, &ReadOptions::default())?;
