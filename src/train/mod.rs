@@ -25,6 +25,32 @@ pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 
 /// A run folder: `log.jsonl`, `model.safetensors`, `checkpoint.safetensors`.
 ///
+/// The start of a resume check: the checkpoint's preset against the asked one, as a problem
+/// for [`same_run`].
+pub(crate) fn preset_problems(ck: &Checkpoint, asked: crate::model::Preset) -> Vec<String> {
+    let own = ck.model.meta.preset;
+    if own == Some(asked) {
+        return Vec::new();
+    }
+    let had = own.map_or("unnamed".into(), |p| p.to_string());
+    vec![format!("preset {had} (asked: {asked})")]
+}
+
+/// The end of a resume check: `Ok` without `problems`, else one error naming the checkpoint
+/// at `path` and every setting that differs from what was asked.
+pub(crate) fn same_run(path: &Path, problems: &[String]) -> Result<()> {
+    if problems.is_empty() {
+        return Ok(());
+    }
+    Err(Error::checkpoint(
+        path,
+        format!(
+            "written by a different run: {}; resume with the same settings or use another --out",
+            problems.join(", ")
+        ),
+    ))
+}
+
 /// The folders [`RunDir::create`] made are removed again when the `RunDir` drops if they are
 /// still empty, so a run that fails before writing anything (a missing `--init`, data it
 /// cannot read) leaves no empty `--out` folder behind. A folder holding any file stays.

@@ -222,17 +222,7 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<(
              another --out",
         ));
     }
-    let mut problems = Vec::new();
-    if ck.model.meta.preset != Some(cfg.preset) {
-        problems.push(format!(
-            "preset {} (asked: {})",
-            ck.model
-                .meta
-                .preset
-                .map_or("unnamed".into(), |p| p.to_string()),
-            cfg.preset
-        ));
-    }
+    let mut problems = super::preset_problems(ck, cfg.preset);
     // (key, asked value, value of a checkpoint written before the key existed)
     for (key, want, absent) in [
         ("seed", cfg.seed.to_string(), None),
@@ -267,16 +257,7 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<(
             problems.push(format!("limits {m:?} (asked: {l:?})"));
         }
     }
-    if problems.is_empty() {
-        return Ok(());
-    }
-    Err(Error::checkpoint(
-        path,
-        format!(
-            "written by a different run: {}; resume with the same settings or use another --out",
-            problems.join(", ")
-        ),
-    ))
+    super::same_run(path, &problems)
 }
 
 /// Fresh or `--init` weights of the KP-FCNN.

@@ -1568,15 +1568,7 @@ fn check_resumable(path: &Path, c: &Checkpoint, opts: &Stage2Options) -> Result<
              --stage 1, or give stage 2 another --out",
         ));
     }
-    let mut problems = Vec::new();
-    if c.model.meta.preset != Some(opts.preset) {
-        let had = c
-            .model
-            .meta
-            .preset
-            .map_or("unnamed".into(), |p| p.to_string());
-        problems.push(format!("preset {had} (asked: {})", opts.preset));
-    }
+    let mut problems = super::preset_problems(c, opts.preset);
     let head = |attention: bool| if attention { "with" } else { "without" };
     if let Some(a) = c.model.meta.attention.filter(|a| *a != opts.attention) {
         problems.push(format!(
@@ -1623,16 +1615,7 @@ fn check_resumable(path: &Path, c: &Checkpoint, opts: &Stage2Options) -> Result<
             problems.push(format!("{flag} {written} (asked: {value})"));
         }
     }
-    if problems.is_empty() {
-        return Ok(());
-    }
-    Err(Error::checkpoint(
-        path,
-        format!(
-            "written by a different run: {}; resume with the same settings or start a new run",
-            problems.join(", ")
-        ),
-    ))
+    super::same_run(path, &problems)
 }
 
 /// Trains the head (SPEC.md 5) and writes the run folder; see the module docs.

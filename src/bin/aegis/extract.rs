@@ -11,8 +11,10 @@
 //! end and the run exits non-zero unless `--keep-going`.
 //!
 //! Nothing is lost to a late failure: both output paths and every input's id are checked before
-//! the first cloud is described, the `.npy` and the ids are written to temporary files and
-//! renamed only when both were written, and a run that described no cloud writes nothing.
+//! the first cloud is described (an output may not be a file the run reads, and two inputs may
+//! not share an id), the `.npy` and the ids are written to temporary files and renamed as a set
+//! ([`commit_all`]), and a run that described no cloud writes nothing, except for a shard that
+//! holds none, whose part is empty.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
