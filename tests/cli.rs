@@ -152,7 +152,32 @@ fn bad_flags_are_named_not_the_files_beside_them() {
     let ids = fixture("redwood-scannetpr/views/Tasks/Benchmark/scannetv2_test.txt");
     let root = fixture("redwood-scannetpr");
     let tiny = fixture("tiny_stage1_synth.safetensors");
-    let cases: [(&[&str], &str); 8] = [
+    let s1 = [
+        "train",
+        "--stage",
+        "1",
+        "--data",
+        "nonexistent-aegis-data",
+        "--out",
+        out,
+    ];
+    let s1_mined = [&s1[..], &["--hard-negatives", "2", "--no-attention"]].concat();
+    let s2 = [
+        "train",
+        "--stage",
+        "2",
+        "--data",
+        "nonexistent-aegis-data",
+        "--out",
+        out,
+    ];
+    let s2_unaugmented = [&s2[..], &["--no-augment"]].concat();
+    let cases: [(&[&str], &str); 10] = [
+        (
+            &s1_mined,
+            "--no-attention, --hard-negatives applies to stage 2 only",
+        ),
+        (&s2_unaugmented, "--no-augment applies to stage 1 only"),
         (
             &[
                 "features",

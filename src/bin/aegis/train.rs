@@ -29,7 +29,7 @@ pub struct Args {
     /// Total epochs (a resumed run counts the epochs already done).
     #[arg(long, default_value_t = 1)]
     pub epochs: u64,
-    /// Clouds per batch.
+    /// Stage 1: clouds per batch.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
     /// Initial weights (safetensors); default: a fresh initialisation from --seed.
@@ -51,7 +51,7 @@ pub struct Args {
     /// Points per cloud at most (seeded random subsampling); default: the preset's cap.
     #[arg(long, value_name = "N")]
     pub max_points: Option<usize>,
-    /// Validate on at most this many clouds of the val split per epoch; default: all.
+    /// Stage 1: validate on at most this many clouds of the val split per epoch; default: all.
     #[arg(long, value_name = "N")]
     pub val_clouds: Option<usize>,
     /// Stage 2: train the "w/o attention" head (the paper's ablation) instead.
@@ -127,6 +127,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             bail!("--lr {lr}: the learning rate must be a positive number");
         }
     }
+    other_stage_flags(args)?;
     match args.stage {
         1 => stage1_entry(args),
         2 => stage2_entry(args),
@@ -189,11 +190,56 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Refuses a flag of the other stage (one set away from its default), which would otherwise
+/// be ignored without a word.
+fn other_stage_flags(args: &Args) -> anyhow::Result<()> {
+    let (other, given) = match args.stage {
+        1 => (
+            2,
+            [
+                ("--no-attention", args.no_attention),
+                (
+                    "--other-negative",
+                    args.other_negative != Default::default(),
+                ),
+                ("--max-tuples", args.max_tuples.is_some()),
+                ("--netvlad-kmeans", args.netvlad_kmeans),
+                ("--hard-negatives", args.hard_negatives != 0),
+                ("--tuple-batch", args.tuple_batch != 1),
+                ("--token-keep", args.token_keep != 1.0),
+                ("--loss", args.loss != Default::default()),
+            ]
+            .to_vec(),
+        ),
+        2 => (
+            1,
+            [
+                ("--class-weights", args.class_weights != 0.0),
+                ("--no-augment", args.no_augment),
+                ("--val-clouds", args.val_clouds.is_some()),
+                ("--batch", args.batch != 4),
+            ]
+            .to_vec(),
+        ),
+        _ => return Ok(()),
+    };
+    let named: Vec<&str> = given
+        .iter()
+        .filter(|(_, on)| *on)
+        .map(|(f, _)| *f)
+        .collect();
+    if !named.is_empty() {
+        bail!(
+            "{} applies to stage {other} only, not to --stage {}",
+            named.join(", "),
+            args.stage
+        );
+    }
+    Ok(())
+}
+
 /// Stage 2: the head on the frozen encoder of `--init` (SPEC.md 5).
 fn stage2_entry(args: &Args) -> anyhow::Result<()> {
-    if args.class_weights != 0.0 {
-        bail!("--class-weights weighs stage 1's segmentation loss; stage 2 has no classes");
-    }
     let gpu = args.adapter.open()?;
     let init = args
         .init
