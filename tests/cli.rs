@@ -172,7 +172,19 @@ fn bad_flags_are_named_not_the_files_beside_them() {
         out,
     ];
     let s2_unaugmented = [&s2[..], &["--no-augment"]].concat();
-    let cases: [(&[&str], &str); 10] = [
+    let cases: [(&[&str], &str); 11] = [
+        (
+            &[
+                "eval",
+                "--data",
+                &root,
+                "--method",
+                "handcrafted",
+                "--batch",
+                "3",
+            ],
+            "--batch sets how --weights",
+        ),
         (
             &s1_mined,
             "--no-attention, --hard-negatives applies to stage 2 only",

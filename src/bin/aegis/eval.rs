@@ -142,6 +142,9 @@ pub fn print_standard_error(r: &Recall) {
 
 /// Checks that the flags name one source of descriptors, before any file is read.
 fn sources(args: &Args) -> anyhow::Result<()> {
+    if args.weights.is_none() && args.batch != 8 {
+        anyhow::bail!("--batch sets how --weights describes the clouds: it needs --weights");
+    }
     match (&args.weights, &args.descriptors, &args.ids, &args.method) {
         (Some(_), None, None, None) | (None, Some(_), Some(_), None) => Ok(()),
         (None, None, None, Some(_)) => Ok(()),
