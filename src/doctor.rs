@@ -294,7 +294,7 @@ pub fn run_all(gpu: &Gpu) -> Vec<Check> {
         ),
     ];
     let feature = |name,
-                   present: bool,
+                   (present, on_adapter): (bool, bool),
                    f: fn(&Gpu) -> Result<std::result::Result<String, String>>| {
         if present {
             Check::from(
@@ -302,13 +302,31 @@ pub fn run_all(gpu: &Gpu) -> Vec<Check> {
                 f(gpu),
                 "the driver reports this feature but it misbehaves: update the driver, or set AEGIS_NO_OPTIONAL_FEATURES=1 to use the fallback kernels",
             )
+        } else if on_adapter {
+            Check::absent(
+                name,
+                "turned off (AEGIS_NO_OPTIONAL_FEATURES): the fallback kernels are used",
+            )
         } else {
             Check::absent(name, "not on this adapter: the fallback kernels are used")
         }
     };
-    out.push(feature("subgroups", caps.subgroups, subgroups));
-    out.push(feature("f32-atomics", caps.f32_atomics, f32_atomics));
-    out.push(feature("f16", caps.f16, f16));
-    out.push(feature("timestamps", caps.timestamps, timestamps));
+    let own = &gpu.adapter().caps;
+    out.push(feature(
+        "subgroups",
+        (caps.subgroups, own.subgroups),
+        subgroups,
+    ));
+    out.push(feature(
+        "f32-atomics",
+        (caps.f32_atomics, own.f32_atomics),
+        f32_atomics,
+    ));
+    out.push(feature("f16", (caps.f16, own.f16), f16));
+    out.push(feature(
+        "timestamps",
+        (caps.timestamps, own.timestamps),
+        timestamps,
+    ));
     out
 }

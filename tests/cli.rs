@@ -85,6 +85,25 @@ fn doctor_passes_and_unknown_adapter_fails() {
     let out = aegis(&["doctor", "--adapter", "no-such-adapter-xyz"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("available adapters"));
+    // With the optional features turned off, a feature the adapter has is said to be off,
+    // not missing from the adapter.
+    let devices: serde_json::Value =
+        serde_json::from_slice(&aegis_ok(&["devices", "--json"]).stdout).unwrap();
+    let has_subgroups = devices[0]["caps"]["subgroups"] == true;
+    let out = Command::new(env!("CARGO_BIN_EXE_aegis"))
+        .args(["doctor", "--adapter", devices[0]["name"].as_str().unwrap()])
+        .env("AEGIS_NO_OPTIONAL_FEATURES", "1")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    let line = text.lines().find(|l| l.contains("subgroups")).unwrap();
+    let says = if has_subgroups {
+        "turned off"
+    } else {
+        "not on this adapter"
+    };
+    assert!(line.contains(says), "{line}");
 }
 
 #[test]
