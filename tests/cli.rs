@@ -181,6 +181,7 @@ fn bad_flags_are_named_not_the_files_beside_them() {
         out,
     ];
     let s1_mined = [&s1[..], &["--hard-negatives", "2", "--no-attention"]].concat();
+    let s1_into_file = [&s1[..s1.len() - 1], &[ply.as_str()]].concat();
     let s2 = [
         "train",
         "--stage",
@@ -225,15 +226,7 @@ fn bad_flags_are_named_not_the_files_beside_them() {
         ),
         (
             // The run folder is checked before the data set is read.
-            &[
-                "train",
-                "--stage",
-                "1",
-                "--data",
-                "nonexistent-aegis-data",
-                "--out",
-                &ply,
-            ],
+            &s1_into_file,
             "is a file, not a run folder",
         ),
         (
