@@ -16,7 +16,7 @@
 //! ([`commit_all`]), and a run that described no cloud writes nothing, except for a shard that
 //! holds none, whose part is empty.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -168,14 +168,20 @@ fn resolved(path: &Path) -> PathBuf {
     folder.join(path.file_name().unwrap_or_default())
 }
 
-/// The first of `outputs` (flag, path) that is one of the files `read` names (symbolic links
-/// and `./` resolved), which writing it would destroy.
+/// `paths` with symbolic links and `./` resolved (those that exist), for [`overwritten`].
+pub(crate) fn canonical<'a>(paths: impl IntoIterator<Item = &'a PathBuf>) -> HashSet<PathBuf> {
+    paths
+        .into_iter()
+        .filter_map(|p| p.canonicalize().ok())
+        .collect()
+}
+
+/// The first of `outputs` (flag, path) that is one of the files in `read` (resolved, see
+/// [`canonical`]), which writing it would destroy.
 pub(crate) fn overwritten<'a, 'b>(
     outputs: &[(&'a str, &'b Path)],
-    read: impl Iterator<Item = &'b PathBuf>,
+    read: &HashSet<PathBuf>,
 ) -> Option<(&'a str, &'b Path)> {
-    let read: std::collections::HashSet<PathBuf> =
-        read.filter_map(|p| p.canonicalize().ok()).collect();
     outputs
         .iter()
         .find(|(_, out)| out.canonicalize().is_ok_and(|o| read.contains(&o)))
@@ -218,8 +224,11 @@ fn check_output(path: &Path, flag: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The clouds of `args.input` (this shard's), and the inputs that held none.
-fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
+/// The clouds of `args.input` (this shard's), the inputs that held none, and every listed
+/// cloud resolved (all shards'), which no output may overwrite.
+type Listed = (Vec<PathBuf>, Vec<PathBuf>, HashSet<PathBuf>);
+
+fn list_inputs(args: &Args) -> anyhow::Result<Listed> {
     let (mut inputs, mut empty) = (Vec::new(), Vec::new());
     for p in &args.input {
         let found = aegis::data::inputs::expand(std::slice::from_ref(p))?;
@@ -230,7 +239,7 @@ fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
     }
     // Overlapping inputs (a folder and a file inside it, one file named twice) would give one
     // cloud two rows under one id, which no evaluation accepts: each file is described once.
-    let mut seen = std::collections::HashSet::new();
+    let mut seen = HashSet::new();
     let listed = inputs.len();
     inputs.retain(|p| seen.insert(p.canonicalize().unwrap_or_else(|_| p.clone())));
     if inputs.len() < listed {
@@ -259,7 +268,7 @@ fn list_inputs(args: &Args) -> anyhow::Result<(Vec<PathBuf>, Vec<PathBuf>)> {
             );
         }
     }
-    Ok((inputs, empty))
+    Ok((inputs, empty, seen))
 }
 
 /// `text` on one line: a file name holding a newline would split a line of the skip list, so
@@ -296,7 +305,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     }
     check_output(&args.out, "--out")?;
     check_output(&ids_path, "--ids")?;
-    let (inputs, empty) = list_inputs(args)?;
+    let (inputs, empty, mut read) = list_inputs(args)?;
     // Only a shard can hold no cloud here: list_inputs refuses inputs that hold none.
     let empty_shard = inputs.is_empty();
     // One row per id: two files of one id (a frame's input_pcd/ and input_pcd_0mean/ twins,
@@ -315,8 +324,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(2));
         }
     }
-    let read = inputs.iter().chain(std::iter::once(&args.weights));
-    if let Some((flag, out)) = overwritten(&[("--out", &args.out), ("--ids", &ids_path)], read) {
+    read.extend(canonical([&args.weights]));
+    if let Some((flag, out)) = overwritten(&[("--out", &args.out), ("--ids", &ids_path)], &read) {
         eprintln!(
             "error: {flag} {} is one of the files this command reads (an input or the \
              weights): writing it would destroy them; give the output another name",

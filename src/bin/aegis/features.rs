@@ -57,8 +57,8 @@ fn put(
 /// Runs `aegis features`.
 pub fn run(args: &Args) -> anyhow::Result<()> {
     let start = Instant::now();
-    let read = [&args.input, &args.weights];
-    if let Some((_, out)) = crate::extract::overwritten(&[("--out", &args.out)], read.into_iter()) {
+    let read = crate::extract::canonical([&args.input, &args.weights]);
+    if let Some((_, out)) = crate::extract::overwritten(&[("--out", &args.out)], &read) {
         anyhow::bail!(
             "--out {} is the input cloud or the weights: writing it would destroy them; give \
              the output another name",

@@ -75,8 +75,8 @@ pub fn subsample(args: &SubsampleArgs) -> anyhow::Result<()> {
             args.voxel
         );
     }
-    let read = [&args.input];
-    if crate::extract::overwritten(&[("OUTPUT", &args.output)], read.into_iter()).is_some() {
+    let read = crate::extract::canonical([&args.input]);
+    if crate::extract::overwritten(&[("OUTPUT", &args.output)], &read).is_some() {
         anyhow::bail!(
             "the output {} is the input cloud: writing it would destroy it; give the output \
              another name",

@@ -62,7 +62,7 @@ pub struct Args {
     #[arg(long, default_value = "paper")]
     pub other_negative: aegis::train::stage2::OtherNegative,
     /// Stage 2: tuples per epoch at most (default: one per anchor).
-    #[arg(long, value_name = "N", value_parser = at_least_one)]
+    #[arg(long, value_name = "N", value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub max_tuples: Option<usize>,
     /// Initial learning rate: stage 1's SGD (default: the paper's 1e-2, x 0.1^(1/150) per
     /// epoch), stage 2's Adam (default: the paper's 1e-4, x 0.9 per epoch).
@@ -109,15 +109,6 @@ pub struct Args {
     pub loss: aegis::cpu::loss::Quadruplet,
     #[command(flatten)]
     pub adapter: AdapterArgs,
-}
-
-/// A count of at least 1 (clap's ranged parsers cover fixed-width integers only).
-fn at_least_one(s: &str) -> Result<usize, String> {
-    match s.parse::<usize>() {
-        Ok(0) => Err("must be at least 1".into()),
-        Ok(n) => Ok(n),
-        Err(e) => Err(e.to_string()),
-    }
 }
 
 /// Runs `aegis train`.
