@@ -301,11 +301,8 @@ pub fn checkpoint_due(step: u64, every: Option<u64>) -> bool {
 mod tests {
     use super::*;
 
-    fn scratch(name: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("aegis-rundir-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        dir
+    fn scratch(tag: &str) -> PathBuf {
+        crate::scratch_dir(&format!("rundir-{tag}"))
     }
 
     #[test]
