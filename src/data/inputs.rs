@@ -2,11 +2,18 @@
 //! `.ply` files, a ScanNetPR root reduced to its network inputs (`input_pcd_0mean/`), in a
 //! sorted, reproducible order; and disjoint shards of that list for job runners.
 
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
 use crate::{Error, Result};
 
-fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+/// Appends the `.ply` files under `dir` to `out`. `seen` holds the folders already walked (their
+/// canonical paths): a folder that symlinks lead to more than once, or a symlink back up the
+/// tree, is walked once, so loops end and each file is listed once.
+fn walk(dir: &Path, out: &mut Vec<PathBuf>, seen: &mut HashSet<PathBuf>) -> Result<()> {
+    if !seen.insert(std::fs::canonicalize(dir).map_err(|e| Error::io(dir, e))?) {
+        return Ok(());
+    }
     let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| Error::io(dir, e))?
         .map(|e| e.map(|e| e.path()).map_err(|err| Error::io(dir, err)))
@@ -22,7 +29,7 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
             if has_zero_mean && p.file_name().is_some_and(|n| n == "input_pcd") {
                 continue;
             }
-            walk(&p, out)?;
+            walk(&p, out, seen)?;
         } else if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("ply")) {
             out.push(p);
         }
@@ -35,9 +42,10 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
 /// error naming it.
 pub fn expand(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
+    let mut seen = HashSet::new();
     for p in inputs {
         if p.is_dir() {
-            walk(p, &mut out)?;
+            walk(p, &mut out, &mut seen)?;
         } else if p.exists() {
             out.push(p.clone());
         } else {
@@ -121,5 +129,23 @@ mod tests {
             .iter()
             .all(|f| f.to_string_lossy().contains("input_pcd_0mean")));
         assert!(expand(&[PathBuf::from("/no/such/aegis/input")]).is_err());
+    }
+
+    /// Two symlinks back up the tree made the walk explore an exponential number of paths (it
+    /// hung); each folder is walked once now, and the file under them is listed once.
+    #[cfg(unix)]
+    #[test]
+    fn symlink_loops_end_and_list_each_file_once() {
+        let root = crate::scratch_dir("symlink-loops");
+        let sub = root.join("sub");
+        std::fs::create_dir_all(&sub).unwrap();
+        std::fs::write(sub.join("a.ply"), b"ply\n").unwrap();
+        for name in ["up", "up2", "up3"] {
+            std::os::unix::fs::symlink("..", sub.join(name)).unwrap();
+        }
+        std::os::unix::fs::symlink(&sub, root.join("again")).unwrap();
+        let files = expand(std::slice::from_ref(&root)).unwrap();
+        assert_eq!(files, vec![root.join("again").join("a.ply")], "{files:?}");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }
