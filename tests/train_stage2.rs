@@ -162,6 +162,12 @@ fn stage2_writes_its_run_describes_and_resumes() {
     assert!(e.contains("no place-recognition head"), "{e}");
     // The weights' own preset wins; asking for another is an error, not a wall of shapes.
     let trained = Weights::load(&report.model).unwrap();
+    // Its metadata names both seeds: the encoder's initialisation (3) and this run's (5).
+    assert_eq!(trained.meta.seed, Some(3));
+    assert_eq!(
+        trained.meta.extra.get(aegis::train::stage2::STAGE2_SEED),
+        Some(&"5".to_string())
+    );
     let e = Embedder::new(&gpu, &trained, Some(Preset::Paper), None)
         .err()
         .unwrap()

@@ -46,7 +46,8 @@ pub struct Meta {
     pub preset: Option<Preset>,
     /// Head variant: `true` attention (TransPRNet), `false` "w/o attention" (PRNet).
     pub attention: Option<bool>,
-    /// Seed of the initialisation.
+    /// Seed of the initialisation (a stage-2 model keeps its init file's and records its own
+    /// run's as `stage2.seed`).
     pub seed: Option<u64>,
     /// Calibrated neighbour limits per level.
     pub limits: Option<[usize; LEVELS]>,

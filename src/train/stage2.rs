@@ -1030,7 +1030,10 @@ const EXTRA_HARD: &str = "stage2.hard_negatives";
 const EXTRA_TUPLE_BATCH: &str = "stage2.tuple_batch";
 const EXTRA_TOKEN_KEEP: &str = "stage2.token_keep";
 const EXTRA_LOSS: &str = "stage2.loss";
-const EXTRA_SEED: &str = "stage2.seed";
+/// Metadata key of a stage-2 run's seed, in its checkpoints and its model: what draws its
+/// tuples, caps and dropout, and the head's values when the init file holds none
+/// (`aegis.seed` stays the init file's).
+pub const STAGE2_SEED: &str = "stage2.seed";
 /// Optimiser-state name of the mining descriptors of a checkpoint written inside an epoch.
 const MINING_TENSOR: &str = "stage2.mining.descriptors";
 
@@ -1256,6 +1259,9 @@ impl<'g> Trainer<'g> {
         w.meta.preset = Some(self.cfg.preset);
         w.meta.attention = Some(self.cfg.attention);
         w.meta.limits = self.pyramid.limits.or(init.meta.limits);
+        w.meta
+            .extra
+            .insert(STAGE2_SEED.into(), self.seed.to_string());
         if self.cfg.max_points != ModelConfig::new(self.cfg.preset).max_points {
             w.meta
                 .extra
@@ -1285,7 +1291,7 @@ impl<'g> Trainer<'g> {
             (EXTRA_TUPLE_BATCH, self.tuple_batch.to_string()),
             (EXTRA_TOKEN_KEEP, self.token_keep.to_string()),
             (EXTRA_LOSS, self.loss.name().to_string()),
-            (EXTRA_SEED, self.seed.to_string()),
+            (STAGE2_SEED, self.seed.to_string()),
         ];
         Ok(Checkpoint {
             model,
@@ -1580,7 +1586,7 @@ fn check_resumable(path: &Path, c: &Checkpoint, opts: &Stage2Options) -> Result<
     // Checkpoints from before the seed was kept are not checked for it.
     if let Some(seed) = c
         .extra
-        .get(EXTRA_SEED)
+        .get(STAGE2_SEED)
         .filter(|s| **s != opts.seed.to_string())
     {
         problems.push(format!("seed {seed} (asked: {})", opts.seed));
