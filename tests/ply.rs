@@ -392,6 +392,190 @@ fn other_properties_are_ignored() {
     assert_eq!(c.colors.unwrap(), vec![rgb(10, 20, 30)]);
 }
 
+/// PLY allows any name without whitespace; CloudCompare writes its scalar fields as
+/// `scalar_<name>` with only the spaces replaced, which ply-rs-bw's grammar alone rejected.
+#[test]
+fn property_names_from_cloudcompare_and_others() {
+    let props: &[&str] = &[
+        "float x",
+        "float y",
+        "float z",
+        "float scalar_Dip_(degrees)",
+        "float sf.1",
+        "int scalar_#points",
+        "float 1st_return",
+        "float scalar_Intensité",
+        "list uchar int scalar_(list)",
+    ];
+    let bytes = file(
+        "ascii",
+        &[("vertex", 2, props)],
+        b"1 2 3 0.5 1 2 0.1 9 2 7 8\n4 5 6 0.5 1 2 0.1 9 0\n",
+    );
+    let ply = parse_ply(&bytes, Path::new("mem.ply"), &STRICT).unwrap();
+    assert_eq!(ply.cloud.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
+    let names: Vec<&str> = ply.fields.iter().map(|f| f.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "x",
+            "y",
+            "z",
+            "scalar_Dip_(degrees)",
+            "sf.1",
+            "scalar_#points",
+            "1st_return",
+            "scalar_Intensité",
+            "scalar_(list)"
+        ]
+    );
+    // The same in binary, where the names decide nothing about the layout but must parse.
+    let mut body = Body::new(true);
+    body.f32(1.0).f32(2.0).f32(3.0).f32(0.5);
+    let props: &[&str] = &[
+        "float x",
+        "float y",
+        "float z",
+        "float scalar_Dip_(degrees)",
+    ];
+    let c = parse(&file(
+        "binary_little_endian",
+        &[("vertex", 1, props)],
+        &body.bytes,
+    ))
+    .unwrap();
+    assert_eq!(c.points, vec![[1.0, 2.0, 3.0]]);
+    // And an error about the vertex element names them as the file does.
+    let props: &[&str] = &["float x", "float y", "float sf.1"];
+    let msg = problem(&file("ascii", &[("vertex", 1, props)], b"1 2 3\n"), &STRICT);
+    assert!(msg.contains("its properties: x, y, sf.1"), "{msg}");
+}
+
+/// Header lines ply-rs-bw took without a word, or answered with its own Debug text.
+#[test]
+fn header_mistakes_in_words() {
+    let body = "element vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n";
+    let case = |head: &str| problem(format!("ply\n{head}{body}").as_bytes(), &STRICT);
+    for version in ["2.0", "0.9", "1.1"] {
+        let msg = case(&format!("format ascii {version}\n"));
+        assert!(
+            msg.contains(&format!(
+                "line 2: format version {version}: aegis reads PLY 1.0"
+            )),
+            "{msg}"
+        );
+    }
+    let msg = case("format ascii 1.0\nformat binary_little_endian 1.0\n");
+    assert!(msg.contains("line 3: a second format line"), "{msg}");
+    assert!(!msg.contains("Version"), "{msg}");
+    let msg = case("format utf8 1.0\n");
+    assert!(msg.contains("format utf8: PLY bodies are ascii"), "{msg}");
+    let msg = case("format ascii 1.0\nproperty float w\n");
+    assert!(
+        msg.contains("line 3: property float w comes before any element line"),
+        "{msg}"
+    );
+    assert!(!msg.contains("PropertyDef"), "{msg}");
+    let lists = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
+                 property float z\nelement face 1\nproperty list float int vertex_indices\n\
+                 end_header\n1 2 3\n2.0 0 1\n";
+    let msg = problem(lists.as_bytes(), &STRICT);
+    assert!(
+        msg.contains("line 8: list property vertex_indices has length type float"),
+        "{msg}"
+    );
+    // A binary file whose end_header ends the file without a line break.
+    let msg = problem(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nend_header",
+        &STRICT,
+    );
+    assert!(msg.contains("end_header must end its line"), "{msg}");
+    let mut glued =
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nend_header"
+            .to_vec();
+    glued.extend_from_slice(&[0, 0, 0x0a, 0x3f]);
+    let msg = problem(&glued, &STRICT);
+    assert!(
+        msg.contains("line 5: end_header must end its line (other bytes follow it"),
+        "{msg}"
+    );
+    let msg = problem(
+        b"ply\rformat ascii 1.0\relement vertex 1\rproperty float x\rend_header\r1\r",
+        &STRICT,
+    );
+    assert!(
+        msg.contains("lines end with a lone carriage return"),
+        "{msg}"
+    );
+    // Latin-1 in a comment is free text (rply reads it); in a property line it is an error.
+    let mut latin = b"ply\nformat ascii 1.0\ncomment caf\xe9 \xff\xfe\n".to_vec();
+    latin.extend_from_slice(body.as_bytes());
+    assert_eq!(parse(&latin).unwrap().points, vec![[1.0, 2.0, 3.0]]);
+    let bad = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float caf\xe9\nend_header\n1\n";
+    let msg = problem(bad, &STRICT);
+    assert!(
+        msg.contains("line 4: not text (a byte that is not UTF-8 at column 19)"),
+        "{msg}"
+    );
+}
+
+/// Doubles far from the origin (a georeferenced scan) lose more than a millimetre in float32:
+/// an error that says so, not a cloud whose points moved by up to 3 cm.
+#[test]
+fn doubles_that_float32_cannot_hold_are_refused() {
+    let doubles: &[&str] = &["double x", "double y", "double z"];
+    let mut body = Body::new(true);
+    body.f64(500_000.0)
+        .f64(5_000_000.0)
+        .f64(100.0)
+        .f64(500_000.95)
+        .f64(5_000_000.95)
+        .f64(100.05);
+    let el = [("vertex", 2, doubles)];
+    let msg = problem(&file("binary_little_endian", &el, &body.bytes), &STRICT);
+    assert!(
+        msg.contains("point 1 has coordinate 500000.95, which float32 (what aegis computes in) holds only as 500000.94")
+            && msg.contains("subtract its centre"),
+        "{msg}"
+    );
+    // The same cloud near the origin reads exactly as float32 would hold it.
+    let mut body = Body::new(true);
+    body.f64(0.0)
+        .f64(0.0)
+        .f64(100.0)
+        .f64(0.95)
+        .f64(0.95)
+        .f64(100.05);
+    let c = parse(&file("binary_little_endian", &el, &body.bytes)).unwrap();
+    assert_eq!(c.points[1], [0.95, 0.95, 100.05]);
+}
+
+/// A FIFO or a device is not read (it would block, or never end), nor a folder.
+#[cfg(unix)]
+#[test]
+fn only_regular_files_are_read() {
+    let msg = read_ply(Path::new("/dev/zero"), &STRICT)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("/dev/zero: cannot read the file: it is not a regular file"),
+        "{msg}"
+    );
+    let dir = scratch("folder");
+    let msg = read_ply(&dir, &STRICT).unwrap_err().to_string();
+    assert!(msg.contains("it is a folder"), "{msg}");
+    // Opening a FIFO blocks until a writer comes: the test would hang, not fail, if it did.
+    let fifo = dir.join("fifo.ply");
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(made.success());
+    let msg = read_ply(&fifo, &STRICT).unwrap_err().to_string();
+    assert!(msg.contains("it is not a regular file"), "{msg}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn windows_line_endings_and_blank_lines() {
     let bytes = b"ply\r\nformat ascii 1.0\r\nelement vertex 2\r\nproperty float x\r\n\

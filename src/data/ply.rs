@@ -6,7 +6,10 @@
 //! in [0, 1]; an optional integer label named `class`, `label` or `semantic`. Other elements
 //! (faces) and other properties (normals, alpha) are parsed and ignored.
 //!
-//! The header and binary bodies go through ply-rs-bw. Ascii bodies are tokenised here because
+//! The header and binary bodies go through ply-rs-bw. The header's lines are checked here first
+//! (version 1.0, one format line, text, integer list lengths) and property names that PLY
+//! allows but ply-rs-bw's grammar does not (`scalar_Dip_(degrees)`, `sf.1`) are renamed for it
+//! and reported as the file writes them. Ascii bodies are tokenised here because
 //! ply-rs-bw's ascii grammar rejects `nan` and `inf`, which real writers emit and which must be
 //! reported as invalid coordinates rather than as a syntax error.
 //!
@@ -90,9 +93,35 @@ pub fn read_ply(path: &Path, opts: &ReadOptions) -> Result<Cloud> {
 }
 
 /// Reads the PLY file at `path`, keeping the header summary ([`PlyCloud`]).
+///
+/// Only a regular file is read (a FIFO or a device such as `/dev/zero` would block or never
+/// end), and only once its first bytes say PLY: a large file of another kind is not loaded.
 pub fn read_ply_full(path: &Path, opts: &ReadOptions) -> Result<PlyCloud> {
-    let bytes =
-        std::fs::read(path).map_err(|e| Error::ply(path, format!("cannot read the file: {e}")))?;
+    use std::io::Read;
+    let cannot = |e: std::io::Error| Error::ply(path, format!("cannot read the file: {e}"));
+    // Asked before opening: opening a FIFO blocks until something writes to it.
+    let meta = std::fs::metadata(path).map_err(cannot)?;
+    if !meta.is_file() {
+        let what = if meta.is_dir() {
+            "a folder"
+        } else {
+            "not a regular file"
+        };
+        return Err(Error::ply(
+            path,
+            format!("cannot read the file: it is {what}"),
+        ));
+    }
+    let mut file = std::fs::File::open(path).map_err(cannot)?;
+    let mut bytes = Vec::new();
+    (&mut file)
+        .take(4)
+        .read_to_end(&mut bytes)
+        .map_err(cannot)?;
+    if starts_as_ply(&bytes) {
+        bytes.reserve(meta.len() as usize);
+        file.read_to_end(&mut bytes).map_err(cannot)?;
+    }
     parse_ply(&bytes, path, opts)
 }
 
@@ -118,19 +147,28 @@ pub fn parse_ply(bytes: &[u8], name: &Path, opts: &ReadOptions) -> Result<PlyClo
 }
 
 fn parse_unguarded(bytes: &[u8], name: &Path, opts: &ReadOptions) -> Result<PlyCloud> {
-    let fail = |problem: String| Error::ply(name, problem);
-    let (header, body, header_lines) = parse_header(bytes).map_err(fail)?;
+    let parsed = parse_header(bytes).map_err(|problem| Error::ply(name, problem))?;
+    // Messages name properties as the file does, not as renamed for ply-rs-bw.
+    let fail = |problem: String| {
+        let problem = parsed
+            .renamed
+            .iter()
+            .rev()
+            .fold(problem, |p, (new, old)| p.replace(new.as_str(), old));
+        Error::ply(name, problem)
+    };
+    let (header, body) = (&parsed.header, parsed.body);
     let vertex = header
         .elements
         .get("vertex")
-        .ok_or_else(|| fail(no_vertex_problem(&header)))?;
+        .ok_or_else(|| fail(no_vertex_problem(header)))?;
     let layout = VertexLayout::new(vertex).map_err(fail)?;
     if vertex.count == 0 {
         return Err(fail("no points: the vertex element has count 0".into()));
     }
     let rows = match header.encoding {
-        Encoding::Ascii => read_ascii_body(body, &header, header_lines),
-        _ => read_binary_body(body, &header),
+        Encoding::Ascii => read_ascii_body(body, header, parsed.lines),
+        _ => read_binary_body(body, header),
     }
     .map_err(fail)?;
     let (cloud, dropped) = rows_to_cloud(&rows, &layout, opts).map_err(fail)?;
@@ -140,7 +178,7 @@ fn parse_unguarded(bytes: &[u8], name: &Path, opts: &ReadOptions) -> Result<PlyC
             .properties
             .values()
             .map(|p| PlyField {
-                name: p.name.clone(),
+                name: parsed.original(&p.name).to_string(),
                 ty: type_name(&p.data_type),
             })
             .collect(),
@@ -165,20 +203,165 @@ fn no_vertex_problem(header: &Header) -> String {
     }
 }
 
-/// Parses the header; returns it, the body bytes and the number of header lines.
-fn parse_header(bytes: &[u8]) -> std::result::Result<(Header, &[u8], usize), String> {
-    let magic_ok =
-        bytes.starts_with(b"ply") && matches!(bytes.get(3), Some(b'\n' | b'\r' | b' ' | b'\t'));
-    if !magic_ok {
+/// What [`parse_header`] found: the header, where the body starts and how the header was
+/// rewritten for ply-rs-bw.
+struct ParsedHeader<'a> {
+    header: Header,
+    body: &'a [u8],
+    /// Lines of the header, `end_header` included (ascii line numbers count on from them).
+    lines: usize,
+    /// Property names the header grammar of ply-rs-bw rejects, as renamed for it: (the name
+    /// ply-rs-bw knows, the name in the file).
+    renamed: Vec<(String, String)>,
+}
+
+impl ParsedHeader<'_> {
+    /// A property's name as the file writes it.
+    fn original<'n>(&'n self, name: &'n str) -> &'n str {
+        self.renamed
+            .iter()
+            .find(|(new, _)| new == name)
+            .map_or(name, |(_, old)| old)
+    }
+}
+
+/// Whether `bytes` begin with PLY's magic line `ply`.
+fn starts_as_ply(bytes: &[u8]) -> bool {
+    bytes.starts_with(b"ply") && matches!(bytes.get(3), Some(b'\n' | b'\r' | b' ' | b'\t'))
+}
+
+/// Characters ply-rs-bw's header grammar takes in a name; PLY itself allows any but whitespace
+/// (CloudCompare writes scalar fields as `scalar_Dip_(degrees)`).
+fn grammar_name(name: &str) -> bool {
+    let mut bytes = name.bytes();
+    bytes
+        .next()
+        .is_some_and(|b| b.is_ascii_alphabetic() || b == b'_')
+        && bytes.all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+/// Integer types PLY (and ply-rs-bw) name; a list's length must be one of them.
+const INTEGER_TYPES: [&str; 12] = [
+    "char", "uchar", "short", "ushort", "int", "uint", "int8", "uint8", "int16", "uint16", "int32",
+    "uint32",
+];
+
+/// Parses the header: the lines up to `end_header` are checked here (version 1.0, one format
+/// line, properties inside elements, integer list lengths, text) and renamed where ply-rs-bw's
+/// grammar is narrower than PLY's, then parsed by ply-rs-bw.
+fn parse_header(bytes: &[u8]) -> std::result::Result<ParsedHeader<'_>, String> {
+    if !starts_as_ply(bytes) {
         return Err("not a PLY file: it does not start with the line `ply`".into());
     }
-    let mut reader = Reader::new(bytes);
+    let bad = |line: usize, what: String| format!("bad PLY header: line {line}: {what}");
+    let mut text = String::new();
+    let mut renamed = Vec::new();
+    let (mut formats, mut in_element) = (0, false);
+    let mut rest = bytes;
+    let mut number = 0;
+    let body = loop {
+        number += 1;
+        let Some(end) = rest.iter().position(|&b| b == b'\n') else {
+            return Err(if rest.starts_with(b"end_header") {
+                "bad PLY header: end_header must end its line (no line break follows it)".into()
+            } else if number == 1 && rest.contains(&b'\r') {
+                "bad PLY header: its lines end with a lone carriage return (old Mac OS); aegis \
+                 reads lines that end with \\n or \\r\\n"
+                    .into()
+            } else {
+                "bad PLY header: it has no end_header line".into()
+            });
+        };
+        let raw = &rest[..end];
+        rest = &rest[end + 1..];
+        let raw = raw.strip_suffix(b"\r").unwrap_or(raw);
+        if raw.starts_with(b"end_header") && raw.trim_ascii_end() != b"end_header" {
+            return Err(bad(
+                number,
+                "end_header must end its line (other bytes follow it before the line break)".into(),
+            ));
+        }
+        let first = raw.split(u8::is_ascii_whitespace).find(|w| !w.is_empty());
+        let decoded = match std::str::from_utf8(raw) {
+            Ok(line) => line.to_string(),
+            // Comments are free text: writers put Latin-1 in them (rply reads that).
+            Err(_) if matches!(first, Some(b"comment" | b"obj_info")) => "comment".to_string(),
+            Err(e) => {
+                return Err(bad(
+                    number,
+                    format!(
+                        "not text (a byte that is not UTF-8 at column {})",
+                        e.valid_up_to() + 1
+                    ),
+                ))
+            }
+        };
+        let words: Vec<&str> = decoded.split_ascii_whitespace().collect();
+        let mut line = decoded.clone();
+        match words.as_slice() {
+            ["end_header"] => {
+                text += "end_header\n";
+                break rest;
+            }
+            ["format", encoding, version, ..] => {
+                formats += 1;
+                if formats > 1 {
+                    return Err(bad(number, "a second format line".into()));
+                }
+                if !["ascii", "binary_little_endian", "binary_big_endian"].contains(encoding) {
+                    return Err(bad(
+                        number,
+                        format!(
+                            "format {encoding}: PLY bodies are ascii, binary_little_endian or \
+                             binary_big_endian"
+                        ),
+                    ));
+                }
+                let numbers: Vec<Option<u64>> =
+                    version.split('.').map(|n| n.parse().ok()).collect();
+                if numbers != [Some(1), Some(0)] {
+                    return Err(bad(
+                        number,
+                        format!("format version {version}: aegis reads PLY 1.0"),
+                    ));
+                }
+            }
+            ["element", ..] => in_element = true,
+            ["property", rest @ ..] => {
+                if !in_element {
+                    return Err(bad(
+                        number,
+                        format!("property {} comes before any element line", rest.join(" ")),
+                    ));
+                }
+                if let ["list", count, _, _] = rest {
+                    if !INTEGER_TYPES.contains(count) {
+                        return Err(bad(
+                            number,
+                            format!(
+                                "list property {} has length type {count}; list lengths are \
+                                 integers",
+                                rest[3]
+                            ),
+                        ));
+                    }
+                }
+                if let Some(name) = rest.last().filter(|n| !grammar_name(n)) {
+                    let new = format!("aegis_renamed_property_{}", renamed.len());
+                    line = format!("property {} {new}", rest[..rest.len() - 1].join(" "));
+                    renamed.push((new, name.to_string()));
+                }
+            }
+            _ => {}
+        }
+        text += &line;
+        text += "\n";
+    };
+    let mut reader = Reader::new(text.as_bytes());
     let header = Parser::<Ignore>::new()
         .read_header(&mut reader)
         .map_err(|e| format!("bad PLY header: {}", header_message(&e.to_string())))?;
-    let body = reader.into_inner();
-    let header_text = String::from_utf8_lossy(&bytes[..bytes.len() - body.len()]);
-    check_unique_names(&header, &header_text)?;
+    check_unique_names(&header, &text)?;
     if let Some(e) = header
         .elements
         .values()
@@ -189,7 +372,12 @@ fn parse_header(bytes: &[u8]) -> std::result::Result<(Header, &[u8], usize), Str
             e.name, e.count
         ));
     }
-    Ok((header, body, header_text.lines().count()))
+    Ok(ParsedHeader {
+        header,
+        body,
+        lines: number,
+        renamed,
+    })
 }
 
 /// ply-rs-bw keeps elements and properties in maps, so a repeated name silently replaces the
@@ -589,6 +777,9 @@ fn ascii_value(
     Ok(v as f64)
 }
 
+/// How far, in metres, reading a coordinate into float32 may move it.
+const COORDINATE_TOLERANCE: f64 = 1e-3;
+
 /// Turns parsed rows into a [`Cloud`], checking coordinates, colours and labels.
 fn rows_to_cloud(
     rows: &[Row],
@@ -596,6 +787,25 @@ fn rows_to_cloud(
     opts: &ReadOptions,
 ) -> std::result::Result<(Cloud, usize), String> {
     let points: Vec<[f32; 3]> = rows.iter().map(|r| r.xyz.map(|c| c as f32)).collect();
+    // Doubles far from the origin (georeferenced scans) would be moved silently by the cast.
+    let moved = |c: f64| {
+        let f = c as f32;
+        f.is_finite() && (c - f64::from(f)).abs() > COORDINATE_TOLERANCE
+    };
+    if let Some((i, r)) = rows
+        .iter()
+        .enumerate()
+        .find(|(_, r)| r.xyz.iter().any(|&c| moved(c)))
+    {
+        let c = r.xyz.into_iter().find(|&c| moved(c)).expect("found");
+        return Err(format!(
+            "point {i} has coordinate {c}, which float32 (what aegis computes in) holds only as \
+             {}: coordinates this far from the origin lose more than {} mm; move the cloud near \
+             the origin first (subtract its centre)",
+            c as f32,
+            COORDINATE_TOLERANCE * 1e3
+        ));
+    }
     let colors = layout
         .colour_family
         .map(|family| colours_of(rows, family))
