@@ -83,14 +83,24 @@ pub fn read_npy_f32(path: &Path) -> Result<([usize; 2], Vec<f32>)> {
             "shape {shape:?} is not 2-D; descriptors are [clouds, dim]"
         )));
     }
-    let n = shape[0] * shape[1];
     let body = &bytes[hstart + hlen..];
-    if body.len() != n * 4 {
+    let Some(need) = shape[0]
+        .checked_mul(shape[1])
+        .and_then(|n| n.checked_mul(4))
+    else {
         return Err(bad(format!(
-            "shape [{}, {}] needs {} data bytes, file has {}",
+            "shape [{}, {}] is impossibly large (its byte count overflows); the file has {} \
+             data bytes",
             shape[0],
             shape[1],
-            n * 4,
+            body.len()
+        )));
+    };
+    if body.len() != need {
+        return Err(bad(format!(
+            "shape [{}, {}] needs {need} data bytes, file has {}",
+            shape[0],
+            shape[1],
             body.len()
         )));
     }
@@ -174,7 +184,7 @@ pub fn check_id(id: &str) -> Result<()> {
 
 /// Reads one id per line; surrounding whitespace is trimmed and blank lines are skipped.
 pub fn read_ids(path: &Path) -> Result<Vec<String>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::data::read_text(path)?;
     Ok(text
         .lines()
         .map(str::trim)
@@ -258,6 +268,18 @@ mod tests {
                 12,
                 "needs 16",
             ),
+            // Shapes whose byte count overflows: a panic (rows * dim wrapped) and a false
+            // count before.
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (12, 4611686018427387907), }\n",
+                144,
+                "impossibly large",
+            ),
+            (
+                "{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967296), }\n",
+                0,
+                "impossibly large",
+            ),
         ];
         for (i, (h, body, want)) in cases.iter().enumerate() {
             let p = tmp(&format!("e{i}.npy"));
@@ -283,5 +305,16 @@ mod tests {
         std::fs::write(&p, "a/1\r\n\n  b/2 \n").unwrap();
         assert_eq!(read_ids(&p).unwrap(), vec!["a/1", "b/2"]);
         assert!(write_ids(&p, &["x\ny".into()]).is_err());
+    }
+
+    /// A byte-order mark (Notepad) is not part of the first id; UTF-16 is named.
+    #[test]
+    fn ids_with_a_byte_order_mark_or_in_utf16() {
+        let p = tmp("bom.ids.txt");
+        std::fs::write(&p, b"\xEF\xBB\xBFscene0002_00/0\r\nscene0002_00/15\r\n").unwrap();
+        assert_eq!(read_ids(&p).unwrap(), ["scene0002_00/0", "scene0002_00/15"]);
+        std::fs::write(&p, b"\xFF\xFEs\x00c\x00").unwrap();
+        let e = read_ids(&p).unwrap_err().to_string();
+        assert!(e.contains("bom.ids.txt") && e.contains("UTF-16"), "{e}");
     }
 }
