@@ -366,3 +366,126 @@ fn synthetic_data_reads_back_consistently() {
     }
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// What a second black-box review found the reader took without a word, on copies of the real
+/// fixture: a frame id two files share, poses that are no rigid transform, `.PLY` clouds, a
+/// byte-order mark, a scene or pose path of the wrong kind, and scenes of two splits.
+#[test]
+fn layouts_the_reader_took_without_a_word() {
+    let root = scratch("unsaid");
+    copy_dir(Path::new(FIXTURE), &root);
+    let scene = root.join("scans/scene9000_00");
+    let load = || {
+        ScanNetPR::open(&root)
+            .unwrap()
+            .without_cache()
+            .load_split(Split::Test)
+    };
+    // `_15_` and `_015_` are one frame: an error naming both files, not two keyframes.
+    for dir in ["input_pcd", "input_pcd_0mean"] {
+        std::fs::copy(
+            scene.join(dir).join("scene9000_00_15_sub.ply"),
+            scene.join(dir).join("scene9000_00_015_sub.ply"),
+        )
+        .unwrap();
+    }
+    let e = load().unwrap_err().to_string();
+    assert!(
+        e.contains("scene9000_00_15_sub.ply")
+            && e.contains("scene9000_00_015_sub.ply")
+            && e.contains("frame 15 again"),
+        "{e}"
+    );
+    for dir in ["input_pcd", "input_pcd_0mean"] {
+        std::fs::remove_file(scene.join(dir).join("scene9000_00_015_sub.ply")).unwrap();
+    }
+    // A transposed pose (a column-major slip) and a scaled one are skipped with the reason.
+    let pose = aegis::data::scannetpr::read_pose(&scene.join("pose/30.txt")).unwrap();
+    let mut transposed = pose;
+    for (r, row) in transposed.iter_mut().enumerate() {
+        for (c, v) in row.iter_mut().enumerate() {
+            *v = pose[c][r];
+        }
+    }
+    aegis::data::scannetpr::write_pose(&scene.join("pose/30.txt"), &transposed).unwrap();
+    let mut scaled = pose;
+    for row in scaled.iter_mut().take(3) {
+        for v in row.iter_mut().take(3) {
+            *v *= 3.0;
+        }
+    }
+    aegis::data::scannetpr::write_pose(&scene.join("pose/45.txt"), &scaled).unwrap();
+    let set = load().unwrap();
+    assert_eq!(set.frames.len(), 3);
+    assert_eq!(set.skipped.len(), 2, "{:?}", set.skipped);
+    assert_eq!(set.skipped[0].0, "scene9000_00/30");
+    assert!(set.skipped[0].1.contains("bottom row"), "{:?}", set.skipped);
+    assert_eq!(set.skipped[1].0, "scene9000_00/45");
+    assert!(
+        set.skipped[1]
+            .1
+            .contains("rotation block is off a rotation"),
+        "{:?}",
+        set.skipped
+    );
+    // A byte-order mark before a pose and before a split list is not part of the text.
+    let mut bom = b"\xEF\xBB\xBF".to_vec();
+    bom.extend(std::fs::read(Path::new(FIXTURE).join("scans/scene9000_00/pose/30.txt")).unwrap());
+    std::fs::write(scene.join("pose/30.txt"), &bom).unwrap();
+    std::fs::copy(
+        Path::new(FIXTURE).join("scans/scene9000_00/pose/45.txt"),
+        scene.join("pose/45.txt"),
+    )
+    .unwrap();
+    let list = root.join("views/Tasks/Benchmark/scannetv2_test.txt");
+    std::fs::write(&list, b"\xEF\xBB\xBFscene9000_00\r\n").unwrap();
+    let set = load().unwrap();
+    assert_eq!(set.frames.len(), 5, "{:?}", set.skipped);
+    // A UTF-16 list is named as such.
+    std::fs::write(&list, b"\xFF\xFEs\x00").unwrap();
+    let e = load().unwrap_err().to_string();
+    assert!(
+        e.contains("scannetv2_test.txt") && e.contains("UTF-16"),
+        "{e}"
+    );
+    std::fs::write(&list, "scene9000_00\n").unwrap();
+    // Clouds named .PLY are clouds.
+    for dir in ["input_pcd", "input_pcd_0mean"] {
+        std::fs::rename(
+            scene.join(dir).join("scene9000_00_60_sub.ply"),
+            scene.join(dir).join("scene9000_00_60_sub.PLY"),
+        )
+        .unwrap();
+    }
+    let set = load().unwrap();
+    assert_eq!(set.frames.len(), 5);
+    assert!(set.frames[4].cloud.ends_with("scene9000_00_60_sub.PLY"));
+    // A pose that is a folder, and a scene that is a file, are named for what they are.
+    std::fs::remove_file(scene.join("pose/0.txt")).unwrap();
+    std::fs::create_dir(scene.join("pose/0.txt")).unwrap();
+    let e = load().unwrap_err().to_string();
+    assert!(e.contains("pose/0.txt") && e.contains("not a file"), "{e}");
+    std::fs::remove_dir(scene.join("pose/0.txt")).unwrap();
+    std::fs::copy(
+        Path::new(FIXTURE).join("scans/scene9000_00/pose/0.txt"),
+        scene.join("pose/0.txt"),
+    )
+    .unwrap();
+    std::fs::write(&list, "scene9000_00\nscene9001_00\n").unwrap();
+    std::fs::write(root.join("scans/scene9001_00"), b"").unwrap();
+    let e = load().unwrap_err().to_string();
+    assert!(
+        e.contains("scene9001_00") && e.contains("is not a folder"),
+        "{e}"
+    );
+    // The fixture lists its one scene in every split; what a split shares is said.
+    let ds = ScanNetPR::open(FIXTURE).unwrap().without_cache();
+    assert_eq!(
+        ds.shared_scenes(Split::Test),
+        vec![
+            ("scene9000_00".to_string(), Split::Train),
+            ("scene9000_00".to_string(), Split::Val)
+        ]
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+}

@@ -108,19 +108,68 @@ pub fn room_of(scene: &str) -> &str {
     scene.get(..9).unwrap_or(scene)
 }
 
-/// The frame id of `sceneXXXX_YY_<fid>_sub.ply` for `scene`, or `None` if the name differs.
+/// The frame id of `sceneXXXX_YY_<fid>_sub.ply` for `scene` (the extension in any case, as
+/// [`is_ply_name`] takes it), or `None` if the name differs.
 pub fn parse_frame_id(scene: &str, file_name: &str) -> Option<u32> {
-    file_name
+    const SUFFIX: &str = "_sub.ply";
+    let stem = file_name.len().checked_sub(SUFFIX.len())?;
+    if !file_name.get(stem..)?.eq_ignore_ascii_case(SUFFIX) {
+        return None;
+    }
+    file_name[..stem]
         .strip_prefix(scene)?
         .strip_prefix('_')?
-        .strip_suffix("_sub.ply")?
         .parse()
         .ok()
 }
 
+/// Whether a file name ends in `.ply`, in any case (`.PLY` too, as `aegis extract` reads).
+pub fn is_ply_name(name: &str) -> bool {
+    Path::new(name)
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("ply"))
+}
+
+/// Why `pose` (camera-to-world) cannot place a camera, or `None` when it is a rigid transform:
+/// finite, a rotation block with orthonormal columns and determinant 1, and a bottom row
+/// `0 0 0 1`. A transposed matrix (a column-major slip) fails on the bottom row.
+pub fn pose_problem(pose: &[[f64; 4]; 4]) -> Option<String> {
+    if pose.iter().flatten().any(|v| !v.is_finite()) {
+        return Some("pose is not finite".into());
+    }
+    if (0..4).any(|c| (pose[3][c] - if c == 3 { 1.0 } else { 0.0 }).abs() > POSE_TOLERANCE) {
+        return Some(format!(
+            "pose is not a rigid transform: its bottom row is {:?}, not [0, 0, 0, 1]",
+            pose[3]
+        ));
+    }
+    let column = |c: usize| glam::DVec3::new(pose[0][c], pose[1][c], pose[2][c]);
+    let (x, y, z) = (column(0), column(1), column(2));
+    let worst = [
+        x.dot(x) - 1.0,
+        y.dot(y) - 1.0,
+        z.dot(z) - 1.0,
+        x.dot(y),
+        y.dot(z),
+        z.dot(x),
+        x.cross(y).dot(z) - 1.0,
+    ]
+    .into_iter()
+    .fold(0f64, |m, v| m.max(v.abs()));
+    (worst > POSE_TOLERANCE).then(|| {
+        format!(
+            "pose is not a rigid transform: its rotation block is off a rotation by {worst:.3} \
+             (columns not unit length, not orthogonal, or a mirror)"
+        )
+    })
+}
+
+/// How far a pose may be from a rigid transform (text poses carry 6-8 digits).
+const POSE_TOLERANCE: f64 = 1e-3;
+
 /// Reads a 4x4 pose text file (16 numbers, whitespace separated, row-major).
 pub fn read_pose(path: &Path) -> Result<[[f64; 4]; 4]> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::data::read_text(path)?;
     let nums: Vec<f64> = text
         .split_whitespace()
         .map(|t| t.parse::<f64>())
@@ -357,15 +406,39 @@ impl ScanNetPR {
         self.root.join("scans").join(scene)
     }
 
+    /// Scenes of `split` that another split's list names too, with that split: a model trained
+    /// on the one has seen them in the other. Lists that are absent or unreadable are left out
+    /// (the commands that need them report them).
+    pub fn shared_scenes(&self, split: Split) -> Vec<(String, Split)> {
+        let Ok(names) = self.scene_names(split) else {
+            return Vec::new();
+        };
+        let mut shared = Vec::new();
+        for other in Split::ALL.into_iter().filter(|&o| o != split) {
+            let Ok(theirs) = self.scene_names(other) else {
+                continue;
+            };
+            let theirs: HashSet<&str> = theirs.iter().map(String::as_str).collect();
+            shared.extend(
+                names
+                    .iter()
+                    .filter(|n| theirs.contains(n.as_str()))
+                    .map(|n| (n.clone(), other)),
+            );
+        }
+        shared
+    }
+
     /// The scene names listed for `split`. A scene listed twice is an error: its keyframes
     /// would count twice.
     pub fn scene_names(&self, split: Split) -> Result<Vec<String>> {
         let path = self.split_file(split);
-        let text = std::fs::read_to_string(&path).map_err(|e| {
-            Error::dataset(
+        let text = crate::data::read_text(&path).map_err(|e| match e {
+            Error::Io { error, .. } => Error::dataset(
                 &path,
-                format!("cannot read the {} split list: {e}", split.name()),
-            )
+                format!("cannot read the {} split list: {error}", split.name()),
+            ),
+            other => other,
         })?;
         let mut names: Vec<String> = Vec::new();
         let mut line_of: HashMap<&str, usize> = HashMap::new();
@@ -441,7 +514,7 @@ impl ScanNetPR {
         let has_ply = std::fs::read_dir(&meaned).ok().map(|entries| {
             entries
                 .flatten()
-                .any(|e| e.file_name().to_string_lossy().ends_with(".ply"))
+                .any(|e| is_ply_name(&e.file_name().to_string_lossy()))
         });
         match has_ply {
             None => format!(
@@ -460,10 +533,12 @@ impl ScanNetPR {
     fn load_scene(&self, scene: &str, skipped: &mut Vec<(String, String)>) -> Result<Vec<Frame>> {
         let dir = self.scene_dir(scene);
         if !dir.is_dir() {
-            return Err(Error::dataset(
-                &dir,
-                "scene folder listed in the split file is missing",
-            ));
+            let why = if dir.exists() {
+                "scene listed in the split file is not a folder"
+            } else {
+                "scene folder listed in the split file is missing"
+            };
+            return Err(Error::dataset(&dir, why));
         }
         let listing = self.list_scene(scene, &dir, skipped)?;
         let cache_path = dir.join(CENTROID_CACHE);
@@ -531,7 +606,7 @@ impl ScanNetPR {
             let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
                 continue;
             };
-            if !name.ends_with(".ply") {
+            if !is_ply_name(name) {
                 continue;
             }
             let frame = parse_frame_id(scene, name).ok_or_else(|| {
@@ -555,12 +630,17 @@ impl ScanNetPR {
                 .map_or(0, |d| d.as_nanos() as u64);
             let pose_path = dir.join("pose").join(format!("{frame}.txt"));
             if !pose_path.is_file() {
-                return Err(Error::dataset(&pose_path, "missing pose"));
+                let why = if pose_path.exists() {
+                    "the pose is not a file"
+                } else {
+                    "missing pose"
+                };
+                return Err(Error::dataset(&pose_path, why));
             }
             let pose = read_pose(&pose_path)?;
             // ScanNet marks frames without tracking by -inf poses: unusable, not fatal.
-            if pose.iter().flatten().any(|v| !v.is_finite()) {
-                skipped.push((format!("{scene}/{frame}"), "pose is not finite".into()));
+            if let Some(why) = pose_problem(&pose) {
+                skipped.push((format!("{scene}/{frame}"), why));
                 continue;
             }
             out.push(Listing {
@@ -573,6 +653,18 @@ impl ScanNetPR {
             });
         }
         out.sort_by_key(|l| l.frame);
+        // `..._105_sub.ply` and `..._0105_sub.ply` are one frame id: its keyframe would count
+        // twice, and an ids file could name only one of them.
+        if let Some(w) = out.windows(2).find(|w| w[0].frame == w[1].frame) {
+            return Err(Error::dataset(
+                &w[1].cloud,
+                format!(
+                    "frame {} again: {} is the same frame id",
+                    w[0].frame,
+                    w[0].cloud.display()
+                ),
+            ));
+        }
         Ok(out)
     }
 }

@@ -172,6 +172,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     for (scene, why) in &set.skipped {
         eprintln!("skipped {scene}: {why}");
     }
+    crate::note_shared_scenes(&args.data, args.split);
     let keyframes = set.keyframes();
     // Before any descriptor is read or computed: without queries there is no recall.
     if build_database(&keyframes).queries.is_empty() {

@@ -69,6 +69,34 @@ fn default_sigpipe() {
 #[cfg(not(unix))]
 fn default_sigpipe() {}
 
+/// Says on stderr which scenes of `split` of the data set at `data` other split lists name
+/// too (a model trained on one split has seen them); nothing when the set cannot be opened,
+/// which the command itself then reports.
+pub fn note_shared_scenes(data: &std::path::Path, split: aegis::data::Split) {
+    let Ok(set) = aegis::data::ScanNetPR::open(data) else {
+        return;
+    };
+    let shared = set.shared_scenes(split);
+    for (scene, other) in shared.iter().take(SHARED_LISTED) {
+        eprintln!(
+            "note: scene {scene} of the {} split is also listed in the {} split ({})",
+            split.name(),
+            other.name(),
+            set.split_file(*other).display()
+        );
+    }
+    if shared.len() > SHARED_LISTED {
+        eprintln!(
+            "note: and {} more scenes of the {} split are listed in another split too",
+            shared.len() - SHARED_LISTED,
+            split.name()
+        );
+    }
+}
+
+/// Shared scenes [`note_shared_scenes`] names one by one before it counts.
+const SHARED_LISTED: usize = 5;
+
 fn main() -> std::process::ExitCode {
     default_sigpipe();
     let cli = Cli::parse();

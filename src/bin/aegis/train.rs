@@ -119,6 +119,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         }
     }
     other_stage_flags(args)?;
+    if matches!(args.stage, 1 | 2) {
+        crate::note_shared_scenes(&args.data, aegis::data::Split::Train);
+    }
     match args.stage {
         1 => stage1_entry(args),
         2 => stage2_entry(args),
