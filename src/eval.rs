@@ -13,6 +13,7 @@
 use crate::data::Cloud;
 use crate::{Error, Result};
 use glam::DVec3;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Database spacing and correctness radius of the protocol, metres.
@@ -442,7 +443,7 @@ impl DescriptorFile {
     }
 
     /// The rows as they fit together, or an error that names the file at fault: ids and rows
-    /// that do not pair up, dimension 0, and a non-finite value (with the first such row's id).
+    /// that do not pair up, dimension 0, and an id given twice (whichever split it is of).
     fn check(&self) -> Result<()> {
         let (npy, ids) = (&self.npy, self.ids_path.display());
         if self.dim == 0 {
@@ -466,15 +467,17 @@ impl DescriptorFile {
                 ),
             ));
         }
-        if let Some(row) = first_non_finite(&self.values, self.dim) {
-            return Err(Error::dataset(
-                npy,
-                format!(
-                    "row {row} (cloud {} in {ids}) holds NaN or infinite values: no recall can \
-                     be computed from it; check the method that wrote it",
-                    self.ids[row]
-                ),
-            ));
+        let mut row_of: HashMap<&str, usize> = HashMap::with_capacity(self.rows);
+        for (row, id) in self.ids.iter().enumerate() {
+            if let Some(first) = row_of.insert(id, row) {
+                return Err(Error::dataset(
+                    &self.ids_path,
+                    format!(
+                        "id {id} appears twice (rows {first} and {row}); each cloud needs one \
+                         row"
+                    ),
+                ));
+            }
         }
         Ok(())
     }
@@ -509,18 +512,20 @@ pub fn align_descriptors(
     for (row, id) in file.ids.iter().enumerate() {
         match set.index_of(id) {
             Some(i) => {
-                if let Some(first) = row_of[i] {
+                let values = &file.values[row * dim..(row + 1) * dim];
+                // Only the rows evaluated: another split's rows are left out whatever they hold.
+                if values.iter().any(|v| !v.is_finite()) {
                     return Err(Error::dataset(
-                        ids_file,
+                        &file.npy,
                         format!(
-                            "id {id} appears twice (rows {first} and {row}); each cloud needs \
-                             one row"
+                            "row {row} (cloud {id} in {}) holds NaN or infinite values: no \
+                             recall can be computed from it; check the method that wrote it",
+                            ids_file.display()
                         ),
                     ));
                 }
                 row_of[i] = Some(row);
-                out[i * dim..(i + 1) * dim]
-                    .copy_from_slice(&file.values[row * dim..(row + 1) * dim]);
+                out[i * dim..(i + 1) * dim].copy_from_slice(values);
             }
             None if is_cloud(id) => ignored += 1,
             None => unknown.push((row, id.as_str())),
@@ -531,7 +536,8 @@ pub fn align_descriptors(
             ids_file,
             format!(
                 "{} ids are clouds of no split of the data set (first: {first}, row {row}): \
-                 misspelt, or descriptors of other clouds",
+                 misspelt, or descriptors of other clouds (an id is sceneXXXX_YY/<frame id>, \
+                 as aegis extract writes them)",
                 unknown.len()
             ),
         ));

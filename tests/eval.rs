@@ -507,4 +507,15 @@ fn rows_of_other_clouds_of_the_data_set_are_left_out() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("a/5"), "{e}");
+    // Rows left out are left out whatever they hold (a NaN there failed the evaluation of
+    // the other rows), but an id twice is an error of the file whichever split it is of (it
+    // was accepted for another split's rows).
+    let mut file = rows(&["t/0", "a/0", "a/5", "b/1"]);
+    file.values[0] = f32::NAN;
+    let got = align_descriptors(&set, &file, elsewhere).unwrap();
+    assert_eq!(got.ignored, 1);
+    let e = align_descriptors(&set, &rows(&["t/0", "a/0", "a/5", "t/0", "b/1"]), elsewhere)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("t/0 appears twice (rows 0 and 3)"), "{e}");
 }
