@@ -21,16 +21,31 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>, seen: &mut HashSet<PathBuf>) -> Resu
     entries.sort();
     // In a ScanNetPR scan, input_pcd/ holds the same clouds un-meaned: the network reads
     // input_pcd_0mean/ only.
-    let has_zero_mean = entries
-        .iter()
-        .any(|p| p.file_name().is_some_and(|n| n == "input_pcd_0mean"));
+    let named = |name: &str| {
+        entries
+            .iter()
+            .any(|p| p.file_name().is_some_and(|n| n == name))
+    };
+    let has_zero_mean = named("input_pcd_0mean");
+    // A scan without its network inputs: its un-meaned clouds would be described under the
+    // scan's ids, as if they were the inputs.
+    if !has_zero_mean && named("input_pcd") && named("pose") {
+        return Err(Error::dataset(
+            dir,
+            "a ScanNetPR scan folder with input_pcd/ but no input_pcd_0mean/, the clouds the \
+             network reads; give input_pcd/ itself to describe the un-meaned clouds",
+        ));
+    }
     for p in entries {
         if p.is_dir() {
             if has_zero_mean && p.file_name().is_some_and(|n| n == "input_pcd") {
                 continue;
             }
             walk(&p, out, seen)?;
-        } else if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("ply")) {
+        } else if p
+            .file_name()
+            .is_some_and(|n| crate::data::scannetpr::is_ply_name(&n.to_string_lossy()))
+        {
             out.push(p);
         }
     }
@@ -146,6 +161,25 @@ mod tests {
         std::os::unix::fs::symlink(&sub, root.join("again")).unwrap();
         let files = expand(std::slice::from_ref(&root)).unwrap();
         assert_eq!(files, vec![root.join("again").join("a.ply")], "{files:?}");
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// A scan folder without input_pcd_0mean/ gave its un-meaned clouds under the scan's ids;
+    /// now it is an error naming the folder, and its input_pcd/ given itself is read.
+    #[test]
+    fn a_scan_without_its_network_inputs_is_named() {
+        let root = crate::scratch_dir("no-zero-mean");
+        let scan = root.join("scans").join("scene0002_00");
+        for dir in ["input_pcd", "pose"] {
+            std::fs::create_dir_all(scan.join(dir)).unwrap();
+        }
+        std::fs::write(scan.join("input_pcd/scene0002_00_0_sub.ply"), b"ply\n").unwrap();
+        let e = expand(std::slice::from_ref(&root)).unwrap_err().to_string();
+        assert!(
+            e.contains("scene0002_00") && e.contains("no input_pcd_0mean/"),
+            "{e}"
+        );
+        assert_eq!(expand(&[scan.join("input_pcd")]).unwrap().len(), 1);
         std::fs::remove_dir_all(&root).unwrap();
     }
 }
