@@ -51,14 +51,33 @@ impl Staged {
         &self.tmp
     }
 
-    /// Renames the staged file over its final name, then removes the temporary files that
+    /// Renames the staged file over its final name and syncs the folder (so that the rename,
+    /// not only the data, survives a power loss), then removes the temporary files that
     /// killed writers of the same name left.
     pub fn commit(mut self) -> Result<()> {
         std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
         self.committed = true;
+        sync_folder(&self.path);
         remove_stale(&self.path);
         Ok(())
     }
+}
+
+/// Syncs the folder that holds `path`, where the platform opens folders as files (Unix);
+/// best effort: the rename is done either way.
+fn sync_folder(path: &Path) {
+    #[cfg(unix)]
+    {
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = path;
 }
 
 impl Drop for Staged {
@@ -187,6 +206,41 @@ fn remove_stale(path: &Path) {
             continue;
         };
         if pid != std::process::id() && !proc.join(pid.to_string()).exists() {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// Whether process `pid` has ended: `None` where `/proc` does not list processes (not Linux).
+pub fn process_gone(pid: u32) -> Option<bool> {
+    let proc = Path::new("/proc");
+    proc.join("self")
+        .exists()
+        .then(|| !proc.join(pid.to_string()).exists())
+}
+
+/// Removes from folder `dir` the temporary files ([`Staged`]'s `.name.PID-N.tmp` and `.old`) of
+/// any target whose writer has ended: what a writer killed before its rename left, which
+/// [`stage`] sweeps only for the target it writes. Best effort, Linux only, as there.
+pub fn remove_stale_in(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let file = entry.file_name();
+        let file = file.to_string_lossy();
+        let Some(name) = file
+            .strip_prefix('.')
+            .and_then(|f| f.strip_suffix(".tmp").or_else(|| f.strip_suffix(".old")))
+            .and_then(|f| f.rsplit_once('.'))
+            .map(|(name, _)| name)
+        else {
+            continue;
+        };
+        let Some(pid) = stale_pid(&file, name) else {
+            continue;
+        };
+        if pid != std::process::id() && process_gone(pid) == Some(true) {
             let _ = std::fs::remove_file(entry.path());
         }
     }

@@ -59,6 +59,70 @@ pub struct RunDir {
     root: PathBuf,
     /// The folders this run created, the run folder first, then the parents it needed.
     created: Vec<PathBuf>,
+    /// The lock file [`RunDir::start`] holds while the run writes (removed on drop).
+    lock: Option<PathBuf>,
+}
+
+/// File name of the lock a training run holds in its folder: `process id` as text.
+pub const LOCK_FILE: &str = ".aegis-run.lock";
+
+/// A short fingerprint of a list of names (their count and an FNV-1a hash): what a checkpoint
+/// keeps of the clouds it trains on, so that a resume on other data is refused.
+pub(crate) fn fingerprint<'a>(names: impl IntoIterator<Item = &'a str>) -> String {
+    let (mut hash, mut count) = (0xcbf2_9ce4_8422_2325u64, 0usize);
+    for name in names {
+        for b in name.bytes().chain([0]) {
+            hash = (hash ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        count += 1;
+    }
+    format!("{count} clouds #{hash:016x}")
+}
+
+/// Takes the run folder's lock for this process: an error naming the process that holds it
+/// while that process runs; a lock its process left when killed is taken over. The lock is
+/// written whole beside its name and hard-linked into place, so no reader sees it half written.
+fn take_lock(root: &Path) -> Result<PathBuf> {
+    let path = root.join(LOCK_FILE);
+    let me = std::process::id();
+    let tmp = root.join(format!("{LOCK_FILE}.{me}"));
+    std::fs::write(&tmp, me.to_string()).map_err(|e| Error::io(&tmp, e))?;
+    let taken = (|| {
+        for _ in 0..3 {
+            match std::fs::hard_link(&tmp, &path) {
+                Ok(()) => return Ok(()),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let holder = std::fs::read_to_string(&path)
+                        .ok()
+                        .and_then(|t| t.trim().parse::<u32>().ok());
+                    match holder {
+                        // This process already holds it (a second RunDir of one run).
+                        Some(pid) if pid == me => return Ok(()),
+                        Some(pid) if crate::data::atomic::process_gone(pid) != Some(true) => {
+                            return Err(Error::Invalid(format!(
+                                "{} is in use by another aegis run (process {pid}): wait for \
+                                 it to end or choose another --out (if no such run is alive, \
+                                 remove {})",
+                                root.display(),
+                                path.display()
+                            )))
+                        }
+                        _ => {
+                            let _ = std::fs::remove_file(&path);
+                        }
+                    }
+                }
+                Err(e) => return Err(Error::io(&path, e)),
+            }
+        }
+        Err(Error::Invalid(format!(
+            "{}: cannot take the run's lock {}",
+            root.display(),
+            path.display()
+        )))
+    })();
+    let _ = std::fs::remove_file(&tmp);
+    taken.map(|()| path)
 }
 
 impl RunDir {
@@ -77,14 +141,37 @@ impl RunDir {
             .map(Path::to_path_buf)
             .collect();
         std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
-        Ok(RunDir { root, created })
+        Ok(RunDir {
+            root,
+            created,
+            lock: None,
+        })
     }
 
-    /// [`RunDir::create`] for a run that starts afresh unless `resume`: a fresh run into a
-    /// folder that already holds a model or a checkpoint is refused, so an earlier run is
-    /// never replaced (nor its log emptied) by accident.
+    /// [`RunDir::create`] for a run that starts afresh unless `resume`, holding the folder's
+    /// lock ([`LOCK_FILE`]) until it drops, so two runs never write one folder. A fresh run
+    /// into a folder that already holds a model or a checkpoint is refused, and so is a resume
+    /// of a folder that holds a model or a log but no checkpoint: an earlier run is never
+    /// replaced (nor its log emptied) by accident. Temporary files that killed writers left
+    /// in the folder are removed.
     pub fn start(root: impl AsRef<Path>, resume: bool) -> Result<RunDir> {
-        let run = RunDir::create(root)?;
+        let mut run = RunDir::create(root)?;
+        run.lock = Some(take_lock(&run.root)?);
+        crate::data::atomic::remove_stale_in(&run.root);
+        let logged = std::fs::metadata(run.log_path()).is_ok_and(|m| m.len() > 0);
+        if resume && !run.checkpoint_path().exists() && (run.model_path().exists() || logged) {
+            let held = if run.model_path().exists() {
+                MODEL_FILE
+            } else {
+                LOG_FILE
+            };
+            return Err(Error::Invalid(format!(
+                "--resume: {} holds a {held} but no {CHECKPOINT_FILE} to continue from, so the \
+                 run would start again and replace it: move that folder's files away or \
+                 choose another --out",
+                run.root.display()
+            )));
+        }
         if !resume {
             for held in [run.model_path(), run.checkpoint_path()] {
                 if held.exists() {
@@ -153,8 +240,9 @@ impl RunDir {
     }
 
     /// Rewrites `log.jsonl` (atomically) with only the lines `keep` accepts: a resumed run
-    /// drops the lines of epochs its checkpoint does not cover. Kept lines are copied as
-    /// written (re-serialising could change a float's last digit).
+    /// drops the lines of epochs its checkpoint does not cover, and an unfinished last line
+    /// (a kill during its append). Kept lines are copied as written (re-serialising could
+    /// change a float's last digit).
     pub fn retain_log(&self, keep: impl Fn(&serde_json::Value) -> bool) -> Result<()> {
         let path = self.log_path();
         let text = match std::fs::read_to_string(&path) {
@@ -163,9 +251,19 @@ impl RunDir {
             Err(e) => return Err(Error::io(&path, e)),
         };
         let mut out = String::new();
-        for line in text.lines().filter(|l| !l.trim().is_empty()) {
-            let v: serde_json::Value = serde_json::from_str(line)
-                .map_err(|e| Error::checkpoint(&path, format!("a log line is not JSON: {e}")))?;
+        let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+        for (i, line) in lines.iter().enumerate() {
+            let v: serde_json::Value = match serde_json::from_str(line) {
+                Ok(v) => v,
+                // What a kill in the middle of an append leaves: the last line, unfinished.
+                Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => continue,
+                Err(e) => {
+                    return Err(Error::checkpoint(
+                        &path,
+                        format!("a log line is not JSON: {e}"),
+                    ))
+                }
+            };
             if keep(&v) {
                 out.push_str(line);
                 out.push('\n');
@@ -182,6 +280,9 @@ impl RunDir {
 
 impl Drop for RunDir {
     fn drop(&mut self) {
+        if let Some(lock) = &self.lock {
+            let _ = std::fs::remove_file(lock);
+        }
         // remove_dir refuses a folder that holds anything: nothing written is ever lost.
         for folder in &self.created {
             if std::fs::remove_dir(folder).is_err() {
@@ -192,7 +293,9 @@ impl Drop for RunDir {
 }
 
 /// Prefix of the optimiser-state tensors inside a checkpoint file.
-const OPTIMIZER_PREFIX: &str = "optimizer.";
+pub(crate) const OPTIMIZER_PREFIX: &str = "optimizer.";
+/// Prefix of the metadata only a checkpoint file holds (position, random state, settings).
+pub(crate) const CHECKPOINT_META_PREFIX: &str = "aegis.checkpoint.";
 const META_EPOCH: &str = "aegis.checkpoint.epoch";
 const META_STEP: &str = "aegis.checkpoint.step";
 const META_RNG: &str = "aegis.checkpoint.rng";
@@ -322,6 +425,97 @@ mod tests {
         // A file is no run folder.
         let e = RunDir::start(out.join(LOG_FILE), false).err().unwrap();
         assert!(e.to_string().contains("is a file, not a run folder"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A dead process's id: a child that has been waited for.
+    fn dead_pid() -> u32 {
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let pid = child.id();
+        child.wait().unwrap();
+        pid
+    }
+
+    /// Two runs into one folder both went on and interleaved their log lines; the second is
+    /// refused now while the first lives, and a lock its killed holder left is taken over.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn one_run_at_a_time_holds_a_folder() {
+        let dir = scratch("lock");
+        let lock = dir.join(LOCK_FILE);
+        // Process 1 (init) is alive for as long as the machine is.
+        std::fs::write(&lock, "1").unwrap();
+        let e = RunDir::start(&dir, false).err().unwrap().to_string();
+        assert!(
+            e.contains("in use by another aegis run (process 1)") && e.contains(LOCK_FILE),
+            "{e}"
+        );
+        std::fs::write(&lock, dead_pid().to_string()).unwrap();
+        let run = RunDir::start(&dir, false).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&lock).unwrap(),
+            std::process::id().to_string()
+        );
+        drop(run);
+        assert!(!lock.exists(), "the lock outlived its run");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// `--resume` of a folder whose checkpoint is gone started afresh over its model and log.
+    #[test]
+    fn a_resume_without_a_checkpoint_keeps_what_the_folder_holds() {
+        let dir = scratch("resume-without");
+        RunDir::start(&dir, false)
+            .unwrap()
+            .append_log(&serde_json::json!({"epoch": 1}))
+            .unwrap();
+        let e = RunDir::start(&dir, true).err().unwrap().to_string();
+        assert!(
+            e.contains("holds a log.jsonl but no checkpoint.safetensors"),
+            "{e}"
+        );
+        std::fs::write(dir.join(MODEL_FILE), b"").unwrap();
+        let e = RunDir::start(&dir, true).err().unwrap().to_string();
+        assert!(e.contains("holds a model.safetensors"), "{e}");
+        // An empty folder resumes as a fresh run, as job scripts that always pass --resume do.
+        let empty = dir.join("empty");
+        drop(RunDir::start(&empty, true).unwrap());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A kill in the middle of a log append leaves an unfinished last line: a resume drops it
+    /// (it refused to go on); a bad line elsewhere is still an error.
+    #[test]
+    fn an_unfinished_last_log_line_is_dropped() {
+        let dir = scratch("log-tail");
+        let run = RunDir::create(&dir).unwrap();
+        std::fs::write(run.log_path(), "{\"epoch\": 1}\n{\"epoch\": 2, \"lo").unwrap();
+        run.retain_log(|_| true).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(run.log_path()).unwrap(),
+            "{\"epoch\": 1}\n"
+        );
+        std::fs::write(run.log_path(), "{\"epoch\": 1\n{\"epoch\": 2}\n").unwrap();
+        let e = run.retain_log(|_| true).unwrap_err().to_string();
+        assert!(e.contains("a log line is not JSON"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Temporary files of killed writers went only when their own target was written again.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_run_sweeps_the_temporary_files_killed_writers_left() {
+        let dir = scratch("stale");
+        let pid = dead_pid();
+        let stale = dir.join(format!(".checkpoint.safetensors.{pid}-0.tmp"));
+        let mine = dir.join(format!(".model.safetensors.{}-0.tmp", std::process::id()));
+        let other = dir.join("notes.tmp");
+        for f in [&stale, &mine, &other] {
+            std::fs::write(f, b"x").unwrap();
+        }
+        drop(RunDir::start(&dir, false).unwrap());
+        assert!(!stale.exists());
+        assert!(mine.exists() && other.exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
