@@ -710,3 +710,50 @@ fn a_loaded_kpfcnn_and_a_fresh_head_make_the_whole_model() {
     let err = w.extend(head_only).unwrap_err().to_string();
     assert!(err.contains("TE_2.self_attn.in_proj_weight"), "{err}");
 }
+
+/// A checkpoint with zeroed data resumed silently with other weights, and one with a swapped
+/// shape in its header failed as weights lacking the decoder; aegis's files carry a checksum
+/// that names either as a damaged file. Files without one (other tools') still load.
+#[test]
+fn damaged_files_are_named_as_damaged() {
+    let dir = scratch("damaged");
+    let path = dir.join("w.safetensors");
+    let w = init_model(&tiny(), 5);
+    w.save(&path).unwrap();
+    let good = std::fs::read(&path).unwrap();
+    let damaged = |bytes: &[u8]| {
+        std::fs::write(&path, bytes).unwrap();
+        Weights::load(&path).unwrap_err().to_string()
+    };
+    // Four bytes near the end of the data zeroed.
+    let mut zeroed = good.clone();
+    let n = zeroed.len();
+    zeroed[n - 64..n - 60].copy_from_slice(&[0, 0, 0, 0]);
+    let e = damaged(&zeroed);
+    assert!(
+        e.contains("w.safetensors") && e.contains("the file is damaged"),
+        "{e}"
+    );
+    // A shape in the header swapped for one of the same length and size.
+    let header_len = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+    let header = String::from_utf8(good[8..8 + header_len].to_vec()).unwrap();
+    let swapped = header.replacen("[64,192]", "[192,64]", 1);
+    assert_ne!(swapped, header, "the tiny model has a [64, 192] tensor");
+    let mut bytes = good[..8].to_vec();
+    bytes.extend_from_slice(swapped.as_bytes());
+    bytes.extend_from_slice(&good[8 + header_len..]);
+    let e = damaged(&bytes);
+    assert!(e.contains("the file is damaged"), "{e}");
+    // Without the checksum (as another tool writes) the same tensors load.
+    let unsummed = header.replacen("\"aegis.checksum\"", "\"aegis.checksux\"", 1);
+    let mut bytes = good[..8].to_vec();
+    bytes.extend_from_slice(unsummed.as_bytes());
+    bytes.extend_from_slice(&good[8 + header_len..]);
+    std::fs::write(&path, &bytes).unwrap();
+    let back = Weights::load(&path).unwrap();
+    assert_eq!(
+        back.get("encoder_blocks.0.KPConv.weights"),
+        w.get("encoder_blocks.0.KPConv.weights")
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

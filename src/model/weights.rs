@@ -27,6 +27,8 @@ const META_PRESET: &str = "aegis.preset";
 const META_ATTENTION: &str = "aegis.attention";
 const META_SEED: &str = "aegis.seed";
 const META_LIMITS: &str = "aegis.limits";
+/// Metadata key of the checksum [`Weights::save`] writes and [`Weights::load`] checks.
+const META_CHECKSUM: &str = "aegis.checksum";
 /// Tensors a mismatch report names per kind (missing, extra, wrong shape) before it counts.
 const LISTED: usize = 12;
 
@@ -184,7 +186,12 @@ impl Weights {
                 .iter()
                 .map(|(n, &v)| (n.clone(), RawView::i64_scalar(v))),
         );
-        let bytes = safetensors::serialize(views, Some(self.meta.to_map()))
+        let mut meta = self.meta.to_map();
+        let tensors = views
+            .iter()
+            .map(|(n, v)| (n.as_str(), v.dtype, &v.shape[..], &v.bytes[..]));
+        meta.insert(META_CHECKSUM.into(), checksum(tensors));
+        let bytes = safetensors::serialize(views, Some(meta))
             .map_err(|e| e.to_string())
             .and_then(|b| sorted_header(&b))
             .map_err(|e| Error::checkpoint(path, format!("cannot serialise the weights: {e}")))?;
@@ -200,15 +207,35 @@ impl Weights {
         let (_, header) = SafeTensors::read_metadata(&bytes)
             .map_err(|e| Error::checkpoint(path, format!("unreadable header: {e}")))?;
         let mut w = Weights::new();
-        w.meta = Meta::from_map(path, header.metadata().as_ref())?;
+        let mut map = header.metadata().clone();
+        let written_sum = map.as_mut().and_then(|m| m.remove(META_CHECKSUM));
+        w.meta = Meta::from_map(path, map.as_ref())?;
         // Offset order is the writer's order; a stable order keeps loads reproducible.
         let mut names: Vec<String> = header.offset_keys();
         names.retain(|n| n != "__metadata__");
+        let mut views = Vec::with_capacity(names.len());
         for name in names {
             let view = st
                 .tensor(&name)
                 .map_err(|e| Error::checkpoint(path, format!("tensor {name}: {e}")))?;
-            w.add_view(path, &name, &view)?;
+            views.push((name, view));
+        }
+        // Files written by other tools carry no checksum; aegis's own are checked.
+        if let Some(written) = written_sum {
+            let tensors = views
+                .iter()
+                .map(|(n, v)| (n.as_str(), v.dtype(), v.shape(), v.data()));
+            if checksum(tensors) != written {
+                return Err(Error::checkpoint(
+                    path,
+                    "its tensors do not match the checksum they were written with: the file \
+                     is damaged (a bad copy or disk); use another copy, or for a run's \
+                     checkpoint, a copy of the run",
+                ));
+            }
+        }
+        for (name, view) in &views {
+            w.add_view(path, name, view)?;
         }
         Ok(w)
     }
@@ -450,6 +477,26 @@ impl Meta {
         }
         Ok(meta)
     }
+}
+
+/// FNV-1a over every tensor's name, type, shape and bytes, in name order: what
+/// [`META_CHECKSUM`] holds, so that damage to the data or to a tensor's header entry is told
+/// as such, not as weights that train or describe wrongly.
+fn checksum<'a>(tensors: impl Iterator<Item = (&'a str, Dtype, &'a [usize], &'a [u8])>) -> String {
+    let mut tensors: Vec<_> = tensors.collect();
+    tensors.sort_by_key(|t| t.0);
+    let mut hash = 0xcbf2_9ce4_8422_2325u64;
+    let mut mix = |bytes: &[u8]| {
+        for &b in bytes {
+            hash = (hash ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for (name, dtype, shape, bytes) in tensors {
+        mix(name.as_bytes());
+        mix(format!("{dtype:?}{shape:?}").as_bytes());
+        mix(bytes);
+    }
+    format!("fnv1a64:{hash:016x}")
 }
 
 /// Parses `a,b,c,d,e` (one neighbour limit per level).
