@@ -382,4 +382,24 @@ fn augmentation_changes_the_run_and_is_checked_on_resume() {
     let err = run(&gpu, &resume).unwrap_err().to_string();
     // Said as on and off, not as the settings' Debug text.
     assert!(err.contains("augment off (asked: on)"), "{err}");
+    // The learning rate, the point cap and the training clouds are the run's too: a resume
+    // with others went on silently (and on a smaller train split panicked).
+    resume.augment = Augmentation::NONE;
+    resume.lr = 0.5;
+    resume.max_points = Some(200);
+    let err = run(&gpu, &resume).unwrap_err().to_string();
+    assert!(
+        err.contains("lr 0.01 (asked: 0.5)") && err.contains("(asked: a cap of 200 points)"),
+        "{err}"
+    );
+    let fewer = synth(&dir.0.join("fewer"), 2, 2, 9);
+    let mut other_data = quick_config(&fewer, &dir.0, "plain");
+    other_data.augment = Augmentation::NONE;
+    other_data.epochs = 2;
+    other_data.resume = true;
+    let err = run(&gpu, &other_data).unwrap_err().to_string();
+    assert!(
+        err.contains("training clouds ") && err.contains("clouds #") && !err.contains("lr "),
+        "{err}"
+    );
 }

@@ -235,6 +235,33 @@ fn stage2_writes_its_run_describes_and_resumes() {
     );
     o.seed = 5;
     o.attention = true;
+    // Nor at another learning rate, point cap or number of tuples, on another encoder or on
+    // other data, each of which went on silently (with another --init's encoder swapped in
+    // under a head half trained on the first one's taps).
+    let mut changed = short(&resumed, 3);
+    changed.resume = true;
+    changed.lr = 1e-2;
+    changed.max_points = Some(200);
+    changed.max_tuples = Some(2);
+    let other_init = dir.join("other-init.safetensors");
+    init_model(&cfg, 4).save(&other_init).unwrap();
+    changed.init = other_init;
+    let e = run(&gpu, &changed).unwrap_err().to_string();
+    for want in [
+        "--lr 0.003 (asked: 0.01)",
+        "--max-points 256 (asked: 200)",
+        "--max-tuples 3 (asked: 2)",
+        "the --init file's encoder #",
+    ] {
+        assert!(e.contains(want), "{want}: {e}");
+    }
+    let fewer = dir.join("fewer");
+    synth(&fewer, 6, 1, 3, 8);
+    let mut elsewhere = short(&resumed, 3);
+    elsewhere.resume = true;
+    elsewhere.data = fewer;
+    let e = run(&gpu, &elsewhere).unwrap_err().to_string();
+    assert!(e.contains("training clouds "), "{e}");
     let ck_path = resumed.join("checkpoint.safetensors");
     let mut ck = aegis::train::Checkpoint::load(&ck_path).unwrap();
     ck.extra.retain(|k, _| !k.starts_with("stage2."));

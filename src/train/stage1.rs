@@ -213,8 +213,24 @@ fn epoch_rng(seed: u64, epoch: u64) -> [u64; 4] {
     Rng::new(seed).fork(epoch).state()
 }
 
+/// What else a checkpoint records of its run and a resume must match: the learning rate,
+/// the point cap and the training clouds (a fingerprint of their ids). Checkpoints from
+/// before these were kept are not checked for them.
+type RunKey = [(&'static str, String); 3];
+
+fn run_key(cfg: &Stage1Config, max_points: Option<usize>, train: &Dataset) -> RunKey {
+    [
+        ("lr", cfg.lr.to_string()),
+        ("max_points", cap_text(max_points)),
+        (
+            "data",
+            super::fingerprint(train.ids.iter().map(String::as_str)),
+        ),
+    ]
+}
+
 /// Checks that a checkpoint belongs to this configuration.
-fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<()> {
+fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config, key: &RunKey) -> Result<()> {
     if ck.extra.keys().any(|k| k.starts_with("stage2.")) {
         return Err(Error::checkpoint(
             path,
@@ -257,6 +273,12 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config) -> Result<(
             problems.push(format!("limits {m:?} (asked: {l:?})"));
         }
     }
+    for (k, want) in key {
+        if let Some(had) = ck.extra.get(*k).filter(|had| *had != want) {
+            let name = if *k == "data" { "training clouds" } else { k };
+            problems.push(format!("{name} {had} (asked: {want})"));
+        }
+    }
     super::same_run(path, &problems)
 }
 
@@ -265,7 +287,11 @@ fn initial_weights(model: &ModelConfig, cfg: &Stage1Config) -> Result<Weights> {
     let keys = kpfcnn_keys(model);
     let mut w = match &cfg.init {
         Some(path) => {
-            let w = Weights::load_subset(path, &keys)?;
+            let mut w = Weights::load_subset(path, &keys)?;
+            // A checkpoint given as --init: its position and settings are not the model's.
+            w.meta
+                .extra
+                .retain(|k, _| !k.starts_with(super::CHECKPOINT_META_PREFIX));
             if let Some(p) = w.meta.preset.filter(|&p| p != cfg.preset) {
                 return Err(Error::checkpoint(
                     path,
@@ -285,11 +311,14 @@ fn initial_weights(model: &ModelConfig, cfg: &Stage1Config) -> Result<Weights> {
     Ok(w)
 }
 
-fn start(run: &RunDir, model: &ModelConfig, cfg: &Stage1Config) -> Result<Start> {
+fn start(run: &RunDir, model: &ModelConfig, cfg: &Stage1Config, key: &RunKey) -> Result<Start> {
     let path = run.checkpoint_path();
     if cfg.resume && path.exists() {
         let ck = Checkpoint::load(&path)?;
-        check_resumable(&path, &ck, cfg)?;
+        check_resumable(&path, &ck, cfg, key)?;
+        // A damaged tensor header is named here, with the file, not later as weights the
+        // model cannot use.
+        ck.model.check(&path, &kpfcnn_keys(model), false)?;
         let sums = EpochSums::from_extra(&path, &ck.extra)?;
         // Epoch lines past the checkpoint were written by the killed run; they come again.
         let done = ck.epoch;
@@ -503,7 +532,8 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         ));
     }
     let val = Dataset::open(&cfg.data, Split::Val)?;
-    let mut st = start(&run_dir, &model_cfg, cfg)?;
+    let key = run_key(cfg, max_points, &train);
+    let mut st = start(&run_dir, &model_cfg, cfg, &key)?;
     let limits = resolve_limits(
         gpu,
         &cfg.data,
@@ -536,6 +566,18 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         let mut g = Rng::from_state(epoch_state);
         let order = shuffled(train.len(), &mut g);
         let groups = batches(&order, cfg.batch);
+        if sums.batches_done > groups.len() {
+            return Err(Error::checkpoint(
+                run_dir.checkpoint_path(),
+                format!(
+                    "records {} batches of epoch {} done, but the epoch has {}: written for \
+                     other data",
+                    sums.batches_done,
+                    epoch + 1,
+                    groups.len()
+                ),
+            ));
+        }
         let lr = learning_rate(cfg.lr, epoch);
         let files = groups[sums.batches_done..]
             .iter()
@@ -572,7 +614,15 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
             if checkpoint_due(step, cfg.checkpoint_every) && sums.batches_done < groups.len() {
                 let mut s = sums;
                 s.seconds += started.elapsed().as_secs_f64();
-                let ck = checkpoint(&trainer, &counters, cfg, epoch, step, epoch_state, s)?;
+                let ck = checkpoint(
+                    &trainer,
+                    &counters,
+                    cfg,
+                    &key,
+                    (epoch, step),
+                    epoch_state,
+                    s,
+                )?;
                 ck.save(&run_dir.checkpoint_path())?;
             }
             if killed {
@@ -620,7 +670,15 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
         run_dir.append_log(&line)?;
         epoch_state = epoch_rng(cfg.seed, epoch + 1);
         sums = EpochSums::default();
-        let ck = checkpoint(&trainer, &counters, cfg, epoch + 1, step, epoch_state, sums)?;
+        let ck = checkpoint(
+            &trainer,
+            &counters,
+            cfg,
+            &key,
+            (epoch + 1, step),
+            epoch_state,
+            sums,
+        )?;
         run_dir.save_model(&ck.model)?;
         ck.save(&run_dir.checkpoint_path())?;
         records.push(record);
@@ -658,8 +716,8 @@ fn checkpoint(
     trainer: &Trainer<'_>,
     counters: &Counters,
     cfg: &Stage1Config,
-    epoch: u64,
-    step: u64,
+    key: &RunKey,
+    (epoch, step): (u64, u64),
     rng: [u64; 4],
     sums: EpochSums,
 ) -> Result<Checkpoint> {
@@ -674,6 +732,9 @@ fn checkpoint(
         cfg.class_weight_power.to_string(),
     );
     extra.insert("augment".into(), format!("{:?}", cfg.augment));
+    for (k, v) in key {
+        extra.insert(k.to_string(), v.clone());
+    }
     sums.to_extra(&mut extra);
     Ok(Checkpoint {
         model,

@@ -1048,6 +1048,8 @@ struct Trainer<'g> {
     val: SceneSet,
     taps: SplitTaps,
     seed: u64,
+    /// What else the run's checkpoints record and a resume must match ([`run_key`]).
+    run_key: Vec<(&'static str, String)>,
     /// [`Stage2Options::hard_negatives`].
     hard_negatives: usize,
     /// [`Stage2Options::tuple_batch`].
@@ -1244,8 +1246,13 @@ impl<'g> Trainer<'g> {
     fn model_weights(&self, init: &Weights) -> Result<Weights> {
         let head = self.head.keys();
         let mut w = Weights::new();
+        // A checkpoint given as --init brings its optimiser state and position too: not
+        // part of a model.
         for (name, p) in init.iter() {
-            if !head.iter().any(|k| k.name == name) && !is_head_name(name) {
+            if !head.iter().any(|k| k.name == name)
+                && !is_head_name(name)
+                && !name.starts_with(super::OPTIMIZER_PREFIX)
+            {
                 w.insert(name, p.shape.clone(), p.data.clone())?;
             }
         }
@@ -1256,6 +1263,9 @@ impl<'g> Trainer<'g> {
         self.params.download(self.gpu, &mut trained)?;
         w.extend(trained)?;
         w.meta = init.meta.clone();
+        w.meta
+            .extra
+            .retain(|k, _| !k.starts_with(super::CHECKPOINT_META_PREFIX));
         w.meta.preset = Some(self.cfg.preset);
         w.meta.attention = Some(self.cfg.attention);
         w.meta.limits = self.pyramid.limits.or(init.meta.limits);
@@ -1299,7 +1309,11 @@ impl<'g> Trainer<'g> {
             epoch: at.epoch as u64,
             step: at.step,
             rng: rng.state(),
-            extra: extra.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+            extra: extra
+                .into_iter()
+                .chain(self.run_key.iter().map(|(k, v)| (*k, v.clone())))
+                .map(|(k, v)| (k.to_string(), v))
+                .collect(),
         })
     }
 }
@@ -1563,10 +1577,66 @@ fn run_config(opts: &Stage2Options) -> ModelConfig {
     cfg
 }
 
+/// What a stage-2 checkpoint records of its run besides the settings [`check_resumable`] always
+/// checked, each with the name a mismatch is told by: the learning rate, the point cap, the
+/// tuples an epoch, the rule for the other negative, the training clouds (a fingerprint of
+/// their ids) and the encoder (a fingerprint of the --init file's encoder tensors).
+/// Checkpoints from before these were kept are not checked for them.
+fn run_key(
+    opts: &Stage2Options,
+    cfg: &ModelConfig,
+    train: &SceneSet,
+    init: &Weights,
+) -> Vec<(&'static str, String)> {
+    let ids: Vec<String> = train.frames.iter().map(crate::data::Frame::id).collect();
+    // FNV-1a over the encoder's values, in key order.
+    let mut hash = 0xcbf2_9ce4_8422_2325u64;
+    for key in crate::model::encoder_keys(cfg) {
+        for v in init.get(&key.name).map_or(&[][..], |p| &p.data[..]) {
+            hash = (hash ^ u64::from(v.to_bits())).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    vec![
+        ("stage2.lr", opts.lr.to_string()),
+        ("stage2.max_points", cfg.max_points.to_string()),
+        (
+            "stage2.max_tuples",
+            opts.max_tuples.map_or("all".into(), |t| t.to_string()),
+        ),
+        (
+            "stage2.other_negative",
+            format!("{:?}", opts.other_negative),
+        ),
+        (
+            "stage2.data",
+            super::fingerprint(ids.iter().map(String::as_str)),
+        ),
+        ("stage2.init", format!("encoder #{hash:016x}")),
+    ]
+}
+
+/// How a mismatch of a [`run_key`] entry is told.
+fn run_key_name(key: &str) -> &str {
+    match key {
+        "stage2.lr" => "--lr",
+        "stage2.max_points" => "--max-points",
+        "stage2.max_tuples" => "--max-tuples",
+        "stage2.other_negative" => "--other-negative",
+        "stage2.data" => "training clouds",
+        "stage2.init" => "the --init file's",
+        other => other,
+    }
+}
+
 /// Refuses to resume from `c` (the checkpoint at `path`) a run other than the one `opts` asks
 /// for: a stage-1 checkpoint, another preset or head, another seed, or other settings that
-/// decide the tuples and the steps.
-fn check_resumable(path: &Path, c: &Checkpoint, opts: &Stage2Options) -> Result<()> {
+/// decide the tuples and the steps (`key`: [`run_key`]).
+fn check_resumable(
+    path: &Path,
+    c: &Checkpoint,
+    opts: &Stage2Options,
+    key: &[(&'static str, String)],
+) -> Result<()> {
     if !c.extra.contains_key(EXTRA_POSITION) {
         return Err(Error::checkpoint(
             path,
@@ -1621,6 +1691,11 @@ fn check_resumable(path: &Path, c: &Checkpoint, opts: &Stage2Options) -> Result<
             problems.push(format!("{flag} {written} (asked: {value})"));
         }
     }
+    for (k, want) in key {
+        if let Some(had) = c.extra.get(*k).filter(|had| *had != want) {
+            problems.push(format!("{} {had} (asked: {want})", run_key_name(k)));
+        }
+    }
     super::same_run(path, &problems)
 }
 
@@ -1666,6 +1741,7 @@ pub fn run_sharing_taps(
         _ => SplitTaps::new(key, &train, &val),
     };
     let (head_weights, head_from_init) = initial_head(&init, &cfg, opts.seed);
+    let run_key = run_key(opts, &cfg, &train, &init);
     let mut trainer = Trainer {
         gpu,
         encoder: Kpfcnn::new(gpu, &cfg, &init)?,
@@ -1676,6 +1752,7 @@ pub fn run_sharing_taps(
         val,
         cfg,
         seed: opts.seed,
+        run_key,
         hard_negatives: opts.hard_negatives,
         tuple_batch: opts.tuple_batch,
         token_keep: opts.token_keep,
@@ -1686,7 +1763,9 @@ pub fn run_sharing_taps(
     let mut log = Vec::new();
     if opts.resume && run.checkpoint_path().exists() {
         let c = Checkpoint::load(&run.checkpoint_path())?;
-        check_resumable(&run.checkpoint_path(), &c, opts)?;
+        check_resumable(&run.checkpoint_path(), &c, opts, &trainer.run_key)?;
+        c.model
+            .check(&run.checkpoint_path(), &trainer.head.keys(), false)?;
         trainer.params = DeviceParams::upload(gpu, &c.model, &trainer.head.keys())?;
         trainer.params.upload_state(gpu, &c.optimizer)?;
         at = Position::of(&c)?;
@@ -1722,13 +1801,15 @@ pub fn run_sharing_taps(
     }
     while at.epoch < opts.epochs {
         let line = train_epoch(&mut trainer, &sampler, opts, &run, &mut at, resumed.take())?;
+        // The log line first: a kill before the checkpoint redoes the epoch, and a resume
+        // drops the lines its checkpoint does not cover, so no epoch's line is ever lost.
+        append_log(&run, &line)?;
+        log.push(line);
         trainer.model_weights(&init)?.save(&run.model_path())?;
         let fresh = Rng::new(opts.seed).fork(1 + at.epoch as u64);
         trainer
             .checkpoint(&at, &fresh, None)?
             .save(&run.checkpoint_path())?;
-        append_log(&run, &line)?;
-        log.push(line);
     }
     if !run.model_path().exists() {
         trainer.model_weights(&init)?.save(&run.model_path())?;

@@ -179,7 +179,16 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
             },
             args.out.join(aegis::train::MODEL_FILE).display()
         ),
-        None => eprintln!("nothing to do: {} epochs are done", cfg.epochs),
+        None => {
+            let done =
+                aegis::train::Checkpoint::load(&args.out.join(aegis::train::CHECKPOINT_FILE))
+                    .map_or(cfg.epochs, |c| c.epoch);
+            eprintln!(
+                "nothing to do: the run in {} has done {done} epochs (asked --epochs {})",
+                args.out.display(),
+                cfg.epochs
+            )
+        }
     }
     Ok(())
 }
