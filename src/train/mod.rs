@@ -158,8 +158,10 @@ impl RunDir {
         let mut run = RunDir::create(root)?;
         run.lock = Some(take_lock(&run.root)?);
         crate::data::atomic::remove_stale_in(&run.root);
-        let logged = std::fs::metadata(run.log_path()).is_ok_and(|m| m.len() > 0);
-        if resume && !run.checkpoint_path().exists() && (run.model_path().exists() || logged) {
+        if resume
+            && !run.checkpoint_path().exists()
+            && (run.model_path().exists() || run.logged_an_epoch())
+        {
             let held = if run.model_path().exists() {
                 MODEL_FILE
             } else {
@@ -220,6 +222,23 @@ impl RunDir {
             .map_err(io)?;
         f.write_all(text.as_bytes()).map_err(io)?;
         f.sync_all().map_err(io)
+    }
+
+    /// Whether `log.jsonl` holds anything but the line of epoch 0 (stage 2's validation of
+    /// the untrained head, written before the first checkpoint) and an unfinished last line
+    /// (a kill during an append): what a run killed before its first checkpoint leaves is
+    /// nothing a resume would lose.
+    fn logged_an_epoch(&self) -> bool {
+        let Ok(text) = std::fs::read_to_string(self.log_path()) else {
+            return false;
+        };
+        let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+        lines.iter().enumerate().any(|(i, line)| {
+            match serde_json::from_str::<serde_json::Value>(line) {
+                Ok(v) => v["epoch"].as_u64() != Some(0),
+                Err(_) => i + 1 != lines.len() || text.ends_with('\n'),
+            }
+        })
     }
 
     /// The lines of `log.jsonl` (none when it does not exist).
@@ -477,6 +496,19 @@ mod tests {
         std::fs::write(dir.join(MODEL_FILE), b"").unwrap();
         let e = RunDir::start(&dir, true).err().unwrap().to_string();
         assert!(e.contains("holds a model.safetensors"), "{e}");
+        // Stage 2's line of epoch 0 (the untrained head's validation) comes before its first
+        // checkpoint: a run killed between them resumes as a fresh one.
+        let early = dir.join("early");
+        RunDir::start(&early, false)
+            .unwrap()
+            .append_log(&serde_json::json!({"epoch": 0, "val_recall1": 10.0}))
+            .unwrap();
+        std::fs::write(
+            early.join(LOG_FILE),
+            std::fs::read_to_string(early.join(LOG_FILE)).unwrap() + "{\"epoch\": 1, \"lo",
+        )
+        .unwrap();
+        drop(RunDir::start(&early, true).unwrap());
         // An empty folder resumes as a fresh run, as job scripts that always pass --resume do.
         let empty = dir.join("empty");
         drop(RunDir::start(&empty, true).unwrap());
