@@ -460,6 +460,15 @@ fn layouts_the_reader_took_without_a_word() {
     let set = load().unwrap();
     assert_eq!(set.frames.len(), 5);
     assert!(set.frames[4].cloud.ends_with("scene9000_00_60_sub.PLY"));
+    // Only one of the twins renamed: the other is found whatever its case.
+    std::fs::rename(
+        scene.join("input_pcd/scene9000_00_60_sub.PLY"),
+        scene.join("input_pcd/scene9000_00_60_sub.ply"),
+    )
+    .unwrap();
+    let set = load().unwrap();
+    assert_eq!(set.frames.len(), 5);
+    assert!(set.frames[4].raw.ends_with("scene9000_00_60_sub.ply"));
     // A pose that is a folder, and a scene that is a file, are named for what they are.
     std::fs::remove_file(scene.join("pose/0.txt")).unwrap();
     std::fs::create_dir(scene.join("pose/0.txt")).unwrap();

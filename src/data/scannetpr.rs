@@ -130,6 +130,26 @@ pub fn is_ply_name(name: &str) -> bool {
         .is_some_and(|e| e.eq_ignore_ascii_case("ply"))
 }
 
+/// The file `name` of folder `dir`, or when there is none, the one whose name differs only in
+/// case (`_sub.ply` beside an input_pcd_0mean/ `_sub.PLY`); `dir/name` when neither exists.
+fn twin(dir: &Path, name: &str) -> PathBuf {
+    let exact = dir.join(name);
+    if exact.exists() {
+        return exact;
+    }
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.eq_ignore_ascii_case(name))
+        })
+        .unwrap_or(exact)
+}
+
 /// Why `pose` (camera-to-world) cannot place a camera, or `None` when it is a rigid transform:
 /// finite, a rotation block with orthonormal columns and determinant 1, and a bottom row
 /// `0 0 0 1`. A transposed matrix (a column-major slip) fails on the bottom row.
@@ -615,7 +635,7 @@ impl ScanNetPR {
                     format!("cloud name is not {scene}_<frame id>_sub.ply"),
                 )
             })?;
-            let raw = dir.join("input_pcd").join(name);
+            let raw = twin(&dir.join("input_pcd"), name);
             let meta = std::fs::metadata(&raw).map_err(|_| {
                 Error::dataset(
                     &raw,

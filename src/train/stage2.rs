@@ -1605,7 +1605,7 @@ fn run_key(
         ),
         (
             "stage2.other_negative",
-            format!("{:?}", opts.other_negative),
+            format!("{:?}", opts.other_negative).to_lowercase(),
         ),
         (
             "stage2.data",

@@ -278,6 +278,14 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
     );
     let report = aegis::train::stage2::run(&gpu, &opts)?;
     if let Some(last) = report.epochs.last() {
+        if last.epoch > opts.epochs {
+            eprintln!(
+                "nothing to do: the run in {} has done {} epochs (asked --epochs {})",
+                args.out.display(),
+                last.epoch,
+                opts.epochs
+            );
+        }
         eprintln!(
             "epoch {}: val recall@1 {:.2} %; model: {}",
             last.epoch,
