@@ -12,6 +12,7 @@ pub mod demo;
 pub mod doctor;
 pub mod error;
 pub mod eval;
+mod fnv;
 pub mod gpu;
 pub mod model;
 pub mod ops;

@@ -183,10 +183,6 @@ impl Before {
 /// of earlier versions) whose process is gone. Only where `/proc` lists processes (Linux);
 /// best effort: a file that cannot be removed is left.
 fn remove_stale(path: &Path) {
-    let proc = Path::new("/proc");
-    if !proc.join("self").exists() {
-        return;
-    }
     let (Some(name), Some(dir)) = (path.file_name(), path.parent()) else {
         return;
     };
@@ -205,7 +201,7 @@ fn remove_stale(path: &Path) {
         let Some(pid) = stale_pid(&file, &name) else {
             continue;
         };
-        if pid != std::process::id() && !proc.join(pid.to_string()).exists() {
+        if pid != std::process::id() && process_gone(pid) == Some(true) {
             let _ = std::fs::remove_file(entry.path());
         }
     }

@@ -39,9 +39,9 @@ pub fn xavier_bound(shape: &[usize]) -> f64 {
 
 /// The generator of one tensor: the seed's generator forked by an FNV-1a hash of the name.
 pub fn tensor_rng(seed: u64, name: &str) -> Rng {
-    let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-    });
+    let mut hash = crate::fnv::Fnv::new();
+    hash.write(name.as_bytes());
+    let hash = hash.finish();
     Rng::new(seed).fork(hash)
 }
 

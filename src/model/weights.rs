@@ -485,18 +485,13 @@ impl Meta {
 fn checksum<'a>(tensors: impl Iterator<Item = (&'a str, Dtype, &'a [usize], &'a [u8])>) -> String {
     let mut tensors: Vec<_> = tensors.collect();
     tensors.sort_by_key(|t| t.0);
-    let mut hash = 0xcbf2_9ce4_8422_2325u64;
-    let mut mix = |bytes: &[u8]| {
-        for &b in bytes {
-            hash = (hash ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-        }
-    };
+    let mut hash = crate::fnv::Fnv::new();
     for (name, dtype, shape, bytes) in tensors {
-        mix(name.as_bytes());
-        mix(format!("{dtype:?}{shape:?}").as_bytes());
-        mix(bytes);
+        hash.write(name.as_bytes());
+        hash.write(format!("{dtype:?}{shape:?}").as_bytes());
+        hash.write(bytes);
     }
-    format!("fnv1a64:{hash:016x}")
+    format!("fnv1a64:{:016x}", hash.finish())
 }
 
 /// Parses `a,b,c,d,e` (one neighbour limit per level).

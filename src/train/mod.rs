@@ -69,14 +69,27 @@ pub const LOCK_FILE: &str = ".aegis-run.lock";
 /// A short fingerprint of a list of names (their count and an FNV-1a hash): what a checkpoint
 /// keeps of the clouds it trains on, so that a resume on other data is refused.
 pub(crate) fn fingerprint<'a>(names: impl IntoIterator<Item = &'a str>) -> String {
-    let (mut hash, mut count) = (0xcbf2_9ce4_8422_2325u64, 0usize);
+    let (mut hash, mut count) = (crate::fnv::Fnv::new(), 0usize);
     for name in names {
-        for b in name.bytes().chain([0]) {
-            hash = (hash ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-        }
+        hash.write(name.as_bytes());
+        hash.write(&[0]);
         count += 1;
     }
-    format!("{count} clouds #{hash:016x}")
+    format!("{count} clouds #{:016x}", hash.finish())
+}
+
+/// The non-blank lines of a log's `text`, each with its JSON, without an unfinished last line
+/// that is not JSON (what a kill in the middle of an append leaves).
+fn log_entries(
+    text: &str,
+) -> impl Iterator<Item = (&str, serde_json::Result<serde_json::Value>)> + '_ {
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    let last = lines.len().wrapping_sub(1);
+    lines.into_iter().enumerate().filter_map(move |(i, line)| {
+        let v = serde_json::from_str(line);
+        let unfinished = i == last && !text.ends_with('\n') && v.is_err();
+        (!unfinished).then_some((line, v))
+    })
 }
 
 /// Takes the run folder's lock for this process: an error naming the process that holds it
@@ -232,13 +245,9 @@ impl RunDir {
         let Ok(text) = std::fs::read_to_string(self.log_path()) else {
             return false;
         };
-        let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
-        lines.iter().enumerate().any(|(i, line)| {
-            match serde_json::from_str::<serde_json::Value>(line) {
-                Ok(v) => v["epoch"].as_u64() != Some(0),
-                Err(_) => i + 1 != lines.len() || text.ends_with('\n'),
-            }
-        })
+        let logged =
+            log_entries(&text).any(|(_, v)| v.map_or(true, |v| v["epoch"].as_u64() != Some(0)));
+        logged
     }
 
     /// The lines of `log.jsonl` (none when it does not exist).
@@ -270,19 +279,9 @@ impl RunDir {
             Err(e) => return Err(Error::io(&path, e)),
         };
         let mut out = String::new();
-        let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
-        for (i, line) in lines.iter().enumerate() {
-            let v: serde_json::Value = match serde_json::from_str(line) {
-                Ok(v) => v,
-                // What a kill in the middle of an append leaves: the last line, unfinished.
-                Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => continue,
-                Err(e) => {
-                    return Err(Error::checkpoint(
-                        &path,
-                        format!("a log line is not JSON: {e}"),
-                    ))
-                }
-            };
+        for (line, v) in log_entries(&text) {
+            let v =
+                v.map_err(|e| Error::checkpoint(&path, format!("a log line is not JSON: {e}")))?;
             if keep(&v) {
                 out.push_str(line);
                 out.push('\n');

@@ -1590,12 +1590,13 @@ fn run_key(
 ) -> Vec<(&'static str, String)> {
     let ids: Vec<String> = train.frames.iter().map(crate::data::Frame::id).collect();
     // FNV-1a over the encoder's values, in key order.
-    let mut hash = 0xcbf2_9ce4_8422_2325u64;
+    let mut hash = crate::fnv::Fnv::new();
     for key in crate::model::encoder_keys(cfg) {
         for v in init.get(&key.name).map_or(&[][..], |p| &p.data[..]) {
-            hash = (hash ^ u64::from(v.to_bits())).wrapping_mul(0x0100_0000_01b3);
+            hash.write(&v.to_le_bytes());
         }
     }
+    let hash = hash.finish();
     vec![
         ("stage2.lr", opts.lr.to_string()),
         ("stage2.max_points", cfg.max_points.to_string()),
