@@ -389,7 +389,7 @@ fn augmentation_changes_the_run_and_is_checked_on_resume() {
     resume.max_points = Some(200);
     let err = run(&gpu, &resume).unwrap_err().to_string();
     assert!(
-        err.contains("lr 0.01 (asked: 0.5)") && err.contains("(asked: a cap of 200 points)"),
+        err.contains("--lr 0.01 (asked: 0.5)") && err.contains("--max-points 600 (asked: 200)"),
         "{err}"
     );
     let fewer = synth(&dir.0.join("fewer"), 2, 2, 9);
@@ -399,7 +399,7 @@ fn augmentation_changes_the_run_and_is_checked_on_resume() {
     other_data.resume = true;
     let err = run(&gpu, &other_data).unwrap_err().to_string();
     assert!(
-        err.contains("training clouds ") && err.contains("clouds #") && !err.contains("lr "),
+        err.contains("training clouds ") && err.contains("clouds #") && !err.contains("--lr"),
         "{err}"
     );
 }

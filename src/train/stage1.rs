@@ -221,7 +221,10 @@ type RunKey = [(&'static str, String); 3];
 fn run_key(cfg: &Stage1Config, max_points: Option<usize>, train: &Dataset) -> RunKey {
     [
         ("lr", cfg.lr.to_string()),
-        ("max_points", cap_text(max_points)),
+        (
+            "max_points",
+            max_points.map_or("none".into(), |c| c.to_string()),
+        ),
         (
             "data",
             super::fingerprint(train.ids.iter().map(String::as_str)),
@@ -275,7 +278,11 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config, key: &RunKe
     }
     for (k, want) in key {
         if let Some(had) = ck.extra.get(*k).filter(|had| *had != want) {
-            let name = if *k == "data" { "training clouds" } else { k };
+            let name = match *k {
+                "lr" => "--lr",
+                "max_points" => "--max-points",
+                _ => "training clouds",
+            };
             problems.push(format!("{name} {had} (asked: {want})"));
         }
     }
