@@ -92,6 +92,22 @@ fn log_entries(
     })
 }
 
+/// Puts the lock `tmp` (holding `pid`) in place at `path`, failing with `AlreadyExists` when a
+/// lock is there: by a hard link, or on a file system without them (some network and FUSE
+/// mounts) by creating `path` exclusively and writing the id into it.
+fn link_or_create(tmp: &Path, path: &Path, pid: u32) -> std::io::Result<()> {
+    match std::fs::hard_link(tmp, path) {
+        Err(e) if e.kind() != std::io::ErrorKind::AlreadyExists => {
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(path)?;
+            f.write_all(pid.to_string().as_bytes())
+        }
+        linked => linked,
+    }
+}
+
 /// Takes the run folder's lock for this process: an error naming the process that holds it
 /// while that process runs; a lock its process left when killed is taken over. The lock is
 /// written whole beside its name and hard-linked into place, so no reader sees it half written.
@@ -102,7 +118,7 @@ fn take_lock(root: &Path) -> Result<PathBuf> {
     std::fs::write(&tmp, me.to_string()).map_err(|e| Error::io(&tmp, e))?;
     let taken = (|| {
         for _ in 0..3 {
-            match std::fs::hard_link(&tmp, &path) {
+            match link_or_create(&tmp, &path, me) {
                 Ok(()) => return Ok(()),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
                     let holder = std::fs::read_to_string(&path)
@@ -476,6 +492,19 @@ mod tests {
         );
         drop(run);
         assert!(!lock.exists(), "the lock outlived its run");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Where no hard link can be made (here: its source is missing, as a file system without
+    /// links fails every one), the lock is created exclusively instead, and still only once.
+    #[test]
+    fn the_lock_is_taken_without_hard_links_too() {
+        let dir = scratch("lock-fallback");
+        let path = dir.join(LOCK_FILE);
+        link_or_create(&dir.join("no-such-tmp"), &path, 42).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "42");
+        let again = link_or_create(&dir.join("no-such-tmp"), &path, 43).unwrap_err();
+        assert_eq!(again.kind(), std::io::ErrorKind::AlreadyExists);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
