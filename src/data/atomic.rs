@@ -191,20 +191,7 @@ fn remove_stale(path: &Path) {
     } else {
         dir
     };
-    let name = name.to_string_lossy();
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for entry in entries.flatten() {
-        let file = entry.file_name();
-        let file = file.to_string_lossy();
-        let Some(pid) = stale_pid(&file, &name) else {
-            continue;
-        };
-        if pid != std::process::id() && process_gone(pid) == Some(true) {
-            let _ = std::fs::remove_file(entry.path());
-        }
-    }
+    sweep(dir, Some(&name.to_string_lossy()));
 }
 
 /// Whether process `pid` has ended: `None` where `/proc` does not list processes (not Linux).
@@ -219,27 +206,36 @@ pub fn process_gone(pid: u32) -> Option<bool> {
 /// any target whose writer has ended: what a writer killed before its rename left, which
 /// [`stage`] sweeps only for the target it writes. Best effort, Linux only, as there.
 pub fn remove_stale_in(dir: &Path) {
+    sweep(dir, None);
+}
+
+/// Removes from `dir` the temporary files of the target `name` (of any target when `None`)
+/// whose writer's process has ended.
+fn sweep(dir: &Path, name: Option<&str>) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
     for entry in entries.flatten() {
         let file = entry.file_name();
         let file = file.to_string_lossy();
-        let Some(name) = file
-            .strip_prefix('.')
-            .and_then(|f| f.strip_suffix(".tmp").or_else(|| f.strip_suffix(".old")))
-            .and_then(|f| f.rsplit_once('.'))
-            .map(|(name, _)| name)
+        let Some(pid) = name
+            .or_else(|| temp_target(&file))
+            .and_then(|target| stale_pid(&file, target))
         else {
-            continue;
-        };
-        let Some(pid) = stale_pid(&file, name) else {
             continue;
         };
         if pid != std::process::id() && process_gone(pid) == Some(true) {
             let _ = std::fs::remove_file(entry.path());
         }
     }
+}
+
+/// The target a temporary file `.name.PID-N.tmp` (or `.old`) was written for.
+fn temp_target(file: &str) -> Option<&str> {
+    file.strip_prefix('.')
+        .and_then(|f| f.strip_suffix(".tmp").or_else(|| f.strip_suffix(".old")))
+        .and_then(|f| f.rsplit_once('.'))
+        .map(|(name, _)| name)
 }
 
 /// The writer's process id when `file` is a temporary file of the target `name`.

@@ -36,6 +36,22 @@ pub(crate) fn preset_problems(ck: &Checkpoint, asked: crate::model::Preset) -> V
     vec![format!("preset {had} (asked: {asked})")]
 }
 
+/// The resume problems of a checkpoint's recorded `key` entries (name, value asked) that it
+/// holds with another value, each told by `name_of` its key; entries it lacks (checkpoints
+/// from before the key was kept) are not checked.
+pub(crate) fn key_problems<'k>(
+    ck: &Checkpoint,
+    key: impl IntoIterator<Item = &'k (&'static str, String)>,
+    name_of: impl Fn(&str) -> &str,
+) -> Vec<String> {
+    key.into_iter()
+        .filter_map(|(k, want)| {
+            let had = ck.extra.get(*k).filter(|had| *had != want)?;
+            Some(format!("{} {had} (asked: {want})", name_of(k)))
+        })
+        .collect()
+}
+
 /// The end of a resume check: `Ok` without `problems`, else one error naming the checkpoint
 /// at `path` and every setting that differs from what was asked.
 pub(crate) fn same_run(path: &Path, problems: &[String]) -> Result<()> {

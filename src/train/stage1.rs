@@ -276,16 +276,11 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config, key: &RunKe
             problems.push(format!("limits {m:?} (asked: {l:?})"));
         }
     }
-    for (k, want) in key {
-        if let Some(had) = ck.extra.get(*k).filter(|had| *had != want) {
-            let name = match *k {
-                "lr" => "--lr",
-                "max_points" => "--max-points",
-                _ => "training clouds",
-            };
-            problems.push(format!("{name} {had} (asked: {want})"));
-        }
-    }
+    problems.extend(super::key_problems(ck, key, |k| match k {
+        "lr" => "--lr",
+        "max_points" => "--max-points",
+        _ => "training clouds",
+    }));
     super::same_run(path, &problems)
 }
 

@@ -1692,11 +1692,7 @@ fn check_resumable(
             problems.push(format!("{flag} {written} (asked: {value})"));
         }
     }
-    for (k, want) in key {
-        if let Some(had) = c.extra.get(*k).filter(|had| *had != want) {
-            problems.push(format!("{} {had} (asked: {want})", run_key_name(k)));
-        }
-    }
+    problems.extend(super::key_problems(c, key, run_key_name));
     super::same_run(path, &problems)
 }
 
