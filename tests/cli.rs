@@ -1645,3 +1645,115 @@ fn eval_without_queries_is_an_error_naming_the_split_and_the_data() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Polls `dir` (every millisecond, up to 120 s) until an entry `seen` accepts appears, or
+/// `child` ends; whether one appeared while it ran.
+#[cfg(unix)]
+fn wait_for_entry(
+    child: &mut std::process::Child,
+    dir: &Path,
+    seen: impl Fn(&str) -> bool,
+) -> bool {
+    let t0 = std::time::Instant::now();
+    while t0.elapsed().as_secs() < 120 {
+        if child.try_wait().unwrap().is_some() {
+            return false;
+        }
+        let found = std::fs::read_dir(dir).is_ok_and(|entries| {
+            entries
+                .flatten()
+                .any(|e| seen(&e.file_name().to_string_lossy()))
+        });
+        if found {
+            return true;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    panic!("nothing appeared in {} within 120 s", dir.display());
+}
+
+/// Sends `sig` to `child` and returns the signal that ended it (`None`: it exited).
+#[cfg(unix)]
+fn interrupt(child: &mut std::process::Child, sig: libc::c_int) -> Option<i32> {
+    use std::os::unix::process::ExitStatusExt;
+    // SAFETY: kill(2) on the pid of a child this test spawned and has not reaped yet.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, sig) }, 0);
+    child.wait().unwrap().signal()
+}
+
+/// Ctrl-C (SIGINT) or SIGTERM during a write: the process ends by that signal, and the hidden
+/// temporary file it was writing (140 MB for paper weights) does not stay behind.
+#[cfg(unix)]
+#[test]
+fn an_interrupted_write_leaves_no_temporary_file() {
+    let dir = std::env::temp_dir().join(format!("aegis-interrupt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("w.safetensors");
+    let mut interrupted = 0;
+    for (attempt, sig) in [libc::SIGINT, libc::SIGTERM]
+        .iter()
+        .cycle()
+        .take(8)
+        .enumerate()
+    {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_aegis"))
+            .args(["init", "--preset", "paper", "--out", out.to_str().unwrap()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let writing = wait_for_entry(&mut child, &dir, |name| {
+            name.starts_with(".w.safetensors.") && name.ends_with(".tmp")
+        });
+        let ended_by = interrupt(&mut child, *sig);
+        let left: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with('.'))
+            .collect();
+        assert!(left.is_empty(), "attempt {attempt}: left behind {left:?}");
+        if writing && ended_by == Some(*sig) {
+            interrupted += 1;
+        }
+        if interrupted >= 2 {
+            break;
+        }
+    }
+    // The write takes long enough (a 170 MB file, synced) to be caught mid-way.
+    assert!(interrupted >= 1, "no run was caught writing");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Ctrl-C during `aegis demo` without --out removes its temporary data folder.
+#[cfg(unix)]
+#[test]
+fn an_interrupted_demo_removes_its_temporary_folder() {
+    let tmp = std::env::temp_dir().join(format!("aegis-demo-interrupt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_aegis"))
+        .args([
+            "demo",
+            "--rooms",
+            "6",
+            "--stage1-epochs",
+            "1",
+            "--tuples",
+            "2",
+        ])
+        .env("TMPDIR", &tmp)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    assert!(
+        wait_for_entry(&mut child, &tmp, |name| name.starts_with("aegis-demo-")),
+        "the demo ended before making its folder"
+    );
+    assert_eq!(interrupt(&mut child, libc::SIGINT), Some(libc::SIGINT));
+    let left: Vec<_> = std::fs::read_dir(&tmp).unwrap().flatten().collect();
+    assert!(left.is_empty(), "left behind {:?}", left[0].path());
+    std::fs::remove_dir_all(&tmp).unwrap();
+}

@@ -6,11 +6,14 @@
 //!
 //! A process killed between the write and the rename leaves its temporary file behind; the
 //! next successful write of the same target removes the temporary files of that target whose
-//! process no longer runs (on Linux, where `/proc` tells).
+//! process no longer runs (on Linux, where `/proc` tells). A process that can still act when it
+//! is interrupted (the `aegis` binary on SIGINT, SIGTERM or SIGHUP) removes the temporary files
+//! it is writing at that moment first: [`remove_live_temporaries`].
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
 
 use crate::{Error, Result};
 
@@ -39,8 +42,10 @@ pub struct Staged {
 impl Staged {
     /// A temporary name for `path`, for a writer that streams into [`Staged::tmp`] itself.
     pub fn new(path: &Path) -> Staged {
+        let tmp = temp_path(path);
+        track_temporary(&tmp);
         Staged {
-            tmp: temp_path(path),
+            tmp,
             path: path.to_path_buf(),
             committed: false,
         }
@@ -57,6 +62,7 @@ impl Staged {
     pub fn commit(mut self) -> Result<()> {
         std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
         self.committed = true;
+        forget_temporary(&self.tmp);
         sync_folder(&self.path);
         remove_stale(&self.path);
         Ok(())
@@ -85,8 +91,54 @@ impl Drop for Staged {
     fn drop(&mut self) {
         if !self.committed {
             let _ = std::fs::remove_file(&self.tmp);
+            forget_temporary(&self.tmp);
         }
     }
+}
+
+/// The temporaries of this process that are still in use: the files of [`Staged`] writes not
+/// yet committed or dropped, and the folders given to [`track_temporary`].
+fn live() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
+    static LIVE: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+    // The list stays usable after a panic elsewhere: it holds only paths.
+    LIVE.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Marks `path`, a file or folder this process made to remove itself, as one that
+/// [`remove_live_temporaries`] removes if the process is interrupted first (the demo's
+/// temporary data folder, for one).
+pub fn track_temporary(path: &Path) {
+    live().push(path.to_path_buf());
+}
+
+/// Undoes [`track_temporary`]: `path` is removed, committed or kept by its owner now.
+pub fn forget_temporary(path: &Path) {
+    let mut live = live();
+    if let Some(i) = live.iter().position(|t| t == path) {
+        live.swap_remove(i);
+    }
+}
+
+/// Removes every temporary this process has in use (what an interrupt would otherwise leave
+/// behind: half-written files, the demo's data folder) and returns how many there were. For a
+/// process about to end: the writes can no longer be committed.
+pub fn remove_live_temporaries() -> usize {
+    let mut live = live();
+    for path in live.iter() {
+        // Not through a symbolic link: only what this process made goes.
+        match std::fs::symlink_metadata(path) {
+            Ok(m) if m.is_dir() => {
+                let _ = std::fs::remove_dir_all(path);
+            }
+            Ok(_) => {
+                let _ = std::fs::remove_file(path);
+            }
+            Err(_) => {}
+        }
+    }
+    let n = live.len();
+    live.clear();
+    n
 }
 
 /// Writes `bytes` to a temporary file beside `path` and syncs it; [`Staged::commit`] puts it in

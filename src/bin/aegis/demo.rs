@@ -93,9 +93,14 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
         gpu.adapter().name,
         out.display()
     );
+    if temporary {
+        // An interrupt (Ctrl-C) removes it too.
+        aegis::data::atomic::track_temporary(&out);
+    }
     let report = run(&gpu, &cfg);
     if temporary {
         let _ = std::fs::remove_dir_all(&out);
+        aegis::data::atomic::forget_temporary(&out);
     }
     let report = report?;
     let trained = &report.methods[0];

@@ -69,6 +69,61 @@ fn default_sigpipe() {
 #[cfg(not(unix))]
 fn default_sigpipe() {}
 
+/// Ctrl-C (SIGINT), SIGTERM and SIGHUP would end the process where it stands and leave the
+/// hidden temporary file of a write in progress (a paper-size checkpoint is 140 MB) and the
+/// demo's temporary data folder behind. The three signals are blocked in every thread (the
+/// mask is inherited, so this must run before any thread starts) and one thread waits for
+/// them: it removes the live temporaries ([`aegis::data::atomic::remove_live_temporaries`]),
+/// then ends the process by the same signal with its default action, so the exit status is
+/// what a shell expects of an interrupt (130 for Ctrl-C). Outputs already renamed into place
+/// stay; an interrupted write leaves the old file as it was.
+#[cfg(unix)]
+fn clean_up_on_interrupt() {
+    // SAFETY: plain libc calls on a zeroed, then initialised, signal set owned here; the
+    // mask is changed before any other thread exists.
+    let set = unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+            libc::sigaddset(&mut set, sig);
+        }
+        if libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut()) != 0 {
+            return;
+        }
+        set
+    };
+    let waiter = std::thread::Builder::new()
+        .name("aegis-interrupt".into())
+        .spawn(move || {
+            let mut sig: libc::c_int = 0;
+            // SAFETY: `set` is a valid signal set; `sig` receives the signal number.
+            if unsafe { libc::sigwait(&set, &mut sig) } != 0 {
+                return;
+            }
+            aegis::data::atomic::remove_live_temporaries();
+            // SAFETY: the signal gets its default action (end the process) and is unblocked
+            // in this thread only, then raised here, so it ends the process now.
+            unsafe {
+                libc::signal(sig, libc::SIG_DFL);
+                let mut one: libc::sigset_t = std::mem::zeroed();
+                libc::sigemptyset(&mut one);
+                libc::sigaddset(&mut one, sig);
+                libc::pthread_sigmask(libc::SIG_UNBLOCK, &one, std::ptr::null_mut());
+                libc::raise(sig);
+            }
+        });
+    if waiter.is_err() {
+        // No thread to act on them: give the signals back their default action.
+        // SAFETY: as above, on the same valid set.
+        unsafe {
+            libc::pthread_sigmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut());
+        }
+    }
+}
+
+#[cfg(not(unix))]
+fn clean_up_on_interrupt() {}
+
 /// Says on stderr which scenes of `split` of the data set at `data` other split lists name
 /// too (a model trained on one split has seen them); nothing when the set cannot be opened,
 /// which the command itself then reports.
@@ -99,6 +154,7 @@ const SHARED_LISTED: usize = 5;
 
 fn main() -> std::process::ExitCode {
     default_sigpipe();
+    clean_up_on_interrupt();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Demo(a) => demo::run_demo(a).map(|_| std::process::ExitCode::SUCCESS),
