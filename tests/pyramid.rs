@@ -79,7 +79,15 @@ fn compare(gpu: &Gpu, clouds: &[Cloud], cfg: &PyramidConfig) -> HostPyramid {
         .iter()
         .map(|l| (l.points.clone(), l.lengths.clone()))
         .collect();
-    let want = cpu::with_points(levels, None, None, &cfg.spec, got.limits);
+    let pool_limits = std::array::from_fn(|l| got.levels[l].pools.as_ref().map_or(1, |p| p.stride));
+    if cfg.limits.is_some() {
+        assert_eq!(
+            pool_limits[..4],
+            got.limits[..4],
+            "given limits bound pools too"
+        );
+    }
+    let want = cpu::with_points(levels, None, None, &cfg.spec, got.limits, pool_limits);
     for (l, (g, w)) in got.levels.iter().zip(&want.levels).enumerate() {
         assert_eq!(g.neighbors, w.neighbors, "level {l} neighbors");
         assert_eq!(g.pools, w.pools, "level {l} pools");
@@ -122,14 +130,51 @@ fn batched_pyramid_matches_cpu_without_truncation() {
     };
     let p = compare(&gpu, &clouds, &cfg);
     assert!(p.levels[0].lengths.iter().all(|&l| l <= 1500));
-    // No truncation: the limit is the largest neighbourhood.
+    // No truncation: the limit is the largest neighbourhood, of the conv neighbours and of
+    // the pool neighbours (a coarse point can have more fine neighbours than any fine point).
     for lv in &p.levels {
-        assert!(lv
-            .neighbors
-            .count
-            .iter()
-            .all(|&c| c as usize <= lv.neighbors.stride));
+        for nb in std::iter::once(&lv.neighbors).chain(&lv.pools) {
+            assert!(nb.count.iter().all(|&c| c as usize <= nb.stride));
+        }
     }
+}
+
+/// Without limits no pool neighbour is cut either, on synthetic rooms whose coarse points have
+/// more fine neighbours than any fine point (the case the conv counts alone missed).
+#[test]
+fn no_limits_keep_every_pool_neighbour() {
+    let gpu = common::gpu();
+    let dir = std::env::temp_dir().join(format!("aegis-pool-widths-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = aegis::data::synth::SynthConfig {
+        rooms: 3,
+        scans_per_room: 1,
+        keyframes_per_scan: 4,
+        ..Default::default()
+    };
+    aegis::data::synth::generate(&dir, &cfg).unwrap();
+    let set = aegis::data::scannetpr::ScanNetPR::open(&dir).unwrap();
+    let mut wider = 0;
+    for split in [aegis::data::Split::Train, aegis::data::Split::Test] {
+        for f in set.load_split(split).unwrap().frames {
+            let cloud = aegis::data::ply::read_ply(&f.cloud, &Default::default()).unwrap();
+            let p = compare(&gpu, &[cloud], &PyramidConfig::default());
+            for (l, lv) in p.levels.iter().enumerate().take(4) {
+                let pools = lv.pools.as_ref().unwrap();
+                let most = pools.count.iter().copied().max().unwrap_or(0) as usize;
+                assert!(
+                    most <= pools.stride,
+                    "level {l}: {most} pool neighbours cut"
+                );
+                wider += usize::from(most > p.limits[l]);
+            }
+        }
+    }
+    assert!(
+        wider > 0,
+        "no pool neighbourhood wider than the conv ones: the test shows nothing"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

@@ -29,18 +29,21 @@ pub fn build(
         let (s, out_len) = grid_subsample_batch(p, len, None, None, spec.dl[l]);
         pts.push((s.points, out_len));
     }
-    with_points(pts, colors, labels, spec, limits)
+    with_points(pts, colors, labels, spec, limits, limits)
 }
 
 /// The neighbour matrices of given level points (`points[l]` = stacked points and lengths of
-/// level l). Tests use it to check the device's matrices on the device's own points, since
-/// near-ties make neighbour order sensitive to the last bit of a coordinate.
+/// level l), conv matrices `limits[l]` wide and pool matrices (l -> l+1) `pool_limits[l]` wide
+/// (the same limits when given; without limits the device sizes each to its largest
+/// neighbourhood). Tests use it to check the device's matrices on the device's own points,
+/// since near-ties make neighbour order sensitive to the last bit of a coordinate.
 pub fn with_points(
     pts: Vec<(Vec<[f32; 3]>, Vec<usize>)>,
     colors: Option<Vec<[f32; 3]>>,
     labels: Option<Vec<i32>>,
     spec: &PyramidSpec,
     limits: [usize; LEVELS],
+    pool_limits: [usize; LEVELS],
 ) -> HostPyramid {
     let mut levels = Vec::with_capacity(LEVELS);
     for l in 0..LEVELS {
@@ -48,7 +51,7 @@ pub fn with_points(
         let nb = radius_neighbors(p, len, p, len, spec.radius[l], limits[l]);
         let (pools, upsamples) = if l + 1 < LEVELS {
             let (c, clen) = &pts[l + 1];
-            let pool = radius_neighbors(c, clen, p, len, spec.radius[l], limits[l]);
+            let pool = radius_neighbors(c, clen, p, len, spec.radius[l], pool_limits[l]);
             let up = nearest_neighbors(p, len, c, clen, 2.0 * spec.radius[l]);
             (Some(host(pool, clen)), Some(host(up, len)))
         } else {

@@ -158,11 +158,14 @@ pub fn level0(gpu: &Gpu, clouds: &[Cloud], cfg: &PyramidConfig) -> Result<Vec<Cl
     })
 }
 
+/// Records the pyramid with conv matrices `limits[l]` wide and pool matrices (level l -> l+1)
+/// `pool_limits[l]` wide (0: count only).
 fn record(
     gpu: &Gpu,
     l0: &[Cloud],
     spec: &PyramidSpec,
     limits: [usize; LEVELS],
+    pool_limits: [usize; LEVELS],
 ) -> Result<DevicePyramid> {
     let (pts, lengths, col, lab) = stack(l0)?;
     let p0 = Points::upload(gpu, &pts, &lengths)?;
@@ -194,7 +197,7 @@ fn record(
     for l in 0..LEVELS {
         let neighbors = search_grid(&mut r, &points[l], &points[l], &bins[l], limits[l])?;
         let (pools, upsamples) = if l + 1 < LEVELS {
-            let pool = search_grid(&mut r, &points[l + 1], &points[l], &bins[l], limits[l])?;
+            let pool = search_grid(&mut r, &points[l + 1], &points[l], &bins[l], pool_limits[l])?;
             let up_radius = 2.0 * spec.radius[l];
             let up = if up_radius == spec.radius[l + 1] {
                 nearest_grid(&mut r, &points[l], &points[l + 1], &bins[l + 1], up_radius)?
@@ -228,28 +231,49 @@ fn record(
 }
 
 /// Build the pyramid of level-0 clouds (see [`level0`]) on the device. With no limits, a
-/// counting pass finds the largest neighbourhood of each level first.
+/// counting pass finds the largest neighbourhood of each level first: conv matrices as wide as
+/// the largest conv neighbourhood, pool matrices as the largest pool neighbourhood (a coarse
+/// point can have more fine neighbours than any fine point has), so nothing is cut.
 pub fn build(gpu: &Gpu, l0: &[Cloud], cfg: &PyramidConfig) -> Result<DevicePyramid> {
-    let limits = match cfg.limits {
-        Some(l) => l,
+    let (limits, pool_limits) = match cfg.limits {
+        Some(l) => (l, l),
         None => {
-            let counts = neighbor_counts(gpu, l0, &cfg.spec)?;
-            std::array::from_fn(|l| counts[l].iter().copied().max().unwrap_or(1).max(1) as usize)
+            let (conv, pool) = counts(gpu, l0, &cfg.spec)?;
+            let widest = |c: &[u32]| c.iter().copied().max().unwrap_or(1).max(1) as usize;
+            (
+                std::array::from_fn(|l| widest(&conv[l])),
+                std::array::from_fn(|l| pool.get(l).map_or(1, |p| widest(p))),
+            )
         }
     };
-    record(gpu, l0, &cfg.spec, limits)
+    record(gpu, l0, &cfg.spec, limits, pool_limits)
 }
 
 /// Conv-neighbour counts of every point of every level, before truncation (for calibration and
 /// for "no limit"): one counting pass, no matrices.
 pub fn neighbor_counts(gpu: &Gpu, l0: &[Cloud], spec: &PyramidSpec) -> Result<[Vec<u32>; LEVELS]> {
-    let counting = record(gpu, l0, spec, [0; LEVELS])?;
-    let mut out: [Vec<u32>; LEVELS] = Default::default();
+    Ok(counts(gpu, l0, spec)?.0)
+}
+
+/// Per-level counts: the conv neighbours of every level, and the pool neighbours of levels
+/// 1..LEVELS.
+type Counts = ([Vec<u32>; LEVELS], Vec<Vec<u32>>);
+
+/// The counts of [`neighbor_counts`], and the pool-neighbour counts of every point of levels
+/// 1..LEVELS (in the level it pools into, index l for l -> l+1).
+fn counts(gpu: &Gpu, l0: &[Cloud], spec: &PyramidSpec) -> Result<Counts> {
+    let counting = record(gpu, l0, spec, [0; LEVELS], [0; LEVELS])?;
+    let mut conv: [Vec<u32>; LEVELS] = Default::default();
+    let mut pool = Vec::with_capacity(LEVELS - 1);
     for (l, lv) in counting.levels.iter().enumerate() {
         let n = gpu.read::<u32>(&lv.points.count)?[0] as usize;
-        out[l] = gpu.read::<u32>(&lv.neighbors.count)?[..n].to_vec();
+        conv[l] = gpu.read::<u32>(&lv.neighbors.count)?[..n].to_vec();
+        if let (Some(p), Some(next)) = (&lv.pools, counting.levels.get(l + 1)) {
+            let m = gpu.read::<u32>(&next.points.count)?[0] as usize;
+            pool.push(gpu.read::<u32>(&p.count)?[..m].to_vec());
+        }
     }
-    Ok(out)
+    Ok((conv, pool))
 }
 
 fn host_neighbors(
