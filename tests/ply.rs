@@ -550,6 +550,26 @@ fn doubles_that_float32_cannot_hold_are_refused() {
     assert_eq!(c.points[1], [0.95, 0.95, 100.05]);
 }
 
+/// An ascii file may write more digits than its declared float holds: the same check as for
+/// doubles, on the text's own value, instead of points 2 cm apart read as one.
+#[test]
+fn ascii_floats_whose_text_float32_cannot_hold_are_refused() {
+    let floats: &[&str] = &["float x", "float y", "float z"];
+    let el = [("vertex", 2, floats)];
+    let msg = problem(
+        &file("ascii", &el, b"1000000.01 0 0\n1000000.03 0 0\n"),
+        &STRICT,
+    );
+    assert!(
+        msg.contains("property x: 1000000.01 is declared float, which holds it only as 1000000")
+            && msg.contains("subtract its centre"),
+        "{msg}"
+    );
+    // Digits past float32's precision near the origin read as the binary path would.
+    let c = parse(&file("ascii", &el, b"0.95000001 0 0\n3.25 0 0\n")).unwrap();
+    assert_eq!(c.points[0], [0.95, 0.0, 0.0]);
+}
+
 /// A FIFO or a device is not read (it would block, or never end), nor a folder.
 #[cfg(unix)]
 #[test]

@@ -724,7 +724,25 @@ fn parse_ascii_line(line: &str, element: &ElementDef) -> std::result::Result<Row
     for p in element.properties.values() {
         match &p.data_type {
             PropertyType::Scalar(ty) => {
-                let value = ascii_value(tokens.next(), ty, &p.name)?;
+                let token = tokens.next();
+                let value = ascii_value(token, ty, &p.name)?;
+                if let (ScalarType::Float, Some(Slot::Coord(_)), Some(text)) =
+                    (ty, slot(&p.name), token)
+                {
+                    // The text may hold more than float32 does (a georeferenced scan written
+                    // as "float"): the same check as for double coordinates.
+                    let exact: f64 = text.parse().unwrap_or(value);
+                    if value.is_finite() && (exact - value).abs() > COORDINATE_TOLERANCE {
+                        return Err(format!(
+                            "property {}: {text} is declared float, which holds it only as \
+                             {}: coordinates this far from the origin lose more than {} mm; \
+                             move the cloud near the origin first (subtract its centre)",
+                            p.name,
+                            value as f32,
+                            COORDINATE_TOLERANCE * 1e3
+                        ));
+                    }
+                }
                 row.put(&p.name, value, colour_scale(ty));
             }
             PropertyType::List(count_ty, item_ty) => {
