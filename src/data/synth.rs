@@ -1167,7 +1167,9 @@ pub fn generate_with_progress(
     }
     if asked && val + test >= cfg.rooms {
         return Err(Error::Invalid(format!(
-            "synth: {} rooms cannot hold {} val rooms, {} test rooms and a train room",
+            "synth: {} rooms cannot hold {} val rooms, {} test rooms and a train room apart \
+             (without --val-rooms and --test-rooms, fewer than 3 rooms put the last room in \
+             every split)",
             cfg.rooms, val, test
         )));
     }
@@ -1181,10 +1183,20 @@ pub fn generate_with_progress(
             std::fs::remove_file(&calibration).map_err(|e| Error::io(&calibration, e))?;
         }
     } else if holds_scenes {
+        // A scene is a folder; files alone (a README) are not scenes, but they are kept.
+        let scenes = std::fs::read_dir(&scans)
+            .is_ok_and(|mut e| e.any(|e| e.is_ok_and(|e| e.path().is_dir())));
+        let what = if scenes {
+            "already holds scenes"
+        } else {
+            "is not empty (it holds files)"
+        };
         return Err(Error::dataset(
             &scans,
-            "already holds scenes: synth writes a data set into an empty folder (pass \
-             --replace to remove them first, or choose another --out)",
+            format!(
+                "{what}: synth writes a data set into an empty folder (pass --replace to \
+                 remove them first, or choose another --out)"
+            ),
         ));
     }
     if out.exists() && !out.is_dir() {
