@@ -16,7 +16,7 @@ use crate::eval::{
 use crate::gpu::Gpu;
 use crate::model::{init_model, ModelConfig, Preset, Weights};
 use crate::train::stage1::{self, Stage1Config};
-use crate::train::stage2::{self, Embedder, Stage2Options, META_MAX_POINTS};
+use crate::train::stage2::{self, Embedder, Stage2Options};
 use crate::{Error, Result};
 
 /// Val clouds stage 1 validates on after each epoch. That mIoU is progress shown to the user,
@@ -197,11 +197,13 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     let test_rooms = cfg.test_rooms.unwrap_or(rooms_share(cfg.rooms, 3));
     // Stage 2's tuples draw n* from a third room (SPEC.md 5).
     if cfg.rooms < val_rooms + test_rooms + 3 {
+        let train = cfg.rooms.saturating_sub(val_rooms + test_rooms);
         return Err(Error::Invalid(format!(
-            "demo: {} rooms leave {} train rooms beside {val_rooms} val and {test_rooms} test \
-             rooms; stage 2 needs at least 3 (more --rooms, or fewer --val-rooms/--test-rooms)",
+            "demo: {} rooms leave {train} train room{} beside {val_rooms} val and {test_rooms} \
+             test rooms; stage 2 needs at least 3 (more --rooms, or fewer \
+             --val-rooms/--test-rooms)",
             cfg.rooms,
-            cfg.rooms.saturating_sub(val_rooms + test_rooms)
+            if train == 1 { "" } else { "s" },
         )));
     }
     // The demo owns its run folders: a second demo into the same --out trains afresh.
@@ -263,10 +265,7 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     // and the same point cap as the trained ones.
     let mut untrained = init_model(&ModelConfig::new(Preset::Tiny), cfg.seed);
     untrained.meta.limits = Weights::load(&stage1_model)?.meta.limits;
-    untrained
-        .meta
-        .extra
-        .insert(META_MAX_POINTS.into(), cfg.max_points.to_string());
+    untrained.meta.max_points = Some(cfg.max_points);
     let untrained_path = cfg.out.join("untrained.safetensors");
     untrained.save(&untrained_path)?;
 

@@ -145,6 +145,9 @@ pub fn calibrate_limit(counts: &[u32], ratio: f64) -> usize {
     (sorted[k - 1] as usize).max(1)
 }
 
+/// Clouds [`Calibration::measure`] reads and counts a pass.
+pub const MEASURE_BATCH: usize = 16;
+
 /// File name of the neighbour-limit calibration, written beside a data set.
 pub const CALIBRATION_FILE: &str = "aegis_neighbor_limits.json";
 
@@ -175,6 +178,43 @@ impl Calibration {
             clouds,
             max_points,
         }
+    }
+
+    /// Measures the limits on the clouds `paths`: each read, grid-subsampled and capped at
+    /// `max_points` with `seed` (as training and description do), then counted on the device,
+    /// [`MEASURE_BATCH`] clouds a pass; `progress` gets the clouds done after each pass.
+    pub fn measure(
+        gpu: &crate::gpu::Gpu,
+        paths: &[std::path::PathBuf],
+        max_points: Option<usize>,
+        seed: u64,
+        ratio: f64,
+        progress: &mut dyn FnMut(usize),
+    ) -> crate::Result<Self> {
+        use crate::ops::pyramid::{level0, neighbor_counts, PyramidConfig};
+        let cfg = PyramidConfig {
+            spec: PyramidSpec::default(),
+            limits: None,
+            max_points,
+            seed,
+        };
+        let mut counts: [Vec<u32>; LEVELS] = Default::default();
+        for chunk in paths.chunks(MEASURE_BATCH) {
+            let clouds = chunk
+                .iter()
+                .map(|p| crate::data::ply::read_ply(p, &Default::default()))
+                .collect::<crate::Result<Vec<_>>>()?;
+            if let Some(i) = clouds.iter().position(|c| c.is_empty()) {
+                return Err(crate::Error::dataset(&chunk[i], "the cloud has no points"));
+            }
+            let l0 = level0(gpu, &clouds, &cfg)?;
+            let c = neighbor_counts(gpu, &l0, &cfg.spec)?;
+            for l in 0..LEVELS {
+                counts[l].extend_from_slice(&c[l]);
+            }
+            progress(chunk.len());
+        }
+        Ok(Self::from_counts(&counts, ratio, paths.len(), max_points))
     }
 
     /// Write `dir/aegis_neighbor_limits.json` atomically.

@@ -1263,10 +1263,7 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     // The point cap and the mining reach both stages' runs.
     for run in ["aegis", "aegis-no-attention"] {
         let w = aegis::model::Weights::load(&out.join(run).join("model.safetensors")).unwrap();
-        assert_eq!(
-            w.meta.extra.get(aegis::train::stage2::META_MAX_POINTS),
-            Some(&"400".to_string())
-        );
+        assert_eq!(w.meta.max_points, Some(400));
         let c = aegis::train::Checkpoint::load(&out.join(run).join("checkpoint.safetensors"));
         assert_eq!(
             c.unwrap().extra.get("stage2.hard_negatives"),
@@ -1756,4 +1753,86 @@ fn an_interrupted_demo_removes_its_temporary_folder() {
     let left: Vec<_> = std::fs::read_dir(&tmp).unwrap().flatten().collect();
     assert!(left.is_empty(), "left behind {:?}", left[0].path());
     std::fs::remove_dir_all(&tmp).unwrap();
+}
+
+/// The no-colour model (input [1], the authors' second checkpoint, KEYS.md 1.6) end to end:
+/// `init --no-colour` writes its shapes, stage 1 trains it, stage 2 and extract tell it by its
+/// first convolution, and --no-colour beside colour weights is refused by name.
+#[test]
+fn the_no_colour_model_trains_and_describes() {
+    let data = synth("no-colour", 6, 4);
+    let dir = data.with_extension("runs");
+    let path = |p: &str| dir.join(p).to_str().unwrap().to_string();
+    std::fs::create_dir_all(&dir).unwrap();
+    aegis_ok(&[
+        "init",
+        "--preset",
+        "tiny",
+        "--no-colour",
+        "--out",
+        &path("nc.st"),
+    ]);
+    let init = aegis::model::Weights::load(&dir.join("nc.st")).unwrap();
+    assert_eq!(init.get(aegis::model::FIRST_KPCONV).unwrap().shape[1], 1);
+    let d = data.to_str().unwrap();
+    let stage1 = |out: &str, extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--stage",
+            "1",
+            "--preset",
+            "tiny",
+            "--data",
+            d,
+            "--max-points",
+            "300",
+            "--val-clouds",
+            "2",
+        ];
+        let out = path(out);
+        a.extend(["--out", out.as_str()]);
+        a.extend_from_slice(extra);
+        aegis(&a)
+    };
+    let o = stage1("s1", &["--no-colour"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Weights that say which input they take need no flag.
+    let nc = path("nc.st");
+    let o = stage1("s1-init", &["--init", &nc]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let colour = fixture("tiny_stage1_synth.safetensors");
+    let o = stage1("s1-clash", &["--no-colour", "--init", &colour]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--no-colour asks for the no-colour model"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let (s1, s2) = (path("s1/model.safetensors"), path("s2"));
+    aegis_ok(&[
+        "train",
+        "--stage",
+        "2",
+        "--preset",
+        "tiny",
+        "--data",
+        d,
+        "--init",
+        &s1,
+        "--out",
+        &s2,
+        "--epochs",
+        "1",
+        "--max-tuples",
+        "2",
+        "--max-points",
+        "300",
+    ]);
+    let (model, npy) = (path("s2/model.safetensors"), path("d.npy"));
+    aegis_ok(&["extract", "--weights", &model, "--input", d, "--out", &npy]);
+    let ([rows, _], values) = aegis::data::npy::read_npy_f32(Path::new(&npy)).unwrap();
+    assert_eq!(rows, 24);
+    assert!(values.iter().all(|v| v.is_finite()));
+    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&data).unwrap();
 }

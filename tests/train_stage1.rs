@@ -131,6 +131,8 @@ fn training_beats_the_untrained_model() {
     let model_cfg = ModelConfig::new(Preset::Tiny);
     let trained = Weights::load(&dir.0.join("run/model.safetensors")).unwrap();
     let limits = trained.meta.limits.expect("limits stored with the weights");
+    // And the cap they were measured at, which describing with them applies.
+    assert_eq!(trained.meta.max_points, Some(CAP));
     let fresh = init_weights(&kpfcnn_keys(&model_cfg), cfg.seed);
     let untrained = Trainer::new(&gpu, &model_cfg, &fresh, limits, Some(CAP)).unwrap();
     let val = Dataset::open(&root, Split::Val).unwrap();
@@ -332,7 +334,7 @@ fn resumed_runs_equal_an_uninterrupted_run() {
 
 #[test]
 fn paper_preset_runs_a_training_step() {
-    // The paper-size network (about 15 M parameters with the decoder) on real-size clouds:
+    // The paper-size network (6.8 M parameters of KP-FCNN, KEYS.md) on real-size clouds:
     // one SGD step and a validation pass, so every paper-width kernel and binding is exercised.
     let gpu = gpu();
     let tmp = TempDir::new("paper-step");
@@ -402,4 +404,58 @@ fn augmentation_changes_the_run_and_is_checked_on_resume() {
         err.contains("training clouds ") && err.contains("clouds #") && !err.contains("--lr"),
         "{err}"
     );
+}
+
+/// Neighbour limits go with the point cap they were measured at: a run from an --init file
+/// whose limits were measured at another cap calibrates its own, and keeps the file's at the
+/// same cap.
+#[test]
+fn initial_limits_of_another_cap_are_not_used() {
+    let dir = TempDir::new("init-cap");
+    let root = synth(&dir.0, 3, 2, 6);
+    let gpu = gpu();
+    let model_cfg = ModelConfig::new(Preset::Tiny);
+    let tight = [3; LEVELS];
+    let run_at = |name: &str, file_cap: usize| {
+        let mut w = init_weights(&kpfcnn_keys(&model_cfg), 0);
+        w.meta.limits = Some(tight);
+        w.meta.max_points = Some(file_cap);
+        let init = dir.0.join(format!("{name}.safetensors"));
+        w.save(&init).unwrap();
+        let mut cfg = Stage1Config::new(&root, Preset::Tiny, dir.0.join(name));
+        cfg.init = Some(init);
+        cfg.epochs = 1;
+        cfg.max_points = Some(CAP);
+        cfg.val_clouds = Some(1);
+        run(&gpu, &cfg).unwrap();
+        Weights::load(&dir.0.join(name).join("model.safetensors")).unwrap()
+    };
+    let same = run_at("same", CAP);
+    assert_eq!(same.meta.limits, Some(tight));
+    let other = run_at("other", CAP * 3);
+    assert_eq!(other.meta.max_points, Some(CAP));
+    assert_ne!(
+        other.meta.limits,
+        Some(tight),
+        "limits of another cap were used"
+    );
+}
+
+/// The grid subsampling votes on the file's NYU40 ids and the classes come after: a voxel of
+/// ids {14, 14, 13, 15, 17} is class 14's (13, 15 and 17 are not classes), as in the reference,
+/// not ignored because the three ignored ids outvote it.
+#[test]
+fn the_voxel_vote_counts_nyu40_ids_before_they_become_classes() {
+    let gpu = gpu();
+    let cfg = ModelConfig::new(Preset::Tiny);
+    let weights = init_weights(&kpfcnn_keys(&cfg), 0);
+    let cloud = aegis::data::Cloud {
+        points: (0..5).map(|i| [0.001 * i as f32, 0.002, 0.003]).collect(),
+        colors: None,
+        labels: Some(vec![14, 13, 15, 14, 17]),
+    };
+    let trainer = Trainer::new(&gpu, &cfg, &weights, [8; LEVELS], None).unwrap();
+    let (labels, _) = trainer.predict(std::slice::from_ref(&cloud), 0).unwrap();
+    assert_eq!(labels, vec![aegis::model::nyu40_to_class(14)]);
+    assert_ne!(labels, vec![-1]);
 }

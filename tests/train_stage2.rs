@@ -659,3 +659,56 @@ fn learns_without_collapsing(name: &str, attention: bool, cap: usize) {
     );
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// A model records the point cap it trained at, and neighbour limits go with the cap they were
+/// measured at: a stage-2 run from weights trained at another cap measures its own limits
+/// instead of truncating with those (and its model does not inherit the --init file's cap,
+/// which extract and eval would then apply); at the same cap the file's limits are kept.
+#[test]
+fn a_model_keeps_its_own_point_cap_and_the_limits_measured_at_it() {
+    let gpu = common::gpu();
+    let dir = scratch("stage2-cap");
+    let data = dir.join("data");
+    synth(&data, 6, 1, 4, 12);
+    let cfg = ModelConfig::new(Preset::Tiny);
+    // An encoder whose file says it was trained at 600 points with these (tight) limits.
+    let mut init = init_model(&cfg, 3);
+    let tight = [3, 3, 3, 3, 3];
+    init.meta.limits = Some(tight);
+    init.meta.max_points = Some(600);
+    let init_path = dir.join("init.safetensors");
+    init.save(&init_path).unwrap();
+    let short = |init: &Path, out: &str, cap: Option<usize>| {
+        let mut o = options(&data, init, &dir.join(out), 1);
+        o.max_points = cap;
+        o.max_tuples = Some(2);
+        o.validate_initial = false;
+        o
+    };
+
+    let at_600 = run(&gpu, &short(&init_path, "at600", Some(600))).unwrap();
+    let m600 = Weights::load(&at_600.model).unwrap();
+    assert_eq!(m600.meta.max_points, Some(600));
+    assert_eq!(
+        m600.meta.limits,
+        Some(tight),
+        "the same cap keeps the file's limits"
+    );
+
+    let at_256 = run(&gpu, &short(&init_path, "at256", Some(256))).unwrap();
+    let m256 = Weights::load(&at_256.model).unwrap();
+    assert_eq!(m256.meta.max_points, Some(256));
+    let measured = aegis::pyramid::Calibration::load(&data)
+        .unwrap()
+        .expect("the run calibrated beside the data");
+    assert_eq!(measured.max_points, Some(256));
+    assert_eq!(m256.meta.limits, Some(measured.limits));
+    assert_ne!(measured.limits, tight);
+
+    // From that model at the preset's default cap: the model says 2000, not 256, and
+    // describes clouds at 2000.
+    let default_cap = run(&gpu, &short(&at_256.model, "default", None)).unwrap();
+    let m = Weights::load(&default_cap.model).unwrap();
+    assert_eq!(m.meta.max_points, Some(cfg.max_points));
+    std::fs::remove_dir_all(dir).unwrap();
+}

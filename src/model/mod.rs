@@ -23,7 +23,7 @@ pub use init::{init_model, init_weights};
 pub use keys::{encoder_keys, head_keys, kpfcnn_keys, model_keys, trainable_params, KeySpec, Kind};
 pub use params::{DeviceParam, DeviceParams};
 pub use preset::{
-    nyu40_to_class, BlockKind, DecoderUnary, EncoderBlock, ModelConfig, Preset, NYU40_CLASSES,
-    TAP_BLOCKS,
+    nyu40_to_class, BlockKind, DecoderUnary, EncoderBlock, ModelConfig, Preset, FIRST_KPCONV,
+    NYU40_CLASSES, TAP_BLOCKS,
 };
 pub use weights::{Meta, Param, Weights};

@@ -47,6 +47,9 @@ pub fn nyu40_to_class(label: i32) -> i32 {
         .map_or(-1, |c| c as i32)
 }
 
+/// The first KPConv's weights, `[K, in_features, out / 2]`: what tells a no-colour model.
+pub const FIRST_KPCONV: &str = "encoder_blocks.0.KPConv.weights";
+
 /// Encoder blocks whose outputs feed the head: F2, F4 and F5 (SPEC.md 3).
 pub const TAP_BLOCKS: [usize; 3] = [4, 10, 13];
 
@@ -191,6 +194,31 @@ impl ModelConfig {
             leaky_slope: 0.1,
             attention: true,
         }
+    }
+
+    /// The input channels that `weights` were made for: 1 when their first KPConv takes one
+    /// channel (the authors' no-colour model, KEYS.md 1.6: `[15, 1, 32]`), 4 for `[1, r, g, b]`;
+    /// unchanged when the weights lack that tensor. Any other width is an error.
+    pub fn with_input_of(mut self, weights: &crate::model::Weights) -> crate::Result<Self> {
+        if let Some(p) = weights.get(FIRST_KPCONV) {
+            match p.shape.get(1) {
+                Some(&c @ (1 | 4)) => self.in_features = c,
+                _ => {
+                    return Err(crate::Error::Invalid(format!(
+                        "{FIRST_KPCONV} has shape {:?}: KP-FCNN's first convolution takes 1 \
+                         ([1], the no-colour model) or 4 ([1, r, g, b]) input channels",
+                        p.shape
+                    )))
+                }
+            }
+        }
+        Ok(self)
+    }
+
+    /// The configuration of the no-colour model (`colour` false: input `[1]`) or the usual one.
+    pub fn with_colour(mut self, colour: bool) -> Self {
+        self.in_features = if colour { 4 } else { 1 };
+        self
     }
 
     /// The same configuration with the attention head switched on or off. The head width

@@ -27,6 +27,8 @@ const META_PRESET: &str = "aegis.preset";
 const META_ATTENTION: &str = "aegis.attention";
 const META_SEED: &str = "aegis.seed";
 const META_LIMITS: &str = "aegis.limits";
+/// Metadata key of [`Meta::max_points`].
+pub const META_MAX_POINTS: &str = "aegis.max_points";
 /// Metadata key of the checksum [`Weights::save`] writes and [`Weights::load`] checks.
 const META_CHECKSUM: &str = "aegis.checksum";
 /// Tensors a mismatch report names per kind (missing, extra, wrong shape) before it counts.
@@ -53,6 +55,10 @@ pub struct Meta {
     pub seed: Option<u64>,
     /// Calibrated neighbour limits per level.
     pub limits: Option<[usize; LEVELS]>,
+    /// The point cap the weights were trained at, which their neighbour limits were measured
+    /// at and which describing clouds with them applies (`None`: the preset's default, for
+    /// files that do not say).
+    pub max_points: Option<usize>,
     /// Every other metadata entry, kept as written.
     pub extra: BTreeMap<String, String>,
 }
@@ -168,6 +174,7 @@ impl Weights {
         self.meta.attention = self.meta.attention.or(m.attention);
         self.meta.seed = self.meta.seed.or(m.seed);
         self.meta.limits = self.meta.limits.or(m.limits);
+        self.meta.max_points = self.meta.max_points.or(m.max_points);
         for (k, v) in m.extra {
             self.meta.extra.entry(k).or_insert(v);
         }
@@ -430,6 +437,9 @@ impl Meta {
             let s: Vec<String> = l.iter().map(usize::to_string).collect();
             m.insert(META_LIMITS.into(), s.join(","));
         }
+        if let Some(c) = self.max_points {
+            m.insert(META_MAX_POINTS.into(), c.to_string());
+        }
         m
     }
 
@@ -468,6 +478,15 @@ impl Meta {
                             .ok_or_else(|| {
                                 bad(key, value, "five comma-separated positive counts")
                             })?,
+                    )
+                }
+                META_MAX_POINTS => {
+                    meta.max_points = Some(
+                        value
+                            .parse()
+                            .ok()
+                            .filter(|&c: &usize| c > 0)
+                            .ok_or_else(|| bad(key, value, "a positive count of points"))?,
                     )
                 }
                 _ => {

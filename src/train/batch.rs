@@ -60,10 +60,12 @@ pub fn map_labels(cloud: &mut Cloud) {
     }
 }
 
-/// Read a labelled training cloud: points, colours if present, labels mapped to classes. A file
-/// without labels or without points is an error naming it.
+/// Read a labelled training cloud: points, colours if present, and labels as the file has them
+/// (NYU40 ids). The stage-1 trainer maps them to classes after the grid subsampling, whose
+/// majority vote counts the file's ids as the reference's does (mapped first, every ignored id
+/// would vote as one). A file without labels or without points is an error naming it.
 pub fn read_labelled(path: &Path) -> Result<Cloud> {
-    let mut cloud = read_ply(path, &ReadOptions::default())?;
+    let cloud = read_ply(path, &ReadOptions::default())?;
     if cloud.is_empty() {
         return Err(Error::dataset(path, "the cloud has no points"));
     }
@@ -74,7 +76,6 @@ pub fn read_labelled(path: &Path) -> Result<Cloud> {
              on labelled clouds",
         ));
     }
-    map_labels(&mut cloud);
     Ok(cloud)
 }
 

@@ -26,8 +26,7 @@ use crate::data::augment::Augmentation;
 use crate::data::scannetpr::Split;
 use crate::gpu::Gpu;
 use crate::model::{init_weights, kpfcnn_keys, ModelConfig, Preset, Weights};
-use crate::ops::pyramid::{level0, neighbor_counts, PyramidConfig};
-use crate::pyramid::{Calibration, PyramidSpec, LEVELS};
+use crate::pyramid::{Calibration, LEVELS};
 use crate::rng::Rng;
 use crate::train::batch::{batches, read_labelled, shuffled, Dataset, Prefetch};
 use crate::train::{checkpoint_due, Checkpoint, RunDir};
@@ -83,6 +82,9 @@ pub struct Stage1Config {
     pub stop_after: Option<u64>,
     /// Draw a progress bar.
     pub progress: bool,
+    /// Colour input features ([1, r, g, b]); `false`: the no-colour model ([1]). Weights a run
+    /// starts from (--init, or its checkpoint) say which themselves.
+    pub colour: bool,
 }
 
 impl Stage1Config {
@@ -107,6 +109,7 @@ impl Stage1Config {
             val_clouds: None,
             stop_after: None,
             progress: false,
+            colour: true,
         }
     }
 }
@@ -378,25 +381,15 @@ pub fn resolve_limits(
         None => {}
     }
     let picked = Rng::new(seed).sample_indices(train.len(), CALIBRATION_CLOUDS.min(train.len()));
-    let pcfg = PyramidConfig {
-        spec: PyramidSpec::default(),
-        limits: None,
+    let paths: Vec<PathBuf> = picked.iter().map(|&i| train.paths[i].clone()).collect();
+    let cal = Calibration::measure(
+        gpu,
+        &paths,
         max_points,
         seed,
-    };
-    let mut counts: [Vec<u32>; LEVELS] = Default::default();
-    for chunk in picked.chunks(16) {
-        let clouds = chunk
-            .iter()
-            .map(|&i| read_labelled(&train.paths[i]))
-            .collect::<Result<Vec<_>>>()?;
-        let l0 = level0(gpu, &clouds, &pcfg)?;
-        let c = neighbor_counts(gpu, &l0, &pcfg.spec)?;
-        for l in 0..LEVELS {
-            counts[l].extend_from_slice(&c[l]);
-        }
-    }
-    let cal = Calibration::from_counts(&counts, CALIBRATION_RATIO, picked.len(), max_points);
+        CALIBRATION_RATIO,
+        &mut |_| {},
+    )?;
     if existing.is_some() {
         eprintln!("calibrated neighbour limits {:?}", cal.limits);
         return Ok(cal.limits);
@@ -470,7 +463,7 @@ pub fn class_counts(data: &Dataset, classes: usize, limit: usize) -> Result<Vec<
         let i = k * n / take;
         let cloud = read_labelled(&data.paths[i])?;
         for &l in cloud.labels.as_deref().unwrap_or(&[]) {
-            if let Ok(c) = usize::try_from(l) {
+            if let Ok(c) = usize::try_from(crate::model::nyu40_to_class(l)) {
                 if c < classes {
                     counts[c] += 1;
                 }
@@ -507,9 +500,36 @@ pub fn balanced_class_weights(counts: &[u64], power: f64) -> Vec<f32> {
     raw.iter().map(|w| (w / mean) as f32).collect()
 }
 
+/// The model configuration of a run: the preset, with the input channels of the weights it
+/// starts from (its checkpoint when it resumes, else --init), or `cfg.colour`'s for fresh ones.
+fn input_config(cfg: &Stage1Config) -> Result<ModelConfig> {
+    let fresh = ModelConfig::new(cfg.preset).with_colour(cfg.colour);
+    let checkpoint = cfg.out.join(super::CHECKPOINT_FILE);
+    let from = if cfg.resume && checkpoint.is_file() {
+        Some(checkpoint)
+    } else {
+        cfg.init.clone()
+    };
+    let Some(path) = from else {
+        return Ok(fresh);
+    };
+    let w = Weights::load(&path)?;
+    let model = fresh
+        .clone()
+        .with_input_of(&w)
+        .map_err(|e| Error::checkpoint(&path, e.to_string()))?;
+    if !cfg.colour && model.in_features != fresh.in_features {
+        return Err(Error::checkpoint(
+            &path,
+            "takes colour ([1, r, g, b]) input, but --no-colour asks for the no-colour model",
+        ));
+    }
+    Ok(model)
+}
+
 /// Run stage-1 training as `cfg` says; returns the log records of the epochs run now.
 pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
-    let model_cfg = ModelConfig::new(cfg.preset);
+    let model_cfg = input_config(cfg)?;
     model_cfg.validate()?;
     if cfg.batch == 0 {
         return Err(Error::Invalid("--batch must be at least 1".into()));
@@ -536,16 +556,24 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
     let val = Dataset::open(&cfg.data, Split::Val)?;
     let key = run_key(cfg, max_points, &train);
     let mut st = start(&run_dir, &model_cfg, cfg, &key)?;
+    // Limits that the weights (an --init file) carry were measured at their cap: at another
+    // one they would truncate far more (or fewer) neighbourhoods than calibrated.
+    let stored = match (st.weights.meta.limits, st.weights.meta.max_points) {
+        (Some(_), Some(c)) if Some(c) != max_points => {
+            eprintln!(
+                "note: the initial weights' neighbour limits were measured with a cap of {c} \
+                 points, this run has {}: they are not used",
+                cap_text(max_points)
+            );
+            None
+        }
+        (stored, _) => stored,
+    };
     let limits = resolve_limits(
-        gpu,
-        &cfg.data,
-        &train,
-        cfg.limits,
-        st.weights.meta.limits,
-        max_points,
-        cfg.seed,
+        gpu, &cfg.data, &train, cfg.limits, stored, max_points, cfg.seed,
     )?;
     st.weights.meta.limits = Some(limits);
+    st.weights.meta.max_points = max_points;
     let mut trainer = Trainer::new(gpu, &model_cfg, &st.weights, limits, max_points)?;
     if cfg.class_weight_power != 0.0 {
         let counts = class_counts(&train, model_cfg.classes, CLASS_COUNT_CLOUDS)?;

@@ -722,13 +722,11 @@ impl Embedder {
             .meta
             .attention
             .unwrap_or_else(|| weights.get("TE_2.self_attn.in_proj_weight").is_some());
-        let mut cfg = ModelConfig::new(preset).with_attention(attention);
-        if let Some(cap) = weights.meta.extra.get(META_MAX_POINTS) {
-            cfg.max_points = cap.parse().map_err(|_| {
-                Error::Invalid(format!(
-                    "the weights' {META_MAX_POINTS} {cap:?} is not a count"
-                ))
-            })?;
+        let mut cfg = ModelConfig::new(preset)
+            .with_attention(attention)
+            .with_input_of(weights)?;
+        if let Some(cap) = weights.meta.max_points {
+            cfg.max_points = cap;
         }
         let head = Head::new(&cfg)?;
         if !head.keys().iter().any(|k| weights.get(&k.name).is_some()) {
@@ -935,6 +933,9 @@ pub struct Stage2Options {
     pub progress: bool,
 }
 
+/// Epochs of a stage-2 run that does not say: the paper's "about 20" (SPEC.md 5).
+pub const DEFAULT_EPOCHS: usize = 20;
+
 impl Stage2Options {
     /// SPEC.md 5's settings for `data`, `init` and `out`: 20 epochs, Adam lr 1e-4, decay 1e-3,
     /// lr x 0.9 per epoch, the paper's other negative, the `paper` preset with attention.
@@ -945,7 +946,7 @@ impl Stage2Options {
             preset: Preset::Paper,
             attention: true,
             out,
-            epochs: 20,
+            epochs: DEFAULT_EPOCHS,
             resume: false,
             seed: 0,
             lr: 1e-4,
@@ -1021,8 +1022,6 @@ pub struct Stage2Report {
     pub model: PathBuf,
 }
 
-/// Metadata key of a point cap that differs from the preset's.
-pub const META_MAX_POINTS: &str = "aegis.max_points";
 const EXTRA_POSITION: &str = "stage2.position";
 const EXTRA_LOSS_SUM: &str = "stage2.loss_sum";
 const EXTRA_SECONDS: &str = "stage2.seconds";
@@ -1272,11 +1271,9 @@ impl<'g> Trainer<'g> {
         w.meta
             .extra
             .insert(STAGE2_SEED.into(), self.seed.to_string());
-        if self.cfg.max_points != ModelConfig::new(self.cfg.preset).max_points {
-            w.meta
-                .extra
-                .insert(META_MAX_POINTS.into(), self.cfg.max_points.to_string());
-        }
+        // Always this run's cap: an --init file's own (or none) would describe clouds at
+        // another one.
+        w.meta.max_points = Some(self.cfg.max_points);
         Ok(w)
     }
 
@@ -1542,14 +1539,33 @@ pub const VLAD_INIT_TOKENS: usize = 16384;
 /// Lloyd iterations of that k-means.
 const VLAD_INIT_ITERATIONS: usize = 30;
 
-fn resolve_limits(opts: &Stage2Options, init: &Weights) -> Result<Limits> {
+/// Neighbour limits: --limits; else the --init file's, when they were measured at this run's
+/// point cap `cap` (or the file does not say at which); else the calibration beside the data
+/// made at this cap; none when neither the file nor the data has any. Limits measured at
+/// another cap would truncate far more (or fewer) neighbourhoods than calibrated, so then
+/// they are measured anew at this cap (as stage 1 does).
+fn resolve_limits(gpu: &Gpu, opts: &Stage2Options, init: &Weights, cap: usize) -> Result<Limits> {
     if opts.limits.is_some() {
         return Ok(opts.limits);
     }
-    if init.meta.limits.is_some() {
-        return Ok(init.meta.limits);
+    match (init.meta.limits, init.meta.max_points) {
+        (Some(l), None) => return Ok(Some(l)),
+        (Some(l), Some(c)) if c == cap => return Ok(Some(l)),
+        (Some(_), Some(c)) => eprintln!(
+            "note: the neighbour limits of {} were measured with a cap of {c} points, this \
+             run has {cap}: they are not used",
+            opts.init.display()
+        ),
+        (None, _) => match Calibration::load(&opts.data)? {
+            None => return Ok(None),
+            Some(c) if c.max_points == Some(cap) => return Ok(Some(c.limits)),
+            // Stage 1's calibration says that the file's cap differs.
+            Some(_) => {}
+        },
     }
-    Ok(Calibration::load(&opts.data)?.map(|c| c.limits))
+    let train = super::batch::Dataset::open(&opts.data, Split::Train)?;
+    super::stage1::resolve_limits(gpu, &opts.data, &train, None, None, Some(cap), opts.seed)
+        .map(Some)
 }
 
 fn append_log(run: &RunDir, line: &EpochLog) -> Result<()> {
@@ -1711,8 +1727,11 @@ pub fn run_sharing_taps(
 ) -> Result<Stage2Report> {
     opts.check()?;
     let run = RunDir::start(&opts.out, opts.resume)?;
-    let cfg = run_config(opts);
     let init = Weights::load(&opts.init)?;
+    // A no-colour encoder (input [1]) is told by its first convolution's shape.
+    let cfg = run_config(opts)
+        .with_input_of(&init)
+        .map_err(|e| Error::checkpoint(&opts.init, e.to_string()))?;
     // The encoder's tensors must be in the --init file: an error that names it, not "the
     // weights" of the model built from it.
     init.check(&opts.init, &crate::model::encoder_keys(&cfg), true)?;
@@ -1731,7 +1750,8 @@ pub fn run_sharing_taps(
     }
     let sampler = TupleSampler::new(&train, opts.other_negative)?;
     let head = Head::new(&cfg)?;
-    let pyramid = pyramid_config(&cfg, resolve_limits(opts, &init)?, opts.seed);
+    let limits = resolve_limits(gpu, opts, &init, cfg.max_points)?;
+    let pyramid = pyramid_config(&cfg, limits, opts.seed);
     let key = TapKey::of(opts, &pyramid);
     let split_taps = match taps.take() {
         Some(t) if t.key == key => t,

@@ -68,7 +68,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let weights = Weights::load(&args.weights)?;
     let preset = Preset::of_weights(weights.meta.preset, args.preset)
         .with_context(|| args.weights.display().to_string())?;
-    let cfg = ModelConfig::new(preset);
+    let mut cfg = ModelConfig::new(preset).with_input_of(&weights)?;
+    // The cap the weights were trained at (the demo's 600), as extract and eval apply it.
+    if let Some(cap) = weights.meta.max_points {
+        cfg.max_points = cap;
+    }
     let limits = crate::pyramid::limits_arg(args.limits.as_deref())?.or(weights.meta.limits);
     let cloud = read_ply(&args.input, &ReadOptions::default())?;
     let gpu = args.adapter.open()?;
@@ -97,6 +101,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     put(&gpu, &mut out, "P5", &taps.p5, taps.n5, 3)?;
     out.meta.preset = Some(preset);
     out.meta.limits = Some(pyramid.limits);
+    out.meta.max_points = Some(cfg.max_points);
     out.meta
         .extra
         .insert("aegis.input".into(), args.input.display().to_string());

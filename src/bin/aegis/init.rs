@@ -21,11 +21,17 @@ pub struct Args {
     /// Use the "w/o attention" head of the paper's ablation (PRNet) instead of TransPRNet.
     #[arg(long)]
     pub no_attention: bool,
+    /// The no-colour model: input features [1] instead of [1, r, g, b] (the authors' second
+    /// checkpoint; KEYS.md 1.6), e.g. as the --like file of tools/convert_checkpoint.py.
+    #[arg(long)]
+    pub no_colour: bool,
 }
 
 /// Runs `aegis init`.
 pub fn run(args: &Args) -> anyhow::Result<()> {
-    let cfg = ModelConfig::new(args.preset).with_attention(!args.no_attention);
+    let cfg = ModelConfig::new(args.preset)
+        .with_attention(!args.no_attention)
+        .with_colour(!args.no_colour);
     cfg.validate()?;
     let start = Instant::now();
     let weights = init_model(&cfg, args.seed);

@@ -198,9 +198,6 @@ pub struct CalibrateArgs {
     adapter: AdapterArgs,
 }
 
-/// Clouds per counting pass.
-const CALIBRATION_BATCH: usize = 16;
-
 pub fn calibrate(args: &CalibrateArgs) -> anyhow::Result<()> {
     if !(args.ratio > 0.0 && args.ratio <= 1.0) {
         anyhow::bail!("--ratio must be in (0, 1], got {}", args.ratio);
@@ -223,29 +220,20 @@ pub fn calibrate(args: &CalibrateArgs) -> anyhow::Result<()> {
     let mut rng = aegis::rng::Rng::new(args.seed);
     let picked = rng.sample_indices(set.frames.len(), args.clouds.min(set.frames.len()));
     let gpu = args.adapter.open()?;
-    let cfg = PyramidConfig {
-        spec: PyramidSpec::default(),
-        limits: None,
-        max_points: Some(preset_cap(&args.preset)),
-        seed: args.seed,
-    };
+    let paths: Vec<_> = picked
+        .iter()
+        .map(|&i| set.frames[i].cloud.clone())
+        .collect();
     let bar = indicatif::ProgressBar::new(picked.len() as u64);
-    let mut counts: [Vec<u32>; LEVELS] = Default::default();
-    for batch in picked.chunks(CALIBRATION_BATCH) {
-        let clouds = batch
-            .iter()
-            .map(|&i| read_ply(&set.frames[i].cloud, &ReadOptions::default()))
-            .collect::<aegis::Result<Vec<_>>>()?;
-        let l0 = level0(&gpu, &clouds, &cfg)?;
-        let c = aegis::ops::pyramid::neighbor_counts(&gpu, &l0, &cfg.spec)?;
-        for l in 0..LEVELS {
-            counts[l].extend_from_slice(&c[l]);
-        }
-        bar.inc(batch.len() as u64);
-    }
+    let cal = aegis::pyramid::Calibration::measure(
+        &gpu,
+        &paths,
+        Some(preset_cap(&args.preset)),
+        args.seed,
+        args.ratio,
+        &mut |n| bar.inc(n as u64),
+    )?;
     bar.finish_and_clear();
-    let cal =
-        aegis::pyramid::Calibration::from_counts(&counts, args.ratio, picked.len(), cfg.max_points);
     let path = cal.save(&args.data)?;
     println!(
         "level  limit  (ratio {:.2} of neighbourhoods untouched, {} clouds)",

@@ -26,9 +26,10 @@ pub struct Args {
     /// Run folder: log.jsonl, model.safetensors, checkpoint.safetensors.
     #[arg(long)]
     pub out: PathBuf,
-    /// Total epochs (a resumed run counts the epochs already done).
-    #[arg(long, default_value_t = 1)]
-    pub epochs: u64,
+    /// Total epochs (a resumed run counts the epochs already done). Default: stage 1 one epoch
+    /// (a first try: KPConv's own runs train hundreds), stage 2 the paper's 20 (SPEC.md 5).
+    #[arg(long)]
+    pub epochs: Option<u64>,
     /// Stage 1: clouds per batch.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
@@ -57,6 +58,9 @@ pub struct Args {
     /// Stage 2: train the "w/o attention" head (the paper's ablation) instead.
     #[arg(long)]
     pub no_attention: bool,
+    /// Stage 1: train the no-colour model (input features [1] instead of [1, r, g, b]).
+    #[arg(long)]
+    pub no_colour: bool,
     /// Stage 2: the rule for the other negative n*: `paper` (a room different from the anchor's
     /// and every negative's) or `reference` (the authors' code: the anchor's own room).
     #[arg(long, default_value = "paper")]
@@ -129,10 +133,13 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     }
 }
 
+/// `--epochs` of a stage-1 run that does not say.
+const STAGE1_EPOCHS: u64 = 1;
+
 fn stage1_entry(args: &Args) -> anyhow::Result<()> {
     let gpu = args.adapter.open()?;
     let cfg = Stage1Config {
-        epochs: args.epochs,
+        epochs: args.epochs.unwrap_or(STAGE1_EPOCHS),
         batch: args.batch,
         init: args.init.clone(),
         resume: args.resume,
@@ -149,6 +156,7 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
         } else {
             Augmentation::KPCONV
         },
+        colour: !args.no_colour,
         ..Stage1Config::new(&args.data, args.preset, &args.out)
     };
 
@@ -221,6 +229,7 @@ fn other_stage_flags(args: &Args) -> anyhow::Result<()> {
                 ("--no-augment", args.no_augment),
                 ("--val-clouds", args.val_clouds.is_some()),
                 ("--batch", args.batch != 4),
+                ("--no-colour", args.no_colour),
             ]
             .to_vec(),
         ),
@@ -250,7 +259,9 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         .context("stage 2 needs --init STAGE1.safetensors: the trained encoder")?;
     let opts = aegis::train::stage2::Stage2Options {
         preset: args.preset,
-        epochs: args.epochs as usize,
+        epochs: args
+            .epochs
+            .map_or(aegis::train::stage2::DEFAULT_EPOCHS, |e| e as usize),
         resume: args.resume,
         seed: args.seed,
         limits: crate::pyramid::limits_arg(args.limits.as_deref())?,

@@ -12,6 +12,7 @@ use crate::ops::loss::{predictions, weighted_cross_entropy};
 use crate::ops::optim::SgdConfig;
 use crate::ops::pyramid::{build, level0, DevicePyramid, PyramidConfig};
 use crate::pyramid::{PyramidSpec, LEVELS};
+use crate::train::batch::map_labels;
 use crate::{Error, Result};
 
 /// Stage-1 learning rate at epoch 0 (SPEC.md 3).
@@ -142,13 +143,18 @@ impl<'g> Trainer<'g> {
             seed,
             ..self.pyramid.clone()
         };
-        let l0 = level0(self.gpu, clouds, &cfg)?;
+        let mut l0 = level0(self.gpu, clouds, &cfg)?;
+        // Classes from the voxels' majority NYU40 ids (see `read_labelled`).
+        l0.iter_mut().for_each(map_labels);
         let pyramid = build(self.gpu, &l0, &cfg)?;
         Ok((l0, pyramid))
     }
 
-    /// One SGD step on a batch of labelled clouds (labels already classes, -1 ignored) at
-    /// learning rate `lr`; `seed` draws the point cap.
+    /// One SGD step on a batch of labelled clouds (NYU40 ids, as [`read_labelled`] gives
+    /// them: mapped to classes after the grid subsampling, other ids ignored) at learning
+    /// rate `lr`; `seed` draws the point cap.
+    ///
+    /// [`read_labelled`]: crate::train::batch::read_labelled
     pub fn step(&mut self, clouds: &[Cloud], lr: f64, seed: u64) -> Result<StepStats> {
         let gpu = self.gpu;
         let (l0, pyramid) = self.pyramid(clouds, seed)?;
