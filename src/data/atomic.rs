@@ -128,7 +128,17 @@ pub fn remove_live_temporaries() -> usize {
         // Not through a symbolic link: only what this process made goes.
         match std::fs::symlink_metadata(path) {
             Ok(m) if m.is_dir() => {
-                let _ = std::fs::remove_dir_all(path);
+                // Other threads may still be writing into it (the demo's scenes): a pass can
+                // meet files made after it listed the folder, so passes go on until it is gone
+                // (for 2 s at most).
+                for _ in 0..200 {
+                    if std::fs::remove_dir_all(path).is_ok()
+                        || std::fs::symlink_metadata(path).is_err()
+                    {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
             }
             Ok(_) => {
                 let _ = std::fs::remove_file(path);
