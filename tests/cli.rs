@@ -900,9 +900,7 @@ fn a_demo_with_bad_stage2_settings_stops_at_once() {
 /// A fresh folder for an extract test, named after `tag`, holding `tiny` weights as `aegis init`
 /// writes them (no neighbour limits); the caller removes it.
 fn extract_dir(tag: &str) -> (std::path::PathBuf, String) {
-    let dir = std::env::temp_dir().join(format!("aegis-extract-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir(&format!("extract-{tag}"));
     let w = dir.join("w.safetensors");
     aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
     (dir, w.to_str().unwrap().to_string())
@@ -1643,6 +1641,25 @@ fn eval_without_queries_is_an_error_naming_the_split_and_the_data() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// An empty folder in the temporary directory, named after `tag` (the caller removes it).
+fn fresh_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("aegis-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// `aegis args` started with its output discarded and `envs` added to its environment.
+fn spawn_quiet(args: &[&str], envs: &[(&str, &Path)]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_aegis"))
+        .args(args)
+        .envs(envs.iter().copied())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
 /// Polls `dir` (every millisecond, up to 120 s) until an entry `seen` accepts appears, or
 /// `child` ends; whether one appeared while it ran.
 #[cfg(unix)]
@@ -1683,9 +1700,7 @@ fn interrupt(child: &mut std::process::Child, sig: libc::c_int) -> Option<i32> {
 #[cfg(unix)]
 #[test]
 fn an_interrupted_write_leaves_no_temporary_file() {
-    let dir = std::env::temp_dir().join(format!("aegis-interrupt-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("interrupt");
     let out = dir.join("w.safetensors");
     let mut interrupted = 0;
     for (attempt, sig) in [libc::SIGINT, libc::SIGTERM]
@@ -1694,12 +1709,10 @@ fn an_interrupted_write_leaves_no_temporary_file() {
         .take(8)
         .enumerate()
     {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_aegis"))
-            .args(["init", "--preset", "paper", "--out", out.to_str().unwrap()])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
+        let mut child = spawn_quiet(
+            &["init", "--preset", "paper", "--out", out.to_str().unwrap()],
+            &[],
+        );
         let writing = wait_for_entry(&mut child, &dir, |name| {
             name.starts_with(".w.safetensors.") && name.ends_with(".tmp")
         });
@@ -1727,24 +1740,17 @@ fn an_interrupted_write_leaves_no_temporary_file() {
 #[cfg(unix)]
 #[test]
 fn an_interrupted_demo_removes_its_temporary_folder() {
-    let tmp = std::env::temp_dir().join(format!("aegis-demo-interrupt-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_aegis"))
-        .args([
-            "demo",
-            "--rooms",
-            "6",
-            "--stage1-epochs",
-            "1",
-            "--tuples",
-            "2",
-        ])
-        .env("TMPDIR", &tmp)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let tmp = fresh_dir("demo-interrupt");
+    let demo = [
+        "demo",
+        "--rooms",
+        "6",
+        "--stage1-epochs",
+        "1",
+        "--tuples",
+        "2",
+    ];
+    let mut child = spawn_quiet(&demo, &[("TMPDIR", tmp.as_path())]);
     assert!(
         wait_for_entry(&mut child, &tmp, |name| name.starts_with("aegis-demo-")),
         "the demo ended before making its folder"

@@ -726,8 +726,10 @@ fn parse_ascii_line(line: &str, element: &ElementDef) -> std::result::Result<Row
             PropertyType::Scalar(ty) => {
                 let token = tokens.next();
                 let value = ascii_value(token, ty, &p.name)?;
-                if let (ScalarType::Float, Some(Slot::Coord(_)), Some(text)) =
-                    (ty, slot(&p.name), token)
+                // Below 2^14 float32's half spacing is under 1 mm: only larger values need
+                // the text read again.
+                if let (ScalarType::Float, true, Some(Slot::Coord(_)), Some(text)) =
+                    (ty, value.abs() >= 16384.0, slot(&p.name), token)
                 {
                     // The text may hold more than float32 does (a georeferenced scan written
                     // as "float"): the same check as for double coordinates.

@@ -215,6 +215,17 @@ impl ModelConfig {
         Ok(self)
     }
 
+    /// The configuration that describes clouds with `weights`: their input channels
+    /// ([`ModelConfig::with_input_of`]) and the point cap they were trained at (when they say).
+    /// Training runs take the channels only: their cap is their own.
+    pub fn describing_with(self, weights: &crate::model::Weights) -> crate::Result<Self> {
+        let mut cfg = self.with_input_of(weights)?;
+        if let Some(cap) = weights.meta.max_points {
+            cfg.max_points = cap;
+        }
+        Ok(cfg)
+    }
+
     /// The configuration of the no-colour model (`colour` false: input `[1]`) or the usual one.
     pub fn with_colour(mut self, colour: bool) -> Self {
         self.in_features = if colour { 4 } else { 1 };

@@ -722,12 +722,9 @@ impl Embedder {
             .meta
             .attention
             .unwrap_or_else(|| weights.get("TE_2.self_attn.in_proj_weight").is_some());
-        let mut cfg = ModelConfig::new(preset)
+        let cfg = ModelConfig::new(preset)
             .with_attention(attention)
-            .with_input_of(weights)?;
-        if let Some(cap) = weights.meta.max_points {
-            cfg.max_points = cap;
-        }
+            .describing_with(weights)?;
         let head = Head::new(&cfg)?;
         if !head.keys().iter().any(|k| weights.get(&k.name).is_some()) {
             return Err(Error::Invalid(

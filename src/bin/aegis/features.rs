@@ -68,11 +68,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let weights = Weights::load(&args.weights)?;
     let preset = Preset::of_weights(weights.meta.preset, args.preset)
         .with_context(|| args.weights.display().to_string())?;
-    let mut cfg = ModelConfig::new(preset).with_input_of(&weights)?;
     // The cap the weights were trained at (the demo's 600), as extract and eval apply it.
-    if let Some(cap) = weights.meta.max_points {
-        cfg.max_points = cap;
-    }
+    let cfg = ModelConfig::new(preset).describing_with(&weights)?;
     let limits = crate::pyramid::limits_arg(args.limits.as_deref())?.or(weights.meta.limits);
     let cloud = read_ply(&args.input, &ReadOptions::default())?;
     let gpu = args.adapter.open()?;
