@@ -207,12 +207,9 @@ fn bias_and_accumulate_cases(seed: u64) -> Vec<Case> {
 }
 
 fn check_variant(gpu: &Gpu, variant: Variant, seed: u64) {
-    assert!(
-        variant.available(gpu),
-        "{} unavailable on {}",
-        variant.name(),
-        gpu.adapter().name
-    );
+    if !common::eight_lane_kernel(gpu, variant.available(gpu), variant.name()) {
+        return;
+    }
     check(gpu, &awkward_cases(seed), Some(variant));
     check(gpu, &bias_and_accumulate_cases(seed + 1), Some(variant));
 }
@@ -253,7 +250,9 @@ fn vec4_shapes_take_the_vec4_path_and_match_the_reference() {
         }
     }
     for v in [Variant::Subgroup, Variant::SubgroupScalar] {
-        check(&gpu, &cases, Some(v));
+        if common::eight_lane_kernel(&gpu, v.available(&gpu), v.name()) {
+            check(&gpu, &cases, Some(v));
+        }
     }
 }
 
@@ -270,9 +269,12 @@ fn tiled_kernel_matches_the_reference() {
 #[test]
 fn lavapipe_gets_the_subgroup_kernel_and_a_plain_device_a_portable_one() {
     let gpu = common::gpu();
-    if gpu.adapter().name.contains("llvmpipe") {
+    if common::lavapipe_256(&gpu) {
         // Mesa 25 lavapipe is this suite's adapter: its subgroups of 8 must be detected.
         assert_eq!(Variant::best(&gpu), Variant::Subgroup, "{:?}", gpu.caps());
+    } else if gpu.is_cpu() {
+        // lavapipe at another width (subgroups of 4 or 16) takes the register tiles.
+        assert_eq!(Variant::best(&gpu), Variant::Register, "{:?}", gpu.caps());
     }
     let plain = common::gpu_plain();
     assert!(!Variant::Subgroup.available(&plain));
@@ -754,9 +756,7 @@ fn aligned_views_take_the_vec4_kernels() {
         ..Default::default()
     })
     .expect("the test suite needs a Vulkan adapter");
-    if !Variant::Subgroup.available(&gpu) {
-        // Only adapters without 8-lane subgroups may lack the kernel; lavapipe must have it.
-        assert!(!gpu.adapter().name.contains("llvmpipe"), "{:?}", gpu.caps());
+    if !common::eight_lane_kernel(&gpu, Variant::Subgroup.available(&gpu), "vec4 views") {
         return;
     }
     let mut rng = Rng::new(90);

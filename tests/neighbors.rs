@@ -84,7 +84,8 @@ fn check(
 #[test]
 fn default_variant_follows_the_adapter() {
     let gpu = common::gpu();
-    let want = if gpu.is_cpu() && Variant::Subgroup.available(&gpu) {
+    let subgroup = Variant::Subgroup.available(&gpu);
+    let want = if gpu.is_cpu() && common::eight_lane_kernel(&gpu, subgroup, "subgroup search") {
         Variant::Subgroup
     } else {
         Variant::Portable

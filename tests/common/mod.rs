@@ -56,6 +56,36 @@ pub fn assert_kernels(gpu: &Gpu, ran: &[&str], not: &[&str]) {
     }
 }
 
+/// Whether `gpu` is lavapipe at 256 bits (llvmpipe's default width, and CI's adapter), whose
+/// subgroups are the 8 lanes that the lavapipe kernels (subgroup matmul, fused attention,
+/// subgroup radius search) are written for. Read from the adapter's name, not from the
+/// capabilities that aegis detects, so that a detection that lost them is caught.
+pub fn lavapipe_256(gpu: &Gpu) -> bool {
+    let name = &gpu.adapter().name;
+    name.contains("llvmpipe") && name.contains("256 bits")
+}
+
+/// Whether a test of an 8-lane subgroup kernel runs on `gpu`: `available` is the kernel's own
+/// check. Where it is false the test is skipped with a note (a GPU, lavapipe at another width
+/// such as `LP_NATIVE_VECTOR_WIDTH=512`, whose subgroups are 16 lanes), except on 256-bit
+/// lavapipe, where the kernel must be available.
+pub fn eight_lane_kernel(gpu: &Gpu, available: bool, what: &str) -> bool {
+    if lavapipe_256(gpu) {
+        assert!(
+            available,
+            "{what}: 256-bit lavapipe must get the 8-lane kernel ({:?})",
+            gpu.caps()
+        );
+    }
+    if !available {
+        eprintln!(
+            "{what}: skipped on {} (no 8-lane subgroups)",
+            gpu.adapter().name
+        );
+    }
+    available
+}
+
 /// burn's tolerance rule: |x - y| <= max(rel * |x + y|, abs).
 pub fn assert_close(got: &[f32], want: &[f32], rel: f32, abs: f32, what: &str) {
     assert_eq!(got.len(), want.len(), "{what}: length");
