@@ -1,8 +1,9 @@
 // Matrix product for CPU adapters with subgroups (lavapipe): C[m, n] = op(A) op(B) (+ bias[n])
-// (+ beta * C). One invocation computes 32 rows x 4 columns of C; the 8 lanes of a subgroup share
-// the same 32 rows and cover 32 adjacent columns. Per step of 4 along k every lane loads a
-// DIFFERENT 4 rows of A (4 k values each) and one 4x4 block of B, then the rows of A travel
-// to the other lanes by subgroupBroadcast: on llvmpipe each storage load costs one lane and one
+// (+ beta * C). One invocation computes 32 rows x 4 columns of C; the LANES lanes of a subgroup
+// (8 at llvmpipe's default 256 bits, 4 at 128 bits) share the same 32 rows and cover 4 x LANES
+// adjacent columns. Per step of 4 along k every lane loads a DIFFERENT 32 / LANES rows of A (4 k
+// values each: one 4x4 block with 8 lanes, two with 4) and one 4x4 block of B, then the rows of
+// A travel to the other lanes by subgroupBroadcast: on llvmpipe each storage load costs one lane and one
 // component at a time, so loading distinct data and broadcasting it is what makes this fast
 // (SPEC.md section 9). No workgroup memory, no barriers.
 //
@@ -14,8 +15,8 @@
 // scalar stores per lane); matmul_subgroup reads scalars and takes any shape. The host picks a
 // vec4 one only where its alignment conditions hold.
 //
-// The host picks this kernel only when the subgroup size is exactly 8 (llvmpipe at 256 bits)
-// and subgroups are consecutive runs of 8 invocations, so that one tile is one subgroup.
+// The host picks this kernel only when the subgroup size is exactly LANES (4 or 8: llvmpipe at
+// 128 or 256 bits), with a workgroup of LANES invocations, so that one tile is one subgroup.
 // TA = 1 means A is stored [k, m]; TB = 1 means B is stored [n, k]. Every operand is a strided
 // view (row stride, first element) and one dispatch may compute a batch of equally shaped
 // products at fixed distances (the attention heads); dense products are the batch of one with
@@ -27,12 +28,14 @@
 // of a dispatch's workgroups, and a product of few tiles (a weight gradient of 8 tiles and a
 // long k) was one workgroup of 64, one thread's work. With 8 a stage-1 epoch of the demo ran
 // 1.2x faster; products of hundreds of tiles lost about 4% (BENCHMARKS.md).
-const WG: u32 = 8u;
-// Lanes per subgroup the tiling assumes; each lane loads 4 of the 32 rows.
-const LANES: u32 = 8u;
+// Lanes per subgroup the tiling assumes (4 or 8; the host sets it to the adapter's subgroup
+// size), and the workgroup: one subgroup.
+override LANES: u32 = 8u;
 const ROWS: u32 = 32u;
+// Rows of A a lane loads per step (4: one 4x4 block; 8: two).
+override LANE_ROWS: u32 = ROWS / LANES;
 // Columns of one subgroup tile (4 per lane).
-const TILE_COLS: u32 = 32u;
+override TILE_COLS: u32 = 4u * LANES;
 
 // The same operands seen as vec4s, for matmul_subgroup_vec4 only (an entry point uses either
 // these or the scalar views, never both at the same binding).
@@ -131,7 +134,7 @@ fn put(base: u32, row: u32, cols: vec4<u32>, v: vec4<f32>) {
     }
 }
 
-// acc[4 s + i] += (row i of lane s) x B-block, for all 8 lanes s. The lane index of a broadcast
+// acc[4 s + i] += (row i of lane s) x B-block, for all 8 lanes s (LANES = 8). The lane index of a broadcast
 // must be a constant, hence the unrolled list. `b * v` sums the four rows of the B-block
 // weighted by the four k values of one row of A.
 fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x4<f32>) {
@@ -167,6 +170,48 @@ fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x
     (*acc)[29] += b * subgroupBroadcast(a[1], 7u);
     (*acc)[30] += b * subgroupBroadcast(a[2], 7u);
     (*acc)[31] += b * subgroupBroadcast(a[3], 7u);
+}
+
+// The same for LANES = 4: lane s holds rows 8 s .. 8 s + 7 as two blocks, lo (rows 8 s + i) and
+// hi (rows 8 s + 4 + i).
+fn accumulate_4(
+    acc: ptr<function, array<vec4<f32>, 32>>,
+    lo: mat4x4<f32>,
+    hi: mat4x4<f32>,
+    b: mat4x4<f32>,
+) {
+    (*acc)[0] += b * subgroupBroadcast(lo[0], 0u);
+    (*acc)[1] += b * subgroupBroadcast(lo[1], 0u);
+    (*acc)[2] += b * subgroupBroadcast(lo[2], 0u);
+    (*acc)[3] += b * subgroupBroadcast(lo[3], 0u);
+    (*acc)[4] += b * subgroupBroadcast(hi[0], 0u);
+    (*acc)[5] += b * subgroupBroadcast(hi[1], 0u);
+    (*acc)[6] += b * subgroupBroadcast(hi[2], 0u);
+    (*acc)[7] += b * subgroupBroadcast(hi[3], 0u);
+    (*acc)[8] += b * subgroupBroadcast(lo[0], 1u);
+    (*acc)[9] += b * subgroupBroadcast(lo[1], 1u);
+    (*acc)[10] += b * subgroupBroadcast(lo[2], 1u);
+    (*acc)[11] += b * subgroupBroadcast(lo[3], 1u);
+    (*acc)[12] += b * subgroupBroadcast(hi[0], 1u);
+    (*acc)[13] += b * subgroupBroadcast(hi[1], 1u);
+    (*acc)[14] += b * subgroupBroadcast(hi[2], 1u);
+    (*acc)[15] += b * subgroupBroadcast(hi[3], 1u);
+    (*acc)[16] += b * subgroupBroadcast(lo[0], 2u);
+    (*acc)[17] += b * subgroupBroadcast(lo[1], 2u);
+    (*acc)[18] += b * subgroupBroadcast(lo[2], 2u);
+    (*acc)[19] += b * subgroupBroadcast(lo[3], 2u);
+    (*acc)[20] += b * subgroupBroadcast(hi[0], 2u);
+    (*acc)[21] += b * subgroupBroadcast(hi[1], 2u);
+    (*acc)[22] += b * subgroupBroadcast(hi[2], 2u);
+    (*acc)[23] += b * subgroupBroadcast(hi[3], 2u);
+    (*acc)[24] += b * subgroupBroadcast(lo[0], 3u);
+    (*acc)[25] += b * subgroupBroadcast(lo[1], 3u);
+    (*acc)[26] += b * subgroupBroadcast(lo[2], 3u);
+    (*acc)[27] += b * subgroupBroadcast(lo[3], 3u);
+    (*acc)[28] += b * subgroupBroadcast(hi[0], 3u);
+    (*acc)[29] += b * subgroupBroadcast(hi[1], 3u);
+    (*acc)[30] += b * subgroupBroadcast(hi[2], 3u);
+    (*acc)[31] += b * subgroupBroadcast(hi[3], 3u);
 }
 
 // The 32 rows of one tile, through put(). A loop, not 32 unrolled calls: unrolled, llvmpipe's
@@ -225,7 +270,7 @@ struct Place {
 }
 
 fn place(gid: vec3<u32>, nwg: vec3<u32>, lane: u32) -> Place {
-    let g = gid.x + gid.y * nwg.x * WG;
+    let g = gid.x + gid.y * nwg.x * LANES;
     let col_tiles = (params.n + TILE_COLS - 1u) / TILE_COLS;
     let tiles = col_tiles * ((params.m + ROWS - 1u) / ROWS);
     // Spare subgroups of the last workgroup redo the last tile and write nothing: no early
@@ -245,23 +290,31 @@ fn place(gid: vec3<u32>, nwg: vec3<u32>, lane: u32) -> Place {
     );
 }
 
-@compute @workgroup_size(WG)
+@compute @workgroup_size(LANES)
 fn matmul_subgroup(
     @builtin(global_invocation_id) gid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
     let p = place(gid, nwg, lane);
-    // Out-of-range rows and columns load the last valid one; put() drops their results.
-    let mine = min(vec4<u32>(p.row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(params.m - 1u));
-    let cl = min(p.cols, vec4<u32>(params.n - 1u));
+    // Out-of-range rows and columns load the last valid one; put() drops their results. With
+    // 4 lanes a lane's rows are two blocks of 4, `mine` and `mine_hi`.
     let q = vec4<u32>(0u, 1u, 2u, 3u);
+    let last = vec4<u32>(params.m - 1u);
+    let mine = min(vec4<u32>(p.row0 + lane * LANE_ROWS) + q, last);
+    let mine_hi = min(vec4<u32>(p.row0 + lane * LANE_ROWS + 4u) + q, last);
+    let cl = min(p.cols, vec4<u32>(params.n - 1u));
 
     var acc: array<vec4<f32>, 32>;
     let steps = params.k / 4u;
     for (var s = 0u; s < steps; s++) {
         let kq = vec4<u32>(s * 4u) + q;
-        accumulate(&acc, fetch_a(p.a_base, mine, kq), fetch_b(p.b_base, cl, kq));
+        let fb = fetch_b(p.b_base, cl, kq);
+        if LANES == 4u {
+            accumulate_4(&acc, fetch_a(p.a_base, mine, kq), fetch_a(p.a_base, mine_hi, kq), fb);
+        } else {
+            accumulate(&acc, fetch_a(p.a_base, mine, kq), fb);
+        }
     }
     if params.k % 4u != 0u {
         // Last partial step: clamp the k indices and zero the rows of A past k.
@@ -273,7 +326,17 @@ fn matmul_subgroup(
         fa[1] *= live;
         fa[2] *= live;
         fa[3] *= live;
-        accumulate(&acc, fa, fetch_b(p.b_base, cl, kc));
+        let fb = fetch_b(p.b_base, cl, kc);
+        if LANES == 4u {
+            var fh = fetch_a(p.a_base, mine_hi, kc);
+            fh[0] *= live;
+            fh[1] *= live;
+            fh[2] *= live;
+            fh[3] *= live;
+            accumulate_4(&acc, fa, fh, fb);
+        } else {
+            accumulate(&acc, fa, fb);
+        }
     }
     if p.live {
         store(p.c_base, p.row0, p.cols, &acc);
@@ -290,12 +353,17 @@ fn matmul_subgroup(
 // to the last whole vec4, and what they bring from past m (n) only reaches results that
 // put() / put4() drop, while padding past k is zeroed before it is used.
 fn product4(p: Place, lane: u32) -> array<vec4<f32>, 32> {
-    let mine = min(vec4<u32>(p.row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(params.m - 1u));
+    let q = vec4<u32>(0u, 1u, 2u, 3u);
+    let first = p.row0 + lane * LANE_ROWS;
+    let last = vec4<u32>(params.m - 1u);
+    let mine = min(vec4<u32>(first) + q, last);
+    let mine_hi = min(vec4<u32>(first + 4u) + q, last);
     // The last whole vec4 of a row along m (n); past m (n) it reads the row's padding.
-    let r0 = min(p.row0 + lane * 4u, ((params.m + 3u) & ~3u) - 4u);
+    let last4 = ((params.m + 3u) & ~3u) - 4u;
+    let r0 = min(first, last4);
+    let r0_hi = min(first + 4u, last4);
     let cl = min(p.cols, vec4<u32>(params.n - 1u));
     let c0 = min(p.cols.x, ((params.n + 3u) & ~3u) - 4u);
-    let q = vec4<u32>(0u, 1u, 2u, 3u);
     let a4_base = p.a_base / 4u;
     let b4_base = p.b_base / 4u;
 
@@ -303,7 +371,13 @@ fn product4(p: Place, lane: u32) -> array<vec4<f32>, 32> {
     let steps = params.k / 4u;
     for (var s = 0u; s < steps; s++) {
         let kq = vec4<u32>(s * 4u) + q;
-        accumulate(&acc, fetch_a4(a4_base, mine, r0, kq), fetch_b4(b4_base, cl, c0, kq));
+        let fb = fetch_b4(b4_base, cl, c0, kq);
+        if LANES == 4u {
+            let hi = fetch_a4(a4_base, mine_hi, r0_hi, kq);
+            accumulate_4(&acc, fetch_a4(a4_base, mine, r0, kq), hi, fb);
+        } else {
+            accumulate(&acc, fetch_a4(a4_base, mine, r0, kq), fb);
+        }
     }
     if params.k % 4u != 0u {
         // Last partial step: clamped k indices where an operand is read across k (its rows are
@@ -313,18 +387,24 @@ fn product4(p: Place, lane: u32) -> array<vec4<f32>, 32> {
         let live = kq < vec4<u32>(params.k);
         let kc = min(kq, vec4<u32>(params.k - 1u));
         var fa = fetch_a4(a4_base, mine, r0, kc);
+        var fh = fetch_a4(a4_base, mine_hi, r0_hi, kc);
         var fb = fetch_b4(b4_base, cl, c0, kc);
         let zero = vec4<f32>(0.0);
         for (var j = 0u; j < 4u; j++) {
             fa[j] = select(zero, fa[j], live);
+            fh[j] = select(zero, fh[j], live);
             fb[j] = select(zero, fb[j], live[j]);
         }
-        accumulate(&acc, fa, fb);
+        if LANES == 4u {
+            accumulate_4(&acc, fa, fh, fb);
+        } else {
+            accumulate(&acc, fa, fb);
+        }
     }
     return acc;
 }
 
-@compute @workgroup_size(WG)
+@compute @workgroup_size(LANES)
 fn matmul_subgroup_vec4(
     @builtin(global_invocation_id) gid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -339,7 +419,7 @@ fn matmul_subgroup_vec4(
 
 // matmul_subgroup_vec4 with vec4 stores (put4): the host also needs n, the row stride, first
 // element and batch stride of C, and the bound lengths of C and the bias, in whole vec4s.
-@compute @workgroup_size(WG)
+@compute @workgroup_size(LANES)
 fn matmul_subgroup_vec4_store(
     @builtin(global_invocation_id) gid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,

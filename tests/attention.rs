@@ -263,7 +263,7 @@ fn the_fused_kernel_matches_the_reference_at_every_head_width_it_takes() {
             ran += 1;
         }
     }
-    if common::lavapipe_256(&gpu) {
+    if common::lavapipe_lanes(&gpu) == Some(8) {
         // lavapipe has 8-lane subgroups: every size must have run, and it is the default there.
         assert_eq!(ran, 2 * sizes.len());
         assert_eq!(AttnKernel::pick(&gpu, 8), AttnKernel::Fused);

@@ -12,6 +12,9 @@ use aegis::ops::matmul::{self, LinearGradients, MatmulSpec, Variant};
 use aegis::rng::Rng;
 use aegis::{Gpu, Tensor};
 
+/// The subgroup sizes the subgroup kernel is written for.
+const MATMUL_LANES: &[u32] = &[4, 8];
+
 const REL: f32 = 1e-4;
 const ABS: f32 = 1e-4;
 const TRANSPOSES: [(Trans, Trans); 4] = [
@@ -207,7 +210,7 @@ fn bias_and_accumulate_cases(seed: u64) -> Vec<Case> {
 }
 
 fn check_variant(gpu: &Gpu, variant: Variant, seed: u64) {
-    if !common::eight_lane_kernel(gpu, variant.available(gpu), variant.name()) {
+    if !common::subgroup_kernel(gpu, variant.available(gpu), MATMUL_LANES, variant.name()) {
         return;
     }
     check(gpu, &awkward_cases(seed), Some(variant));
@@ -250,7 +253,7 @@ fn vec4_shapes_take_the_vec4_path_and_match_the_reference() {
         }
     }
     for v in [Variant::Subgroup, Variant::SubgroupScalar] {
-        if common::eight_lane_kernel(&gpu, v.available(&gpu), v.name()) {
+        if common::subgroup_kernel(&gpu, v.available(&gpu), MATMUL_LANES, v.name()) {
             check(&gpu, &cases, Some(v));
         }
     }
@@ -269,12 +272,15 @@ fn tiled_kernel_matches_the_reference() {
 #[test]
 fn lavapipe_gets_the_subgroup_kernel_and_a_plain_device_a_portable_one() {
     let gpu = common::gpu();
-    if common::lavapipe_256(&gpu) {
-        // Mesa 25 lavapipe is this suite's adapter: its subgroups of 8 must be detected.
-        assert_eq!(Variant::best(&gpu), Variant::Subgroup, "{:?}", gpu.caps());
-    } else if gpu.is_cpu() {
-        // lavapipe at another width (subgroups of 4 or 16) takes the register tiles.
-        assert_eq!(Variant::best(&gpu), Variant::Register, "{:?}", gpu.caps());
+    match common::lavapipe_lanes(&gpu) {
+        // Mesa 25 lavapipe is this suite's adapter: its subgroups of 8 (4 at 128 bits) must be
+        // detected.
+        Some(l) if MATMUL_LANES.contains(&l) => {
+            assert_eq!(Variant::best(&gpu), Variant::Subgroup, "{:?}", gpu.caps())
+        }
+        // At 512 bits (subgroups of 16) it takes the register tiles.
+        Some(_) => assert_eq!(Variant::best(&gpu), Variant::Register, "{:?}", gpu.caps()),
+        None => {}
     }
     let plain = common::gpu_plain();
     assert!(!Variant::Subgroup.available(&plain));
@@ -756,7 +762,12 @@ fn aligned_views_take_the_vec4_kernels() {
         ..Default::default()
     })
     .expect("the test suite needs a Vulkan adapter");
-    if !common::eight_lane_kernel(&gpu, Variant::Subgroup.available(&gpu), "vec4 views") {
+    if !common::subgroup_kernel(
+        &gpu,
+        Variant::Subgroup.available(&gpu),
+        MATMUL_LANES,
+        "vec4 views",
+    ) {
         return;
     }
     let mut rng = Rng::new(90);

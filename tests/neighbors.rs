@@ -85,7 +85,7 @@ fn check(
 fn default_variant_follows_the_adapter() {
     let gpu = common::gpu();
     let subgroup = Variant::Subgroup.available(&gpu);
-    let want = if gpu.is_cpu() && common::eight_lane_kernel(&gpu, subgroup, "subgroup search") {
+    let want = if gpu.is_cpu() && common::subgroup_kernel(&gpu, subgroup, &[8], "subgroup search") {
         Variant::Subgroup
     } else {
         Variant::Portable

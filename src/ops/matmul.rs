@@ -5,7 +5,7 @@
 //! [`Variant::Subgroup`] for lavapipe (32x4 tiles shared by subgroup broadcast, vec4 loads
 //! when the shapes allow them and vec4 stores when `C` does too; [`Variant::SubgroupScalar`] is
 //! the same kernel with scalar loads and stores only, which ragged shapes get anyway),
-//! [`Variant::Register`] for CPU adapters without subgroups, [`Variant::Tiled`] (workgroup-memory
+//! [`Variant::Register`] for CPU adapters without subgroups of 4 or 8, [`Variant::Tiled`] (workgroup-memory
 //! tiles) for real GPUs. All take any sizes and either operand transposed; tensors past one
 //! storage binding are processed in row chunks when `A` is not transposed.
 //!
@@ -25,14 +25,14 @@ use crate::{Error, Result};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Variant {
     /// 32 rows x 4 columns per invocation, rows of `A` shared by `subgroupBroadcast`; needs
-    /// subgroups of exactly 8 lanes (llvmpipe at 256 bits). Loads operands as vec4s when
+    /// subgroups of exactly 8 or 4 lanes (llvmpipe at 256 or 128 bits: [`subgroup_lanes`]). Loads operands as vec4s when
     /// [`vec4_loads`] allows it (and strides and offsets are multiples of 4), as scalars
     /// otherwise; writes `C` as vec4s when its width, stride and offset are multiples of 4.
     Subgroup,
     /// [`Variant::Subgroup`] with scalar loads whatever the shapes: the fallback path on its own,
     /// for tests and benchmarks ([`Variant::best`] never picks it).
     SubgroupScalar,
-    /// 16 x 4 register tiles, no workgroup memory: CPU adapters without subgroups.
+    /// 16 x 4 register tiles, no workgroup memory: CPU adapters without subgroups of 4 or 8.
     Register,
     /// 64 x 64 workgroup-memory tiles: real GPUs.
     Tiled,
@@ -60,9 +60,7 @@ impl Variant {
     /// Whether this variant can run on `gpu`.
     pub fn available(self, gpu: &Gpu) -> bool {
         match self {
-            Variant::Subgroup | Variant::SubgroupScalar => {
-                gpu.caps().subgroups && gpu.caps().subgroup_size == (8, 8)
-            }
+            Variant::Subgroup | Variant::SubgroupScalar => subgroup_lanes(gpu.caps()).is_some(),
             Variant::Register | Variant::Tiled => true,
         }
     }
@@ -77,6 +75,16 @@ impl Variant {
         } else {
             Variant::Register
         }
+    }
+}
+
+/// The lanes of the subgroup kernels' tiles on an adapter with `caps`: its subgroup size where
+/// that is fixed at 8 (llvmpipe's default 256 bits) or 4 (128 bits: aarch64, or x86 without
+/// AVX2), `None` otherwise (no subgroups, or other or varying sizes, as on GPUs).
+pub fn subgroup_lanes(caps: &Caps) -> Option<u32> {
+    match caps.subgroup_size {
+        (8, 8) | (4, 4) if caps.subgroups => Some(caps.subgroup_size.0),
+        _ => None,
     }
 }
 
@@ -322,24 +330,26 @@ const PRODUCT_BINDINGS: &[Access] = &[
     Access::ReadWrite,
 ];
 
-const SUBGROUP: Kernel = Kernel {
-    shader: Shader::MatmulSubgroup,
-    entry: "matmul_subgroup",
-    bindings: PRODUCT_BINDINGS,
-    workgroup: 8,
-};
-const SUBGROUP_VEC4: Kernel = Kernel {
-    shader: Shader::MatmulSubgroup,
-    entry: "matmul_subgroup_vec4",
-    bindings: PRODUCT_BINDINGS,
-    workgroup: 8,
-};
-const SUBGROUP_VEC4_STORE: Kernel = Kernel {
-    shader: Shader::MatmulSubgroup,
-    entry: "matmul_subgroup_vec4_store",
-    bindings: PRODUCT_BINDINGS,
-    workgroup: 8,
-};
+/// The subgroup kernel's entry point with a workgroup of `lanes` (one subgroup).
+const fn subgroup_kernel(entry: &'static str, lanes: u32) -> Kernel {
+    Kernel {
+        shader: Shader::MatmulSubgroup,
+        entry,
+        bindings: PRODUCT_BINDINGS,
+        workgroup: lanes,
+    }
+}
+/// Scalar loads and stores, vec4 loads, vec4 loads and stores; for 8 lanes, then for 4.
+const SUBGROUP_8: [Kernel; 3] = [
+    subgroup_kernel("matmul_subgroup", 8),
+    subgroup_kernel("matmul_subgroup_vec4", 8),
+    subgroup_kernel("matmul_subgroup_vec4_store", 8),
+];
+const SUBGROUP_4: [Kernel; 3] = [
+    subgroup_kernel("matmul_subgroup", 4),
+    subgroup_kernel("matmul_subgroup_vec4", 4),
+    subgroup_kernel("matmul_subgroup_vec4_store", 4),
+];
 const REGISTER: Kernel = Kernel {
     shader: Shader::Matmul,
     entry: "matmul_register",
@@ -359,9 +369,8 @@ const COLUMN_SUMS: Kernel = Kernel {
     workgroup: 64,
 };
 
-/// Rows of `C` per subgroup tile / register tile / workgroup tile.
+/// Rows of `C` per subgroup tile (its columns: 4 per lane) / register tile / workgroup tile.
 const SUBGROUP_ROWS: usize = 32;
-const SUBGROUP_COLS: usize = 32;
 const REGISTER_ROWS: usize = 16;
 const TILED_SIZE: usize = 64;
 /// Rows summed by one invocation in the first pass of [`column_sums`].
@@ -613,16 +622,28 @@ fn launch(
     };
     match variant {
         Variant::Subgroup | Variant::SubgroupScalar => {
-            // One tile of 32 x 32 per subgroup of 8 invocations; vec4 loads (and stores) where
-            // the shapes, strides and offsets allow them, scalar ones otherwise.
+            // One tile of 32 x (4 x lanes) per subgroup; vec4 loads (and stores) where the
+            // shapes, strides and offsets allow them, scalar ones otherwise.
+            let lanes = subgroup_lanes(r.gpu().caps()).ok_or_else(|| {
+                Error::Invalid("matmul: the subgroup kernel needs subgroups of 4 or 8".into())
+            })?;
             let vec4 = variant == Variant::Subgroup && g.vec4(spec.ta, spec.tb, a_len, b_len);
+            let kernels = if lanes == 8 { &SUBGROUP_8 } else { &SUBGROUP_4 };
             let kernel = match (vec4, g.vec4_store(c_len, spec.bias.is_some())) {
-                (true, true) => &SUBGROUP_VEC4_STORE,
-                (true, false) => &SUBGROUP_VEC4,
-                (false, _) => &SUBGROUP,
+                (true, true) => &kernels[2],
+                (true, false) => &kernels[1],
+                (false, _) => &kernels[0],
             };
-            let tiles = m.div_ceil(SUBGROUP_ROWS) * n.div_ceil(SUBGROUP_COLS) * g.batch;
-            r.dispatch(kernel, &constants, &params, &binds, count(tiles * 8)?)
+            let constants = [constants[0], constants[1], ("LANES", lanes)];
+            let cols = 4 * lanes as usize;
+            let tiles = m.div_ceil(SUBGROUP_ROWS) * n.div_ceil(cols) * g.batch;
+            r.dispatch(
+                kernel,
+                &constants,
+                &params,
+                &binds,
+                count(tiles * lanes as usize)?,
+            )
         }
         Variant::Register => {
             let tiles = m.div_ceil(REGISTER_ROWS) * n.div_ceil(4) * g.batch;

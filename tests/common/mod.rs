@@ -56,30 +56,36 @@ pub fn assert_kernels(gpu: &Gpu, ran: &[&str], not: &[&str]) {
     }
 }
 
-/// Whether `gpu` is lavapipe at 256 bits (llvmpipe's default width, and CI's adapter), whose
-/// subgroups are the 8 lanes that the lavapipe kernels (subgroup matmul, fused attention,
-/// subgroup radius search) are written for. Read from the adapter's name, not from the
-/// capabilities that aegis detects, so that a detection that lost them is caught.
-pub fn lavapipe_256(gpu: &Gpu) -> bool {
+/// llvmpipe's subgroup size read from its adapter name (its vector width over 32: "(LLVM
+/// 15.0.6, 256 bits)" is 8 lanes, 128 bits 4, 512 bits 16), `None` on other adapters. Read from
+/// the name, not from the capabilities that aegis detects, so that a detection that lost the
+/// subgroups is caught.
+pub fn lavapipe_lanes(gpu: &Gpu) -> Option<u32> {
     let name = &gpu.adapter().name;
-    name.contains("llvmpipe") && name.contains("256 bits")
+    if !name.contains("llvmpipe") {
+        return None;
+    }
+    let bits = name.split(", ").nth(1)?.strip_suffix(" bits)")?;
+    bits.parse::<u32>().ok().map(|b| b / 32)
 }
 
-/// Whether a test of an 8-lane subgroup kernel runs on `gpu`: `available` is the kernel's own
-/// check. Where it is false the test is skipped with a note (a GPU, lavapipe at another width
-/// such as `LP_NATIVE_VECTOR_WIDTH=512`, whose subgroups are 16 lanes), except on 256-bit
-/// lavapipe, where the kernel must be available.
-pub fn eight_lane_kernel(gpu: &Gpu, available: bool, what: &str) -> bool {
-    if lavapipe_256(gpu) {
+/// Whether a test of one of the lavapipe subgroup kernels runs on `gpu`: `available` is the
+/// kernel's own check, `lanes` the subgroup sizes it is written for. Where it is unavailable the
+/// test is skipped with a note (a GPU, or lavapipe at a width it does not take, such as
+/// `LP_NATIVE_VECTOR_WIDTH=512`), except on lavapipe at a width it takes, where it must be
+/// available.
+pub fn subgroup_kernel(gpu: &Gpu, available: bool, lanes: &[u32], what: &str) -> bool {
+    if lavapipe_lanes(gpu).is_some_and(|l| lanes.contains(&l)) {
         assert!(
             available,
-            "{what}: 256-bit lavapipe must get the 8-lane kernel ({:?})",
+            "{what}: lavapipe with subgroups of {:?} must get it ({:?})",
+            lavapipe_lanes(gpu),
             gpu.caps()
         );
     }
     if !available {
         eprintln!(
-            "{what}: skipped on {} (no 8-lane subgroups)",
+            "{what}: skipped on {} (no subgroups of {lanes:?} lanes)",
             gpu.adapter().name
         );
     }
