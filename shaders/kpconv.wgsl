@@ -31,7 +31,8 @@ struct Params {
     // a factor applied to a gradient (regularisers: upstream gradient and the mean's divisor)
     scale: f32,
     rho: f32,
-    _pad0: f32,
+    // 1.0, unknown to the compiler: see dist2
+    one: f32,
     // backward channel chunk: channels c_base .. c_base + c_span, the width of a G row
     c_base: u32,
     c_span: u32,
@@ -50,6 +51,17 @@ const SHADOW: f32 = 1e6;
 const BIG: f32 = 3.0e38;
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+// |d|^2 as the CPU reference sums it, (x^2 + y^2) + z^2 with every step rounded. A GPU compiler
+// may fuse a product into the addition that consumes it (naga marks no arithmetic
+// NoContraction; llvmpipe never fuses, so lavapipe cannot show it), and dot() may be fused
+// anyway; then a nearest kernel point could differ from the reference's on a near-tie. Here the
+// products feeding the sums are the squares times p.one (1.0, a uniform): fused, x * 1 + y
+// rounds exactly as x + y.
+fn dist2(d: vec3<f32>) -> f32 {
+    let s = (d * d) * p.one;
+    return s.x + s.y + s.z;
+}
 @group(0) @binding(1) var<storage, read> queries: array<f32>;
 @group(0) @binding(2) var<storage, read> supports: array<f32>;
 @group(0) @binding(3) var<storage, read> neighbors: array<u32>;
@@ -343,7 +355,7 @@ fn kp_min_d2(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
     var arg = 0u;
     for (var j = 0u; j < p.stride; j++) {
         let diff = relative_with_shadow(q, qp, j) - kp;
-        let v = dot(diff, diff);
+        let v = dist2(diff);
         if v < best {
             best = v;
             arg = j;

@@ -68,7 +68,7 @@ fn search_nearest(k: Query, base: u32, shadow: u32) {
             for (var t = range.x; t < range.y; t++) {
                 let cand = s_sorted[t];
                 let d = bitcast<vec3<f32>>(cand.xyz) - k.q;
-                let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
+                let d2 = dist2(d);
                 if d2 < p.radius2 {
                     if found == 0u || d2 < best_d || (d2 == best_d && cand.w < best_i) {
                         best_d = d2;
@@ -107,7 +107,7 @@ fn search_rows(k: Query, base: u32, shadow: u32) {
                 for (var t = range.x; t < range.y; t++) {
                     let cand = s_sorted[t];
                     let d = bitcast<vec3<f32>>(cand.xyz) - k.q;
-                    let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
+                    let d2 = dist2(d);
                     if d2 < p.radius2 {
                         accept(&st, visit, base, scale, d2, cand.w);
                     }
@@ -133,7 +133,7 @@ fn nearer(range: vec2<u32>, q: vec3<f32>, b: Best) -> Best {
     for (var t = range.x; t < range.y; t++) {
         let cand = s_sorted[t];
         let d = bitcast<vec3<f32>>(cand.xyz) - q;
-        let d2 = d.x * d.x + d.y * d.y + d.z * d.z;
+        let d2 = dist2(d);
         if d2 < best.d || (d2 == best.d && cand.w < best.i) {
             best = Best(d2, cand.w);
         }

@@ -26,9 +26,22 @@ struct Params {
     table_stride: u32,
     // Subgroup kernel only: 1 when the queries are the supports, taken in their cell order.
     self_query: u32,
+    // 1.0, unknown to the compiler: see dist2
+    one: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+// |d|^2 as the CPU reference sums it, (x^2 + y^2) + z^2 with every step rounded, so that rows
+// are the reference's exactly on any device. A GPU compiler may fuse a product into the addition
+// that consumes it (naga marks no arithmetic NoContraction; llvmpipe never fuses), which would
+// move a distance by an ulp and flip a near-tie or a d < r boundary. Here the products feeding
+// the sums are the squares times p.one (1.0, a uniform): fused, x * 1 + y rounds exactly as
+// x + y. The subgroup kernel, which runs on llvmpipe only, skips the extra product.
+fn dist2(d: vec3<f32>) -> f32 {
+    let s = (d * d) * p.one;
+    return s.x + s.y + s.z;
+}
 @group(0) @binding(1) var<storage, read> q_count: array<u32>;
 @group(0) @binding(2) var<storage, read> q_points: array<f32>;
 @group(0) @binding(3) var<storage, read> q_cloud: array<u32>;

@@ -127,7 +127,7 @@ fn need(t: &Tensor, dtype: DType, n: usize, what: &str, exact: bool) -> Result<(
 
 /// The shader's uniform block (`Params` in `shaders/kpconv.wgsl`).
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, Pod, Zeroable)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
 struct Params {
     nq: u32,
     ns: u32,
@@ -140,11 +140,22 @@ struct Params {
     sigma: f32,
     scale: f32,
     rho: f32,
-    _pad0: f32,
+    /// Always 1.0 (see `dist2` in the shader: it keeps a GPU compiler from fusing the squared
+    /// distances' products into their sums).
+    one: f32,
     c_base: u32,
     c_span: u32,
     all_blocks: u32,
     _pad1: u32,
+}
+
+impl Default for Params {
+    fn default() -> Params {
+        Params {
+            one: 1.0,
+            ..Zeroable::zeroed()
+        }
+    }
 }
 
 impl Params {

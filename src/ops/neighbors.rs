@@ -29,6 +29,9 @@ struct Params {
     table_stride: u32,
     /// Subgroup kernel only: 1 when the queries are the supports, taken in cell order.
     self_query: u32,
+    /// Always 1.0 (`dist2` in `shaders/neighbors_common.wgsl`).
+    one: f32,
+    _pad: [u32; 3],
 }
 
 const U: Access = Access::Uniform;
@@ -482,6 +485,8 @@ fn dispatch_search(
             q_len: c.len as u32,
             table_stride: table_stride as u32,
             self_query: self_query as u32,
+            one: 1.0,
+            _pad: [0; 3],
         };
         r.dispatch_counted(
             search.kernel,
