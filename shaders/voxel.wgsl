@@ -27,7 +27,9 @@ struct Params {
     // Most cells a cloud's grid may have: the host's bound, which sort key widths and output
     // buffers were sized for (0xffffffff: none).
     cell_limit: u32,
-    _pad1: u32,
+    // Rows of voxel_reduce's outputs (at most cap): a grid past its bound, which check_grids
+    // rejects afterwards, has more voxels than that, and none is written past them.
+    out_cap: u32,
 }
 
 // Floats mapped to u32 so that unsigned order is float order (for atomicMin/Max).
@@ -285,7 +287,7 @@ fn majority(start: u32, end: u32) -> i32 {
 fn voxel_reduce(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let v = gid.x + gid.y * nwg.x * WG;
     let runs = v_runs[0];
-    if v >= runs || v >= vp.cap {
+    if v >= runs || v >= vp.cap || v >= vp.out_cap {
         return;
     }
     let start = v_start[v];

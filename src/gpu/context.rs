@@ -194,6 +194,10 @@ fn wanted_features(adapter: &wgpu::Adapter) -> wgpu::Features {
     adapter.features() & optional
 }
 
+/// Storage buffers that the widest kernels bind (the radius search and `voxel_reduce`: 13),
+/// past WebGPU's default of 8, so an adapter must offer at least this many.
+pub(crate) const STORAGE_BUFFERS_NEEDED: u32 = 13;
+
 /// The limits the kernels need: the defaults, with storage bindings and buffers raised to what
 /// the adapter allows.
 fn wanted_limits(adapter: &wgpu::Adapter) -> wgpu::Limits {
@@ -284,6 +288,17 @@ impl Gpu {
             wanted_features(&adapter)
         };
         let limits = wanted_limits(&adapter);
+        if limits.max_storage_buffers_per_shader_stage < STORAGE_BUFFERS_NEEDED {
+            return Err(Error::DeviceRequest {
+                adapter: desc.name.clone(),
+                message: format!(
+                    "it allows {} storage buffers per shader stage and aegis's radius search \
+                     and grid subsampling bind {STORAGE_BUFFERS_NEEDED}; choose another adapter \
+                     (aegis devices lists them)",
+                    limits.max_storage_buffers_per_shader_stage
+                ),
+            });
+        }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("aegis"),
             required_features: features,

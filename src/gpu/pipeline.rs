@@ -149,6 +149,20 @@ impl Gpu {
         {
             return Ok(p.clone());
         }
+        let storage = kernel
+            .bindings
+            .iter()
+            .filter(|a| **a != Access::Uniform)
+            .count() as u32;
+        if storage > crate::gpu::context::STORAGE_BUFFERS_NEEDED {
+            // The device asks for, and the adapter check insists on, that many: keep them true.
+            return Err(crate::Error::Invalid(format!(
+                "{}::{} binds {storage} storage buffers, more than the {} a device is opened for",
+                kernel.shader.file(),
+                kernel.entry,
+                crate::gpu::context::STORAGE_BUFFERS_NEEDED
+            )));
+        }
         let module = self.module(kernel.shader)?;
         let layout = self.bind_layout(kernel.bindings);
         let context = format!("building {}::{}", kernel.shader.file(), kernel.entry);

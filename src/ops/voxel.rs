@@ -104,7 +104,8 @@ struct Params {
     has_label: u32,
     /// Most cells a cloud's grid may have (the host bound the sort and buffers rely on).
     cell_limit: u32,
-    _pad: u32,
+    /// Rows of the outputs (voxel_reduce): fewer than `cap` where the extent bounds the cells.
+    out_cap: u32,
 }
 
 const U: Access = Access::Uniform;
@@ -174,7 +175,7 @@ fn params(pts: &Points, dl: f32, color: bool, label: bool) -> Params {
         has_color: color as u32,
         has_label: label as u32,
         cell_limit: cells_bound(pts.extent, dl).map_or(u32::MAX, |c| c as u32),
-        _pad: 0,
+        out_cap: pts.cap as u32,
     }
 }
 
@@ -359,7 +360,12 @@ pub fn grid_subsample(
         .map(|_| gpu.zeros(&[3 * cap], DType::F32))
         .transpose()?;
     let out_labels = labels.map(|_| gpu.zeros(&[cap], DType::I32)).transpose()?;
-    let p = params(pts, dl, colors.is_some(), labels.is_some());
+    // A grid past its bound has more voxels than the outputs have rows: the kernel writes
+    // none past them (check_grids then rejects the result).
+    let p = Params {
+        out_cap: out_cap as u32,
+        ..params(pts, dl, colors.is_some(), labels.is_some())
+    };
     r.dispatch_counted(
         &REDUCE,
         &[],
