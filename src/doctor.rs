@@ -196,13 +196,19 @@ pub fn subgroups(gpu: &Gpu) -> Result<std::result::Result<String, String>> {
     )?;
     let got: Vec<f32> = gpu.read(&out)?;
     let size = got[3] as usize;
-    if size == 0 || 64 % size != 0 {
-        return Ok(Err(format!("implausible subgroup size {size}")));
-    }
     for i in 0..n {
+        // Each invocation's own size (a device may vary it between workgroups), its subgroup
+        // taken as the run of invocations from i - lane, which never leaves the workgroup of 64
+        // (a subgroup wider than that holds just the workgroup).
+        let size = got[4 * i + 3] as usize;
+        if size == 0 || size > 128 || !size.is_power_of_two() {
+            return Ok(Err(format!(
+                "invocation {i}: implausible subgroup size {size}"
+            )));
+        }
         let lane = got[4 * i + 2] as usize;
         let base = i - lane.min(i);
-        let end = (base + size).min(n);
+        let end = (base + size).min(n).min((i / 64 + 1) * 64);
         let sum: f32 = x[base..end].iter().sum();
         if got[4 * i] != x[base] || got[4 * i + 1] != sum {
             return Ok(Err(format!(
