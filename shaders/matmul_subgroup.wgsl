@@ -387,15 +387,17 @@ fn product4(p: Place, lane: u32) -> array<vec4<f32>, 32> {
         let live = kq < vec4<u32>(params.k);
         let kc = min(kq, vec4<u32>(params.k - 1u));
         var fa = fetch_a4(a4_base, mine, r0, kc);
-        var fh = fetch_a4(a4_base, mine_hi, r0_hi, kc);
         var fb = fetch_b4(b4_base, cl, c0, kc);
         let zero = vec4<f32>(0.0);
         for (var j = 0u; j < 4u; j++) {
             fa[j] = select(zero, fa[j], live);
-            fh[j] = select(zero, fh[j], live);
             fb[j] = select(zero, fb[j], live[j]);
         }
         if LANES == 4u {
+            var fh = fetch_a4(a4_base, mine_hi, r0_hi, kc);
+            for (var j = 0u; j < 4u; j++) {
+                fh[j] = select(zero, fh[j], live);
+            }
             accumulate_4(&acc, fa, fh, fb);
         } else {
             accumulate(&acc, fa, fb);
