@@ -154,9 +154,10 @@ fn the_profile_counts_every_dispatch_and_keeps_results() {
 
 #[test]
 fn tensor_past_the_binding_limit_is_processed_in_chunks() {
-    let gpu = common::gpu();
+    let gpu = common::gpu_binding_limit(common::LAVAPIPE_BINDING);
     let limit = gpu.caps().max_storage_binding;
-    // Just over the binding limit (128 MiB on lavapipe), and an awkward length.
+    // Just over the binding limit (lavapipe's 128 MiB, imposed on any adapter), and an awkward
+    // length.
     let n = (limit / 4) as usize + 1_000_003;
     let chunks = gpu.chunks(n, 1, 4).unwrap();
     assert!(chunks.len() >= 2);
@@ -179,7 +180,7 @@ fn tensor_past_the_binding_limit_is_processed_in_chunks() {
 
 #[test]
 fn a_binding_over_the_limit_is_an_error_not_a_panic() {
-    let gpu = common::gpu();
+    let gpu = common::gpu_binding_limit(common::LAVAPIPE_BINDING);
     let limit = gpu.caps().max_storage_binding;
     let n = (limit / 4) as usize + 16;
     let t = gpu.zeros(&[n], DType::F32).unwrap();

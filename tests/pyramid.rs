@@ -230,8 +230,9 @@ fn a_million_raw_points_and_a_matrix_past_one_binding() {
     assert_eq!(l0[0].len(), want.len());
     build(&gpu, &l0, &cfg).unwrap().download(&gpu).unwrap();
     // A neighbour matrix of the raw points: 1e6 x 40 u32 = 160 MB, over lavapipe's 128 MiB
-    // binding, so the search writes it in chunks.
+    // binding (imposed on any adapter), so the search writes it in chunks.
     let limit = 40;
+    let gpu = common::gpu_binding_limit(common::LAVAPIPE_BINDING);
     let pts = Points::upload(&gpu, &raw.points, &[raw.len()]).unwrap();
     assert!((raw.len() * limit * 4) as u64 > gpu.caps().max_storage_binding);
     let mut r = gpu.recorder("big matrix");

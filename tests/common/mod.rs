@@ -13,6 +13,22 @@ pub fn gpu() -> Gpu {
     }
 }
 
+/// lavapipe's storage-binding limit, 128 MiB, which the tests of the paths past one binding
+/// impose on any adapter ([`gpu_binding_limit`]): a GPU's is 2 GiB or more, which would leave
+/// those paths unreached and the tests' tensors gigabytes large.
+pub const LAVAPIPE_BINDING: u64 = 128 << 20;
+
+/// The test device with storage bindings treated as at most `bytes` large.
+pub fn gpu_binding_limit(bytes: u64) -> Gpu {
+    match Gpu::with_options(&aegis::GpuOptions {
+        max_storage_binding: Some(bytes),
+        ..Default::default()
+    }) {
+        Ok(g) => g,
+        Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
+    }
+}
+
 /// A device opened without any optional feature, so the fallback kernels run.
 pub fn gpu_plain() -> Gpu {
     match Gpu::with_options(&aegis::GpuOptions {
