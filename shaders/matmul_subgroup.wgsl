@@ -3,8 +3,8 @@
 // (8 at llvmpipe's default 256 bits, 4 at 128 bits) share the same 32 rows and cover 4 x LANES
 // adjacent columns. Per step of 4 along k every lane loads a DIFFERENT 32 / LANES rows of A (4 k
 // values each: one 4x4 block with 8 lanes, two with 4) and one 4x4 block of B, then the rows of
-// A travel to the other lanes by subgroupBroadcast: on llvmpipe each storage load costs one lane and one
-// component at a time, so loading distinct data and broadcasting it is what makes this fast
+// A travel to the other lanes by subgroupBroadcast: on llvmpipe each storage load costs one lane
+// and one component at a time, so loading distinct data and broadcasting it is what makes this fast
 // (SPEC.md section 9). No workgroup memory, no barriers.
 //
 // Three entry points: matmul_subgroup_vec4 reads both operands through array<vec4<f32>> views
@@ -134,8 +134,8 @@ fn put(base: u32, row: u32, cols: vec4<u32>, v: vec4<f32>) {
     }
 }
 
-// acc[4 s + i] += (row i of lane s) x B-block, for all 8 lanes s (LANES = 8). The lane index of a broadcast
-// must be a constant, hence the unrolled list. `b * v` sums the four rows of the B-block
+// acc[4 s + i] += (row i of lane s) x B-block, for all 8 lanes s (LANES = 8). The lane index of
+// a broadcast must be a constant, hence the unrolled list. `b * v` sums the four rows of the B-block
 // weighted by the four k values of one row of A.
 fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x4<f32>) {
     (*acc)[0] += b * subgroupBroadcast(a[0], 0u);

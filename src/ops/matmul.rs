@@ -5,8 +5,8 @@
 //! [`Variant::Subgroup`] for lavapipe (32x4 tiles shared by subgroup broadcast, vec4 loads
 //! when the shapes allow them and vec4 stores when `C` does too; [`Variant::SubgroupScalar`] is
 //! the same kernel with scalar loads and stores only, which ragged shapes get anyway),
-//! [`Variant::Register`] for CPU adapters without subgroups of 4 or 8, [`Variant::Tiled`] (workgroup-memory
-//! tiles) for real GPUs. All take any sizes and either operand transposed; tensors past one
+//! [`Variant::Register`] for CPU adapters without subgroups of 4 or 8, [`Variant::Tiled`]
+//! (workgroup-memory tiles) for real GPUs. All take any sizes and either operand transposed; tensors past one
 //! storage binding are processed in row chunks when `A` is not transposed.
 //!
 //! [`matmul_batched`] runs the same kernels on strided [`View`]s of tensors (a row stride and a
@@ -24,10 +24,11 @@ use crate::{Error, Result};
 /// Which kernel computes a product.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Variant {
-    /// 32 rows x 4 columns per invocation, rows of `A` shared by `subgroupBroadcast`; needs
-    /// subgroups of exactly 8 or 4 lanes (llvmpipe at 256 or 128 bits: [`subgroup_lanes`]). Loads operands as vec4s when
-    /// [`vec4_loads`] allows it (and strides and offsets are multiples of 4), as scalars
-    /// otherwise; writes `C` as vec4s when its width, stride and offset are multiples of 4.
+    /// 32 rows x 4 columns per invocation, rows of `A` shared by `subgroupBroadcast`;
+    /// needs subgroups of exactly 8 or 4 lanes (llvmpipe at 256 or 128 bits:
+    /// [`subgroup_lanes`]). Loads operands as vec4s when [`vec4_loads`] allows it (and
+    /// strides and offsets are multiples of 4), as scalars otherwise; writes `C` as
+    /// vec4s when its width, stride and offset are multiples of 4.
     Subgroup,
     /// [`Variant::Subgroup`] with scalar loads whatever the shapes: the fallback path on its own,
     /// for tests and benchmarks ([`Variant::best`] never picks it).
