@@ -527,11 +527,7 @@ fn batch_inputs(
 fn a_batch_past_the_binding_limit_runs_in_parts() {
     const LIMIT: u64 = 200_000;
     let gpu = common::gpu();
-    let small = Gpu::with_options(&aegis::GpuOptions {
-        max_storage_binding: Some(LIMIT),
-        ..Default::default()
-    })
-    .unwrap();
+    let small = common::gpu_binding_limit(LIMIT);
     assert_eq!(small.caps().max_storage_binding, LIMIT);
     for (attention, shapes) in [
         (true, [[100usize, 20, 5], [8, 3, 1], [140, 20, 5]]),

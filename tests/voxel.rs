@@ -194,11 +194,7 @@ fn clouds_past_the_binding_limit_are_subsampled_all_the_same() {
     use aegis::ops::pyramid::subsample_clouds;
     let gpu = common::gpu();
     let limit = 64 << 10;
-    let small = Gpu::with_options(&aegis::GpuOptions {
-        max_storage_binding: Some(limit),
-        ..Default::default()
-    })
-    .unwrap();
+    let small = common::gpu_binding_limit(limit);
     let mut rng = Rng::new(77);
     let lengths = [3000, 2500, 7000];
     // 12 bytes a point: the first two fit alone but not together, the third not alone.

@@ -7,7 +7,12 @@ use aegis::Gpu;
 /// The test device. A Vulkan adapter is a prerequisite of the suite: its absence is an error
 /// with the install hint, never a silent skip.
 pub fn gpu() -> Gpu {
-    match Gpu::new() {
+    gpu_with(&aegis::GpuOptions::default())
+}
+
+/// The test device opened with `opts`.
+pub fn gpu_with(opts: &aegis::GpuOptions) -> Gpu {
+    match Gpu::with_options(opts) {
         Ok(g) => g,
         Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
     }
@@ -20,38 +25,29 @@ pub const LAVAPIPE_BINDING: u64 = 128 << 20;
 
 /// The test device with storage bindings treated as at most `bytes` large.
 pub fn gpu_binding_limit(bytes: u64) -> Gpu {
-    match Gpu::with_options(&aegis::GpuOptions {
+    gpu_with(&aegis::GpuOptions {
         max_storage_binding: Some(bytes),
         ..Default::default()
-    }) {
-        Ok(g) => g,
-        Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
-    }
+    })
 }
 
 /// A device opened without any optional feature, so the fallback kernels run.
 pub fn gpu_plain() -> Gpu {
-    match Gpu::with_options(&aegis::GpuOptions {
+    gpu_with(&aegis::GpuOptions {
         no_optional_features: true,
         ..Default::default()
-    }) {
-        Ok(g) => g,
-        Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
-    }
+    })
 }
 
 /// The test device with the kernel variants a GPU picks ([`aegis::GpuOptions::gpu_kernels`]):
 /// on lavapipe, the paths a discrete GPU runs. Profiled, so that a test can check which
 /// kernels ran ([`assert_kernels`]).
 pub fn gpu_kernels() -> Gpu {
-    let g = match Gpu::with_options(&aegis::GpuOptions {
+    let g = gpu_with(&aegis::GpuOptions {
         gpu_kernels: true,
         profile: true,
         ..Default::default()
-    }) {
-        Ok(g) => g,
-        Err(e) => panic!("the test suite needs a Vulkan adapter: {e}"),
-    };
+    });
     assert!(
         !g.is_cpu(),
         "gpu_kernels: the device still picks CPU kernels"
