@@ -1842,3 +1842,89 @@ fn the_no_colour_model_trains_and_describes() {
     std::fs::remove_dir_all(&dir).unwrap();
     std::fs::remove_dir_all(&data).unwrap();
 }
+
+/// The `paper` preset, which a GPU user trains, end to end on a few synthetic rooms at a small
+/// point cap: stage 1, stage 2 on its encoder, recall, and descriptors of the trained model (256
+/// values, unit length, the same bits at any batch size).
+#[test]
+fn the_paper_preset_trains_both_stages_and_describes() {
+    let dir = std::env::temp_dir().join(format!("aegis-paper-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let path = |p: &str| dir.join(p).to_str().unwrap().to_string();
+    let data = path("data");
+    aegis_ok(&[
+        "synth",
+        "--out",
+        &data,
+        "--rooms",
+        "6",
+        "--val-rooms",
+        "1",
+        "--test-rooms",
+        "1",
+        "--scans-per-room",
+        "1",
+        "--keyframes-per-scan",
+        "4",
+    ]);
+    let common = [
+        "--preset",
+        "paper",
+        "--data",
+        &data,
+        "--epochs",
+        "1",
+        "--max-points",
+        "300",
+    ];
+    let mut s1 = vec!["train", "--stage", "1", "--out"];
+    let s1_out = path("s1");
+    s1.push(&s1_out);
+    s1.extend_from_slice(&common);
+    s1.extend_from_slice(&["--val-clouds", "1"]);
+    aegis_ok(&s1);
+    let (s2_out, init) = (path("s2"), path("s1/model.safetensors"));
+    let mut s2 = vec!["train", "--stage", "2", "--out", &s2_out, "--init", &init];
+    s2.extend_from_slice(&common);
+    s2.extend_from_slice(&["--max-tuples", "1"]);
+    aegis_ok(&s2);
+    let log = std::fs::read_to_string(dir.join("s2/log.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(log.lines().last().unwrap()).unwrap();
+    assert_eq!(last["tuples"], 1, "{log}");
+    assert!(last["loss"].as_f64().unwrap().is_finite(), "{log}");
+    let w = path("s2/model.safetensors");
+    let out = aegis_ok(&["eval", "--data", &data, "--weights", &w, "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["queries"].as_u64().unwrap() > 0);
+    let frames = std::fs::read_dir(dir.join("data/scans"))
+        .unwrap()
+        .flatten()
+        .next()
+        .unwrap()
+        .path()
+        .join("input_pcd_0mean");
+    let frames = frames.to_str().unwrap();
+    let describe = |batch: &str| {
+        let npy = dir.join(format!("d{batch}.npy"));
+        aegis_ok(&[
+            "extract",
+            "--weights",
+            &w,
+            "--input",
+            frames,
+            "--out",
+            npy.to_str().unwrap(),
+            "--batch",
+            batch,
+        ]);
+        aegis::data::npy::read_npy_f32(&npy).unwrap()
+    };
+    let ([rows, cols], d) = describe("1");
+    assert_eq!((rows, cols), (4, 256));
+    for row in d.chunks(cols) {
+        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-4, "a descriptor of length {norm}");
+    }
+    assert!(describe("3").1 == d, "--batch 1 and --batch 3 differ");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -607,3 +607,38 @@ fn a_batch_of_clouds_matches_each_cloud_alone() {
         .forward_batch(&mut r, &params, t, &[[2, 3, 1], [4, 3, 5]], Mode::Eval)
         .is_ok());
 }
+
+/// The `paper` preset's head (taps 128, 512 and 1024 wide, a 1024-wide layer of four 256-wide
+/// heads, 64 clusters, the 65536 x 256 embedding) on a few tokens, with attention and without,
+/// against the reference: the widths the tiny preset never reaches (a GPU user's model).
+fn paper_heads(gpu: &Gpu) {
+    let cfg = ModelConfig::new(Preset::Paper);
+    let w = weights(&cfg, 21);
+    let x = taps(&cfg, 22);
+    let dy = upstream(&cfg, 23);
+    let seed = 0x5eed_0002;
+    let got = gpu_run(gpu, &cfg, &w, &x, &dy, Mode::Train { seed }, 1);
+    let want = cpu_attention(&cfg, &w, &x, &dy, Some(seed));
+    compare(&got, &want, "paper attention, train");
+    let cfg = cfg.with_attention(false);
+    let w = weights(&cfg, 24);
+    let x = taps(&cfg, 25);
+    let got = gpu_run(gpu, &cfg, &w, &x, &dy, Mode::Eval, 1);
+    compare(&got, &cpu_plain(&cfg, &w, &x, &dy), "paper w/o attention");
+}
+
+#[test]
+fn paper_heads_match_the_reference() {
+    paper_heads(&common::gpu());
+}
+
+#[test]
+fn paper_heads_with_a_gpus_kernels_match_the_reference() {
+    let gpu = common::gpu_kernels();
+    paper_heads(&gpu);
+    common::assert_kernels(
+        &gpu,
+        &["matmul_tiled", "softmax_rows"],
+        &["matmul_subgroup"],
+    );
+}

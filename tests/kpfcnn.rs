@@ -74,7 +74,11 @@ fn setup_with(seed: u64, clouds: Vec<Cloud>) -> Setup {
 }
 
 fn setup_on(gpu: Gpu, seed: u64, clouds: Vec<Cloud>) -> Setup {
-    let cfg = ModelConfig::new(Preset::Tiny);
+    setup_preset(gpu, Preset::Tiny, seed, clouds)
+}
+
+fn setup_preset(gpu: Gpu, preset: Preset, seed: u64, clouds: Vec<Cloud>) -> Setup {
+    let cfg = ModelConfig::new(preset);
     let mut weights = init_model(&cfg, seed);
     perturb_norms(&mut weights, seed);
     let model = Kpfcnn::new(&gpu, &cfg, &weights).expect("model uploads");
@@ -507,6 +511,34 @@ fn encoder_blocks_match(s: &Setup) {
     assert!(blocks[6].deformable && blocks[2].kind == BlockKind::ResnetStrided);
 }
 
+/// The `paper` preset (the widths a GPU user trains, up to 2048 channels): its first seven
+/// blocks on the same two clouds and a resnet and a strided block backward, with both kernel
+/// sets, and its whole forward finite and deterministic.
+#[test]
+fn paper_encoder_matches_the_cpu_composition() {
+    encoder_blocks_match(&setup_preset(gpu(), Preset::Paper, 5, two_clouds()));
+    block_backward_matches(&setup_preset(
+        gpu(),
+        Preset::Paper,
+        6,
+        vec![fixture_cloud()],
+    ));
+    let s = setup_preset(common::gpu_kernels(), Preset::Paper, 5, two_clouds());
+    encoder_blocks_match(&s);
+    block_backward_matches(&s);
+    common::assert_kernels(
+        &s.gpu,
+        &["radius_query", "matmul_tiled"],
+        &["matmul_subgroup"],
+    );
+    forward_is_finite_and_deterministic(&setup_preset(
+        gpu(),
+        Preset::Paper,
+        7,
+        vec![fixture_cloud()],
+    ));
+}
+
 /// One resnet block (unary1 + shortcut unary) and one strided block (max-pool shortcut):
 /// GPU backward against the CPU backward, input and every parameter gradient.
 #[test]
@@ -568,7 +600,10 @@ fn block_backward_matches(s: &Setup) {
 /// The same input gives bit-identical logits, in both modes, and every logit is finite.
 #[test]
 fn whole_forward_is_finite_and_deterministic() {
-    let s = setup(3);
+    forward_is_finite_and_deterministic(&setup(3));
+}
+
+fn forward_is_finite_and_deterministic(s: &Setup) {
     for mode in [Mode::Eval, Mode::Train] {
         let mut runs = Vec::new();
         for _ in 0..2 {
