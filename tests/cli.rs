@@ -1845,7 +1845,7 @@ fn the_no_colour_model_trains_and_describes() {
 
 /// The `paper` preset, which a GPU user trains, end to end on a few synthetic rooms at a small
 /// point cap: stage 1, stage 2 on its encoder, recall, and descriptors of the trained model (256
-/// values, unit length, the same bits at any batch size).
+/// values, unit length, the same bits at any batch size); then a real frame at full size.
 #[test]
 fn the_paper_preset_trains_both_stages_and_describes() {
     let dir = std::env::temp_dir().join(format!("aegis-paper-{}", std::process::id()));
@@ -1926,5 +1926,23 @@ fn the_paper_preset_trains_both_stages_and_describes() {
         assert!((norm - 1.0).abs() < 1e-4, "a descriptor of length {norm}");
     }
     assert!(describe("3").1 == d, "--batch 1 and --batch 3 differ");
+    // A real frame at its full size (5,378 points, under the preset's 9,000-point cap) through
+    // freshly initialised paper weights.
+    let (fresh, npy) = (path("fresh.safetensors"), path("frame.npy"));
+    aegis_ok(&["init", "--preset", "paper", "--out", &fresh]);
+    let frame = fixture("scene9000_00_0_sub.ply");
+    aegis_ok(&[
+        "extract",
+        "--weights",
+        &fresh,
+        "--input",
+        &frame,
+        "--out",
+        &npy,
+    ]);
+    let ([rows, cols], d) = aegis::data::npy::read_npy_f32(Path::new(&npy)).unwrap();
+    assert_eq!((rows, cols), (1, 256));
+    let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-4, "a descriptor of length {norm}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
