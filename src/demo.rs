@@ -56,7 +56,19 @@ pub struct DemoConfig {
     pub tuple_batch: usize,
     /// Show progress bars.
     pub progress: bool,
+    /// Remove what an earlier demo left in `out` ([`OWNED`]) first; without it such entries
+    /// stop the demo before it starts, so that nothing of the user's is deleted unasked.
+    pub replace: bool,
 }
+
+/// What the demo writes into its folder, and removes first with [`DemoConfig::replace`].
+pub const OWNED: [&str; 5] = [
+    "data",
+    "stage1",
+    "aegis",
+    "aegis-no-attention",
+    "untrained.safetensors",
+];
 
 impl DemoConfig {
     /// The default demo in `out`.
@@ -98,7 +110,16 @@ impl DemoConfig {
             hard_negatives: 6,
             tuple_batch: 6,
             progress: true,
+            replace: false,
         }
+    }
+
+    /// Val and test rooms: as given, else a sixth and a third of the rooms.
+    fn split_rooms(&self) -> (usize, usize) {
+        (
+            self.val_rooms.unwrap_or(rooms_share(self.rooms, 6)),
+            self.test_rooms.unwrap_or(rooms_share(self.rooms, 3)),
+        )
     }
 }
 
@@ -182,19 +203,13 @@ fn stage2_options(
 
 /// Checks the demo's stage-2 settings ([`Stage2Options::check`]), which [`run`] does first:
 /// before minutes of data and stage 1 are spent.
+/// Also the room split and the folder: `out` must be a folder (or not exist yet) and hold
+/// none of [`OWNED`] unless [`DemoConfig::replace`].
 pub fn check(cfg: &DemoConfig) -> Result<()> {
     for (attention, dir) in HEADS {
         stage2_options(cfg, &cfg.out, &cfg.out, attention, dir).check()?;
     }
-    Ok(())
-}
-
-/// Run the whole demo.
-pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
-    let t0 = Instant::now();
-    check(cfg)?;
-    let val_rooms = cfg.val_rooms.unwrap_or(rooms_share(cfg.rooms, 6));
-    let test_rooms = cfg.test_rooms.unwrap_or(rooms_share(cfg.rooms, 3));
+    let (val_rooms, test_rooms) = cfg.split_rooms();
     // Stage 2's tuples draw n* from a third room (SPEC.md 5).
     if cfg.rooms < val_rooms + test_rooms + 3 {
         let train = cfg.rooms.saturating_sub(val_rooms + test_rooms);
@@ -206,12 +221,41 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
             if train == 1 { "" } else { "s" },
         )));
     }
-    // The demo owns its run folders: a second demo into the same --out trains afresh.
-    for dir in ["stage1", HEADS[0].1, HEADS[1].1] {
-        let run = cfg.out.join(dir);
-        if run.exists() {
-            std::fs::remove_dir_all(&run).map_err(|e| Error::io(&run, e))?;
+    if cfg.out.exists() && !cfg.out.is_dir() {
+        return Err(Error::Invalid(format!(
+            "{}: is a file, not a folder (--out names the folder the demo writes into)",
+            cfg.out.display()
+        )));
+    }
+    if !cfg.replace {
+        if let Some(taken) = OWNED.iter().map(|e| cfg.out.join(e)).find(|p| p.exists()) {
+            return Err(Error::Invalid(format!(
+                "{} exists: the demo writes {} into --out; choose a new or empty folder, or \
+                 pass --replace to remove them there first (an earlier demo's output)",
+                taken.display(),
+                OWNED.join(", ")
+            )));
         }
+    }
+    Ok(())
+}
+
+/// Run the whole demo.
+pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
+    let t0 = Instant::now();
+    check(cfg)?;
+    let (val_rooms, test_rooms) = cfg.split_rooms();
+    // With --replace, an earlier demo's output goes (check() refused it otherwise).
+    for entry in OWNED {
+        let p = cfg.out.join(entry);
+        let removed = if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else if p.exists() {
+            std::fs::remove_file(&p)
+        } else {
+            Ok(())
+        };
+        removed.map_err(|e| Error::io(&p, e))?;
     }
     let data = cfg.out.join("data");
     say(
@@ -231,8 +275,8 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
             seed: cfg.seed,
             val_rooms: Some(val_rooms),
             test_rooms: Some(test_rooms),
-            // The demo owns DIR/data: a second demo into the same --out starts afresh.
-            replace: true,
+            // DIR/data was checked free (or removed with --replace) above.
+            replace: false,
         },
     )?;
 

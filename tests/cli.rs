@@ -897,6 +897,32 @@ fn a_demo_with_bad_stage2_settings_stops_at_once() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A demo into a folder that already holds what it writes (a data set, a run) is refused before
+/// anything is touched (--replace starts over: `a_small_demo_prints_the_four_methods_...`), and
+/// a file as --out is named.
+#[test]
+fn a_demo_never_deletes_what_its_folder_holds_unasked() {
+    let dir = fresh_dir("demo-owned");
+    let d = dir.to_str().unwrap();
+    std::fs::create_dir_all(dir.join("stage1")).unwrap();
+    std::fs::write(dir.join("stage1/notes.txt"), "my run").unwrap();
+    let o = aegis(&["demo", "--out", d, "--rooms", "6", "--stage1-epochs", "1"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("stage1") && err.contains("--replace"), "{err}");
+    assert!(!err.contains("demo on"), "the banner came first: {err}");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("stage1/notes.txt")).unwrap(),
+        "my run"
+    );
+    assert!(!dir.join("data").exists(), "the demo wrote data first");
+    let file = dir.join("stage1/notes.txt");
+    let o = aegis(&["demo", "--out", file.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("not a folder"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A fresh folder for an extract test, named after `tag`, holding `tiny` weights as `aegis init`
 /// writes them (no neighbour limits); the caller removes it.
 fn extract_dir(tag: &str) -> (std::path::PathBuf, String) {
@@ -1177,7 +1203,7 @@ fn extract_says_truly_whether_clouds_go_in_batches() {
 fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     let out = std::env::temp_dir().join(format!("aegis-cli-demo-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let o = aegis(&[
+    let mut args = vec![
         "demo",
         "--rooms",
         "5",
@@ -1196,7 +1222,8 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
         "--json",
         "--out",
         out.to_str().unwrap(),
-    ]);
+    ];
+    let o = aegis(&args);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
     assert!(stderr.contains("stage 2"), "no progress shown: {stderr}");
@@ -1273,11 +1300,23 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
     // rooms for stage 2 with an error that says so, before any work.
     let o = aegis(&["demo", "--rooms", "2"]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("at least 3 rooms"));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("leave 0 train rooms"), "{stderr}");
     let o = aegis(&["demo", "--rooms", "5"]);
     assert!(!o.status.success());
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("leave 2 train rooms"), "{stderr}");
+    // The same demo into the same folder: refused, as it holds the first one's output; with
+    // --replace it starts over and, with the same seed, prints the same table.
+    let o = aegis(&args);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && stderr.contains("--replace"),
+        "{stderr}"
+    );
+    args.push("--replace");
+    let again: serde_json::Value = serde_json::from_slice(&aegis_ok(&args).stdout).unwrap();
+    assert_eq!(again["methods"], v["methods"]);
     std::fs::remove_dir_all(out).unwrap();
 }
 

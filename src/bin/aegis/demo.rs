@@ -11,9 +11,14 @@ use aegis::eval::{paired_difference, Difference};
 /// `aegis demo`
 #[derive(clap::Args)]
 pub struct Args {
-    /// Keep the data, runs and weights here (default: a temporary folder, removed at the end).
+    /// Keep the data, runs and weights here (default: a temporary folder, removed at the end):
+    /// data/, stage1/, aegis/, aegis-no-attention/ and untrained.safetensors. A folder that
+    /// already holds one of them is refused unless --replace.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Remove what an earlier demo left in --out (the five entries above) before starting.
+    #[arg(long, requires = "out")]
+    replace: bool,
     /// Seed of the data, the initialisations and the tuples.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -79,10 +84,9 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
     cfg.max_points = args.max_points.unwrap_or(cfg.max_points);
     cfg.hard_negatives = args.hard_negatives.unwrap_or(cfg.hard_negatives);
     cfg.tuple_batch = args.tuple_batch.unwrap_or(cfg.tuple_batch);
-    if cfg.rooms < 3 || cfg.stage1_epochs == 0 || cfg.stage2_epochs == 0 || cfg.stage2_tuples == 0 {
-        anyhow::bail!(
-            "the demo needs at least 3 rooms (one per split) and one epoch and tuple per stage"
-        );
+    cfg.replace = args.replace;
+    if cfg.stage1_epochs == 0 || cfg.stage2_epochs == 0 || cfg.stage2_tuples == 0 {
+        anyhow::bail!("the demo needs at least one epoch per stage and one tuple per epoch");
     }
     if cfg.max_points == 0 {
         anyhow::bail!("--max-points (the demo's point cap) must be at least 1");
