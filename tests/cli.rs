@@ -1367,13 +1367,13 @@ fn a_stage2_run_with_mined_batches_killed_with_sigkill_resumes_to_the_same_weigh
 /// (inside the first epoch) and resumed.
 fn stage2_killed_and_resumed(name: &str, tuple_batch: &str) {
     let data = synth(name, 10, 4);
+    // No --preset: every run takes the tiny one that --init (and, resumed, the checkpoint)
+    // records.
     let args: Vec<String> = [
         "--tuple-batch",
         tuple_batch,
         "--stage",
         "2",
-        "--preset",
-        "tiny",
         "--epochs",
         "2",
         "--max-tuples",
@@ -1395,6 +1395,38 @@ fn stage2_killed_and_resumed(name: &str, tuple_batch: &str) {
     .to_vec();
     killed_and_resumed(&data, &args);
     std::fs::remove_dir_all(&data).unwrap();
+}
+
+/// A --preset that the --init weights contradict is an error naming the file, before any run
+/// folder is made, in both stages.
+#[test]
+fn train_refuses_a_preset_its_init_weights_contradict() {
+    let dir = fresh_dir("preset-init");
+    let out = dir.join("run");
+    let init = fixture("tiny_stage1_synth.safetensors");
+    for stage in ["1", "2"] {
+        let o = aegis(&[
+            "train",
+            "--stage",
+            stage,
+            "--data",
+            dir.to_str().unwrap(),
+            "--preset",
+            "paper",
+            "--init",
+            &init,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "stage {stage}: {err}");
+        assert!(
+            err.contains("tiny_stage1_synth.safetensors") && err.contains("preset tiny, not paper"),
+            "stage {stage}: {err}"
+        );
+        assert!(!out.exists(), "stage {stage}: a run folder was made");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// `aegis train --data DATA ARGS --out` run whole, and run again killed (SIGKILL) as soon as it

@@ -477,6 +477,16 @@ fn save_then_load_is_exact_and_keeps_metadata() {
     assert_eq!(back, w);
     assert_eq!(back.meta.limits, Some([20, 25, 30, 35, 40]));
     assert_eq!(back.meta.extra["note"], "stage 1, epoch 3");
+    // The header alone gives the same metadata; a file cut inside its header is named.
+    assert_eq!(Weights::read_meta(&path).unwrap(), back.meta);
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.join("cut.safetensors");
+    std::fs::write(&cut, &bytes[..40]).unwrap();
+    let e = Weights::read_meta(&cut).unwrap_err().to_string();
+    assert!(
+        e.contains("cut.safetensors") && e.contains("cut short"),
+        "{e}"
+    );
     // Bit-exact, including the kernel points the file carries.
     let name = "encoder_blocks.7.KPConv.offset_conv.kernel_points";
     let a: Vec<u32> = w

@@ -247,6 +247,39 @@ impl Weights {
         Ok(w)
     }
 
+    /// The metadata of a safetensors file, read from its header alone (a paper model is 170
+    /// MB): what a command needs to know of its `--init` before it builds the model.
+    pub fn read_meta(path: &Path) -> Result<Meta> {
+        use std::io::Read;
+        let bad = |what: String| {
+            Error::checkpoint(path, format!("not a readable safetensors file: {what}"))
+        };
+        let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let mut len = [0u8; 8];
+        f.read_exact(&mut len)
+            .map_err(|e| bad(format!("no header length ({e})")))?;
+        let n = u64::from_le_bytes(len);
+        // The safetensors format caps its header at 100 MB.
+        if n > 100_000_000 {
+            return Err(bad(format!("a header of {n} bytes")));
+        }
+        let mut header = vec![0u8; n as usize];
+        f.read_exact(&mut header)
+            .map_err(|e| bad(format!("the header is cut short ({e})")))?;
+        let v: serde_json::Value =
+            serde_json::from_slice(&header).map_err(|e| bad(format!("its header: {e}")))?;
+        let mut map: Option<HashMap<String, String>> = match v.get("__metadata__") {
+            None => None,
+            Some(m) => Some(
+                serde_json::from_value(m.clone()).map_err(|e| bad(format!("its metadata: {e}")))?,
+            ),
+        };
+        if let Some(m) = map.as_mut() {
+            m.remove(META_CHECKSUM);
+        }
+        Meta::from_map(path, map.as_ref())
+    }
+
     /// Reads a file that must hold exactly `expected` (names and shapes), returned in that
     /// order; counters missing from the file are set to 0.
     pub fn load_checked(path: &Path, expected: &[KeySpec]) -> Result<Weights> {

@@ -20,9 +20,10 @@ pub struct Args {
     /// ScanNetPR root (the train split trains, the val split validates).
     #[arg(long)]
     pub data: PathBuf,
-    /// Model size: "paper" or "tiny".
-    #[arg(long, default_value = "paper")]
-    pub preset: Preset,
+    /// Model size: "paper" or "tiny". Default: the preset that --init's weights (or a resumed
+    /// run's checkpoint) record, else paper.
+    #[arg(long)]
+    pub preset: Option<Preset>,
     /// Run folder: log.jsonl, model.safetensors, checkpoint.safetensors.
     #[arg(long)]
     pub out: PathBuf,
@@ -133,6 +134,23 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     }
 }
 
+/// The preset to train: `--preset`, else the one that a resumed run's checkpoint or the
+/// `--init` weights record, else paper. A `--preset` that a file contradicts is an error
+/// naming the file (not a wall of tensor shapes later).
+fn preset(args: &Args) -> anyhow::Result<Preset> {
+    let checkpoint = args.out.join(aegis::train::CHECKPOINT_FILE);
+    let resumed = (args.resume && checkpoint.is_file()).then_some(checkpoint);
+    let mut recorded = None;
+    for path in resumed.iter().chain(args.init.iter()) {
+        let own = aegis::model::Weights::read_meta(path)?.preset;
+        if own.is_some() {
+            Preset::of_weights(own, args.preset).with_context(|| format!("{}", path.display()))?;
+            recorded = recorded.or(own);
+        }
+    }
+    Ok(args.preset.or(recorded).unwrap_or(Preset::Paper))
+}
+
 /// `--epochs` of a stage-1 run that does not say.
 const STAGE1_EPOCHS: u64 = 1;
 
@@ -157,7 +175,7 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
             Augmentation::KPCONV
         },
         colour: !args.no_colour,
-        ..Stage1Config::new(&args.data, args.preset, &args.out)
+        ..Stage1Config::new(&args.data, preset(args)?, &args.out)
     };
 
     eprintln!(
@@ -258,7 +276,7 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         .clone()
         .context("stage 2 needs --init STAGE1.safetensors: the trained encoder")?;
     let opts = aegis::train::stage2::Stage2Options {
-        preset: args.preset,
+        preset: preset(args)?,
         epochs: args
             .epochs
             .map_or(aegis::train::stage2::DEFAULT_EPOCHS, |e| e as usize),
