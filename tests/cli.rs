@@ -1429,6 +1429,46 @@ fn train_refuses_a_preset_its_init_weights_contradict() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Stage 2 from weights that carry no neighbour limits (`aegis init`'s) on data without a
+/// calibration measures them, as stage 1 does and as --help says: the calibration is saved
+/// beside the data and the model carries it, so it describes clouds in batches.
+#[test]
+fn stage2_from_weights_without_limits_calibrates_them() {
+    let data = synth("s2-limits", 6, 4);
+    let (w, out) = (data.join("w.safetensors"), data.join("run"));
+    aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
+    assert!(aegis::model::Weights::read_meta(&w)
+        .unwrap()
+        .limits
+        .is_none());
+    aegis_ok(&[
+        "train",
+        "--stage",
+        "2",
+        "--data",
+        data.to_str().unwrap(),
+        "--init",
+        w.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--max-tuples",
+        "1",
+        "--max-points",
+        "300",
+    ]);
+    let model = aegis::model::Weights::read_meta(&out.join("model.safetensors")).unwrap();
+    let saved = std::fs::read_to_string(data.join("aegis_neighbor_limits.json")).unwrap();
+    let limits = model.limits.expect("the model carries limits");
+    let listed = format!("{:?}", limits).replace(' ', "");
+    assert!(
+        saved.replace([' ', '\n'], "").contains(&listed),
+        "{saved} against {listed}"
+    );
+    std::fs::remove_dir_all(&data).unwrap();
+}
+
 /// `aegis train --data DATA ARGS --out` run whole, and run again killed (SIGKILL) as soon as it
 /// has written a checkpoint, then resumed: both end with the same weights.
 fn killed_and_resumed(data: &std::path::Path, args: &[String]) {

@@ -1538,9 +1538,10 @@ const VLAD_INIT_ITERATIONS: usize = 30;
 
 /// Neighbour limits: --limits; else the --init file's, when they were measured at this run's
 /// point cap `cap` (or the file does not say at which); else the calibration beside the data
-/// made at this cap; none when neither the file nor the data has any. Limits measured at
-/// another cap would truncate far more (or fewer) neighbourhoods than calibrated, so then
-/// they are measured anew at this cap (as stage 1 does).
+/// made at this cap; else one measured now on the training clouds at this cap and saved
+/// beside the data (as stage 1 does), so the model carries limits and describes clouds in
+/// batches. Limits measured at another cap would truncate far more (or fewer) neighbourhoods
+/// than calibrated, so they are not reused.
 fn resolve_limits(gpu: &Gpu, opts: &Stage2Options, init: &Weights, cap: usize) -> Result<Limits> {
     if opts.limits.is_some() {
         return Ok(opts.limits);
@@ -1554,10 +1555,9 @@ fn resolve_limits(gpu: &Gpu, opts: &Stage2Options, init: &Weights, cap: usize) -
             opts.init.display()
         ),
         (None, _) => match Calibration::load(&opts.data)? {
-            None => return Ok(None),
             Some(c) if c.max_points == Some(cap) => return Ok(Some(c.limits)),
-            // Stage 1's calibration says that the file's cap differs.
-            Some(_) => {}
+            // None beside the data, or one of another cap: measured now, as stage 1 does.
+            _ => {}
         },
     }
     let train = super::batch::Dataset::open(&opts.data, Split::Train)?;
