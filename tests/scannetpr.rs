@@ -250,6 +250,31 @@ fn scene_without_keyframes_is_reported_not_dropped() {
     std::fs::remove_dir_all(&root).unwrap();
 }
 
+/// A keyframe whose `input_pcd/` cloud has no `input_pcd_0mean/` twin (the network's input) is
+/// reported by frame and file, not dropped from the split unseen.
+#[test]
+fn a_keyframe_without_its_network_input_is_reported() {
+    let root = scratch("no-meaned-twin");
+    copy_dir(Path::new(FIXTURE), &root);
+    let scene = root.join("scans/scene9000_00");
+    std::fs::remove_file(scene.join("input_pcd_0mean/scene9000_00_30_sub.ply")).unwrap();
+    let set = ScanNetPR::open(&root)
+        .unwrap()
+        .without_cache()
+        .load_split(Split::Test)
+        .unwrap();
+    let frames: Vec<u32> = set.frames.iter().map(|f| f.frame).collect();
+    assert_eq!(frames, vec![0, 15, 45, 60]);
+    assert_eq!(set.skipped.len(), 1, "{:?}", set.skipped);
+    let (frame, why) = &set.skipped[0];
+    assert_eq!(frame, "scene9000_00/30");
+    assert!(
+        why.contains("input_pcd/scene9000_00_30_sub.ply") && why.contains("input_pcd_0mean"),
+        "{why}"
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
 #[test]
 fn a_scene_without_its_cloud_folder_is_reported_naming_the_folder() {
     let (root, set) = with_a_hollow_scene("nofolder", "pose");

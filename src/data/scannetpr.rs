@@ -622,6 +622,7 @@ impl ScanNetPR {
         // Sorted, so that the first problem reported does not depend on the file system.
         paths.sort();
         let mut out = Vec::new();
+        let mut listed = HashSet::new();
         for path in paths {
             let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
                 continue;
@@ -635,6 +636,7 @@ impl ScanNetPR {
                     format!("cloud name is not {scene}_<frame id>_sub.ply"),
                 )
             })?;
+            listed.insert(frame);
             let raw = twin(&dir.join("input_pcd"), name);
             let meta = std::fs::metadata(&raw).map_err(|_| {
                 Error::dataset(
@@ -671,6 +673,25 @@ impl ScanNetPR {
                 bytes,
                 modified_ns,
             });
+        }
+        // A keyframe of input_pcd/ whose network input is missing is told, not dropped
+        // unseen (it would leave the recall's denominator without a word).
+        if let Ok(entries) = std::fs::read_dir(dir.join("input_pcd")) {
+            let mut orphans: Vec<(u32, String)> = entries
+                .flatten()
+                .filter_map(|e| {
+                    let name = e.file_name().to_str()?.to_string();
+                    let frame = parse_frame_id(scene, &name).filter(|_| is_ply_name(&name))?;
+                    (!listed.contains(&frame)).then_some((frame, name))
+                })
+                .collect();
+            orphans.sort();
+            for (frame, name) in orphans {
+                skipped.push((
+                    format!("{scene}/{frame}"),
+                    format!("input_pcd/{name} has no input_pcd_0mean/ twin (the network's input)"),
+                ));
+            }
         }
         out.sort_by_key(|l| l.frame);
         // `..._105_sub.ply` and `..._0105_sub.ply` are one frame id: its keyframe would count
