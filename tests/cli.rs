@@ -923,6 +923,43 @@ fn a_demo_never_deletes_what_its_folder_holds_unasked() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A cloud without colour described by a colour model is told (its points are black to the
+/// model); a no-colour model takes it without a word.
+#[test]
+fn a_colour_model_tells_of_clouds_without_colour() {
+    let dir = fresh_dir("colourless");
+    let ply = dir.join("xyz.ply");
+    let mut text = String::from(
+        "ply\nformat ascii 1.0\nelement vertex 40\nproperty float x\nproperty float y\n\
+         property float z\nend_header\n",
+    );
+    for i in 0..40 {
+        let t = i as f32 * 0.05;
+        text.push_str(&format!("{t} {} {}\n", (3.0 * t).sin(), (2.0 * t).cos()));
+    }
+    std::fs::write(&ply, text).unwrap();
+    for (flags, told) in [(&[][..], true), (&["--no-colour"][..], false)] {
+        let w = dir.join("w.safetensors");
+        let mut a = vec!["init", "--preset", "tiny", "--out", w.to_str().unwrap()];
+        a.extend_from_slice(flags);
+        let _ = std::fs::remove_file(&w);
+        aegis_ok(&a);
+        let npy = dir.join("d.npy");
+        let o = aegis_ok(&[
+            "extract",
+            "--weights",
+            w.to_str().unwrap(),
+            "--input",
+            ply.to_str().unwrap(),
+            "--out",
+            npy.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(err.contains("xyz.ply: no colour"), told, "{flags:?}: {err}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A fresh folder for an extract test, named after `tag`, holding `tiny` weights as `aegis init`
 /// writes them (no neighbour limits); the caller removes it.
 fn extract_dir(tag: &str) -> (std::path::PathBuf, String) {

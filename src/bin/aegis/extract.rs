@@ -85,6 +85,12 @@ fn cloud_id(path: &Path) -> String {
     }
 }
 
+/// What a colour model does with a cloud that has none.
+pub const COLOURLESS: &str = "no colour (red, green, blue): the colour model sees its points \
+    black; a no-colour model (aegis train --no-colour) is made for such clouds";
+/// Colourless clouds named one by one; the rest are counted.
+const COLOURLESS_NAMED: usize = 3;
+
 /// What the run has produced so far: the rows in input order and the skipped inputs.
 #[derive(Default)]
 struct Collected {
@@ -395,10 +401,19 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     });
     let (mut paths, mut clouds) = (Vec::with_capacity(batch), Vec::with_capacity(batch));
     let mut rx = rx.into_iter().peekable();
+    let colour_model = model.config().in_features > 1;
+    let mut colourless = 0usize;
     while let Some((path, cloud)) = rx.next() {
         match cloud {
             Ok(c) if c.is_empty() => got.skip(&bar, &path, &"the cloud has no points"),
             Ok(c) => {
+                if colour_model && c.colors.is_none() {
+                    colourless += 1;
+                    if colourless <= COLOURLESS_NAMED {
+                        let name = escape_breaks(&path.display().to_string());
+                        bar.suspend(|| eprintln!("note: {name}: {COLOURLESS}"));
+                    }
+                }
                 paths.push(path);
                 clouds.push(c);
             }
@@ -414,6 +429,9 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         rate(&bar, start);
     }
     bar.finish_and_clear();
+    if colourless > COLOURLESS_NAMED {
+        eprintln!("note: {colourless} clouds in all had no colour (the first {COLOURLESS_NAMED} are named above)");
+    }
     reader
         .join()
         .map_err(|_| anyhow::anyhow!("the PLY reader thread panicked"))?;

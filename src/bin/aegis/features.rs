@@ -84,6 +84,13 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let l0 = level0(&gpu, std::slice::from_ref(&cloud), &pcfg)
         .with_context(|| format!("reading {}", args.input.display()))?;
     let pyramid = build(&gpu, &l0, &pcfg)?;
+    if cfg.in_features > 1 && cloud.colors.is_none() {
+        eprintln!(
+            "note: {}: {}",
+            args.input.display(),
+            crate::extract::COLOURLESS
+        );
+    }
     let features = input_features(&gpu, &l0, cfg.in_features)?;
     let mut r = gpu.recorder("features");
     let taps = model.forward_encoder(&mut r, &pyramid, &features, Mode::Eval)?;
