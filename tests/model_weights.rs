@@ -477,6 +477,17 @@ fn save_then_load_is_exact_and_keeps_metadata() {
     assert_eq!(back, w);
     assert_eq!(back.meta.limits, Some([20, 25, 30, 35, 40]));
     assert_eq!(back.meta.extra["note"], "stage 1, epoch 3");
+    // A non-finite value is named with its tensor when the file is read, not met later as a
+    // diverged run.
+    let mut bad = w.clone();
+    bad.get_mut("vlad_layer.FC_2.bias").unwrap().data[3] = f32::NAN;
+    let nan = dir.join("nan.safetensors");
+    bad.save(&nan).unwrap();
+    let e = Weights::load(&nan).unwrap_err().to_string();
+    assert!(
+        e.contains("nan.safetensors") && e.contains("vlad_layer.FC_2.bias") && e.contains("NaN"),
+        "{e}"
+    );
     // The header alone gives the same metadata; a file cut inside its header is named.
     assert_eq!(Weights::read_meta(&path).unwrap(), back.meta);
     let bytes = std::fs::read(&path).unwrap();

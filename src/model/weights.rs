@@ -406,6 +406,19 @@ impl Weights {
         let shape = view.shape().to_vec();
         let raw = view.data();
         if let Some(data) = to_f32(view.dtype(), raw) {
+            // A NaN in the weights would surface only later, as a "diverged" run or NaN
+            // descriptors far from its cause.
+            if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+                return Err(Error::checkpoint(
+                    path,
+                    format!(
+                        "tensor {name} holds a non-finite value ({} at element {i}): the \
+                         weights are unusable (written by a run that diverged, or damaged); \
+                         use another file",
+                        data[i]
+                    ),
+                ));
+            }
             return self
                 .insert(name, shape, data)
                 .map_err(|e| Error::checkpoint(path, e.to_string()));
