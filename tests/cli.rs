@@ -1089,9 +1089,16 @@ fn outputs_never_overwrite_the_files_a_command_reads() {
     let spelt = spelt.to_str().unwrap();
     let x = dir.join("x.npy");
     let x = x.to_str().unwrap();
-    let clobbering: [&[&str]; 6] = [
+    // A cloud the run does not read (as a root's input_pcd/ twins are not) is still refused.
+    let elsewhere = fresh_dir("clobber-other");
+    let other = elsewhere.join("other.ply");
+    std::fs::copy(frame(15), &other).unwrap();
+    let other_before = std::fs::read(&other).unwrap();
+    let other = other.to_str().unwrap();
+    let clobbering: [&[&str]; 7] = [
         &["subsample", c, spelt],
         &["extract", "--weights", &w, "--input", c, "--out", spelt],
+        &["extract", "--weights", &w, "--input", c, "--out", other],
         &["extract", "--weights", &w, "--input", d, "--out", &w],
         &[
             "extract",
@@ -1115,6 +1122,11 @@ fn outputs_never_overwrite_the_files_a_command_reads() {
     }
     let after = (std::fs::read(&cloud).unwrap(), std::fs::read(&w).unwrap());
     assert!(after == before, "an input or the weights changed");
+    assert!(
+        std::fs::read(other).unwrap() == other_before,
+        "{other} changed"
+    );
+    std::fs::remove_dir_all(&elsewhere).unwrap();
     // Overlapping inputs describe each file once.
     let out = dir.join("o.npy");
     let (ok, err) = extract(&w, &[d, c, spelt], &out, &[]);

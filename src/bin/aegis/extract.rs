@@ -209,6 +209,16 @@ fn check_output(path: &Path, flag: &str) -> anyhow::Result<()> {
     if path.file_name().is_none() || path.is_dir() {
         anyhow::bail!("{flag} {}: is a folder, not a file name", path.display());
     }
+    // A cloud that this run does not read (an input_pcd/ twin inside a ScanNetPR root given
+    // as input, say) is still somebody's data.
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    if path.is_file() && aegis::data::scannetpr::is_ply_name(&name) {
+        anyhow::bail!(
+            "{flag} {}: is a point cloud (.ply); writing descriptors over it would destroy it: \
+             give the output another name",
+            path.display()
+        );
+    }
     if !folder.is_dir() {
         anyhow::bail!(
             "{flag} {}: the folder {} does not exist; create it first",
