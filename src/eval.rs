@@ -473,8 +473,10 @@ impl DescriptorFile {
                 return Err(Error::dataset(
                     &self.ids_path,
                     format!(
-                        "id {id} appears twice (rows {first} and {row}); each cloud needs one \
-                         row"
+                        "id {id} appears twice (ids {} and {} of the file, counted from 1); each \
+                         cloud needs one row",
+                        first + 1,
+                        row + 1
                     ),
                 ));
             }
@@ -518,8 +520,10 @@ pub fn align_descriptors(
                     return Err(Error::dataset(
                         &file.npy,
                         format!(
-                            "row {row} (cloud {id} in {}) holds NaN or infinite values: no \
-                             recall can be computed from it; check the method that wrote it",
+                            "row {row} (0-based; cloud {id}, id {} of {}) holds NaN or \
+                             infinite values: no recall can be computed from it; check the \
+                             method that wrote it",
+                            row + 1,
                             ids_file.display()
                         ),
                     ));
@@ -535,10 +539,11 @@ pub fn align_descriptors(
         return Err(Error::dataset(
             ids_file,
             format!(
-                "{} ids are clouds of no split of the data set (first: {first}, row {row}): \
+                "{} ids are clouds of no split of the data set (first: {first}, id {} of the file): \
                  misspelt, or descriptors of other clouds (an id is sceneXXXX_YY/<frame id>, \
                  as aegis extract writes them)",
-                unknown.len()
+                unknown.len(),
+                row + 1
             ),
         ));
     }

@@ -598,12 +598,13 @@ fn extract_shards_partition_the_inputs_and_agree_bit_for_bit() {
             seen.push(id.clone());
         }
     }
-    seen.sort();
-    let mut want = ids.clone();
-    want.sort();
-    assert_eq!(seen, want, "shards are disjoint and cover the inputs");
-    // A job array wider than the clouds: the shards past them write empty parts.
-    let (o, part) = run("part7.npy", &["--shard", "7/8"]);
+    assert_eq!(
+        seen, ids,
+        "the shards, concatenated in order, are the unsharded run's rows"
+    );
+    // A job array wider than the clouds: some shards write empty parts (here 0 of 8 of the 5
+    // clouds).
+    let (o, part) = run("part7.npy", &["--shard", "0/8"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let (pids, pv, pd) = read(&part);
     assert!(pids.is_empty() && pv.is_empty() && pd == d, "{pids:?} {pd}");

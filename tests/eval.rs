@@ -517,5 +517,8 @@ fn rows_of_other_clouds_of_the_data_set_are_left_out() {
     let e = align_descriptors(&set, &rows(&["t/0", "a/0", "a/5", "t/0", "b/1"]), elsewhere)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("t/0 appears twice (rows 0 and 3)"), "{e}");
+    assert!(
+        e.contains("t/0 appears twice (ids 1 and 4 of the file"),
+        "{e}"
+    );
 }

@@ -18,7 +18,7 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>, seen: &mut HashSet<PathBuf>) -> Resu
         .map_err(|e| Error::io(dir, e))?
         .map(|e| e.map(|e| e.path()).map_err(|err| Error::io(dir, err)))
         .collect::<Result<_>>()?;
-    entries.sort();
+    entries.sort_by(|a, b| natural_order(a, b));
     // In a ScanNetPR scan, input_pcd/ holds the same clouds un-meaned: the network reads
     // input_pcd_0mean/ only.
     let named = |name: &str| {
@@ -52,8 +52,41 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>, seen: &mut HashSet<PathBuf>) -> Resu
     Ok(())
 }
 
+/// Paths in "natural" order: runs of digits compare as numbers, so a scan's frames come as
+/// 0, 15, 30, 120 (not 0, 120, 15, 30); equal numbers spelt differently (`015`, `15`) and
+/// everything else compare as text.
+fn natural_order(a: &Path, b: &Path) -> std::cmp::Ordering {
+    fn chunks(s: &str) -> Vec<(bool, &str)> {
+        let mut out = Vec::new();
+        let mut start = 0;
+        let bytes = s.as_bytes();
+        for i in 1..=bytes.len() {
+            if i == bytes.len() || bytes[i].is_ascii_digit() != bytes[start].is_ascii_digit() {
+                out.push((bytes[start].is_ascii_digit(), &s[start..i]));
+                start = i;
+            }
+        }
+        out
+    }
+    let (sa, sb) = (a.to_string_lossy(), b.to_string_lossy());
+    let (ca, cb) = (chunks(&sa), chunks(&sb));
+    for (x, y) in ca.iter().zip(&cb) {
+        let ord = match (x, y) {
+            ((true, x), (true, y)) => {
+                let (tx, ty) = (x.trim_start_matches('0'), y.trim_start_matches('0'));
+                tx.len().cmp(&ty.len()).then_with(|| tx.cmp(ty))
+            }
+            ((_, x), (_, y)) => x.cmp(y),
+        };
+        if ord != std::cmp::Ordering::Equal {
+            return ord;
+        }
+    }
+    ca.len().cmp(&cb.len()).then_with(|| sa.cmp(&sb))
+}
+
 /// Every cloud named by `inputs`: a file is taken as it is; a folder (a ScanNetPR root, a scan,
-/// any tree) contributes its `.ply` files in sorted order. A path that does not exist is an
+/// any tree) contributes its `.ply` files in natural order (frame 15 before frame 120). A path that does not exist is an
 /// error naming it.
 pub fn expand(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
@@ -70,8 +103,9 @@ pub fn expand(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// A shard `I/N` of a list (0-based I): entries `I, I + N, I + 2N, ...`, so the N shards are
-/// disjoint, cover the list, and concatenate into a permutation of it.
+/// A shard `I/N` of a list (0-based I): the I-th of N consecutive parts whose sizes differ by
+/// at most one, so the N shards are disjoint, cover the list, and concatenated in shard order
+/// give the list itself (the rows of the run without `--shard`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Shard {
     /// This shard, `0..count`.
@@ -104,11 +138,8 @@ impl std::str::FromStr for Shard {
 impl Shard {
     /// This shard's part of `list`.
     pub fn of<T: Clone>(&self, list: &[T]) -> Vec<T> {
-        list.iter()
-            .skip(self.index)
-            .step_by(self.count)
-            .cloned()
-            .collect()
+        let at = |i: usize| i * list.len() / self.count;
+        list[at(self.index)..at(self.index + 1)].to_vec()
     }
 }
 
@@ -119,17 +150,55 @@ mod tests {
     #[test]
     fn shards_are_disjoint_and_cover() {
         let list: Vec<usize> = (0..23).collect();
-        let mut all: Vec<usize> = (0..4)
-            .flat_map(|i| Shard { index: i, count: 4 }.of(&list))
+        let parts: Vec<Vec<usize>> = (0..4)
+            .map(|i| Shard { index: i, count: 4 }.of(&list))
             .collect();
-        all.sort();
-        assert_eq!(all, list);
+        let sizes: Vec<usize> = parts.iter().map(Vec::len).collect();
+        assert_eq!(sizes, [5, 6, 6, 6]);
+        // Concatenated in shard order: the list itself.
+        assert_eq!(parts.concat(), list);
+        // More shards than entries: the extra ones are empty, the rest still cover the list.
+        let wide: Vec<Vec<usize>> = (0..8)
+            .map(|i| Shard { index: i, count: 8 }.of(&list[..3]))
+            .collect();
+        assert_eq!(wide.concat(), [0, 1, 2]);
+        assert_eq!(wide.iter().filter(|p| p.is_empty()).count(), 5);
         assert!("4/4".parse::<Shard>().is_err());
         assert!("x".parse::<Shard>().is_err());
         assert_eq!(
             "1/3".parse::<Shard>().unwrap(),
             Shard { index: 1, count: 3 }
         );
+    }
+
+    #[test]
+    fn frames_come_in_natural_order() {
+        let mut v: Vec<PathBuf> = [
+            "s_120_sub.ply",
+            "s_15_sub.ply",
+            "s_0_sub.ply",
+            "s_30_sub.ply",
+            "r_9.ply",
+        ]
+        .iter()
+        .map(PathBuf::from)
+        .collect();
+        v.sort_by(|a, b| natural_order(a, b));
+        let names: Vec<&str> = v.iter().map(|p| p.to_str().unwrap()).collect();
+        assert_eq!(
+            names,
+            [
+                "r_9.ply",
+                "s_0_sub.ply",
+                "s_15_sub.ply",
+                "s_30_sub.ply",
+                "s_120_sub.ply"
+            ]
+        );
+        // A total order: equal numbers spelt differently still compare, as text.
+        let (a, b) = (Path::new("s_015.ply"), Path::new("s_15.ply"));
+        assert_ne!(natural_order(a, b), std::cmp::Ordering::Equal);
+        assert_eq!(natural_order(a, b), natural_order(b, a).reverse());
     }
 
     #[test]

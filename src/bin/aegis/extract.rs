@@ -41,7 +41,8 @@ pub struct Args {
     /// Input clouds: PLY files, folders (searched for .ply), or a ScanNetPR root.
     #[arg(long, required = true, num_args = 1..)]
     input: Vec<PathBuf>,
-    /// Process only shard I of N (0-based), e.g. 0/4: disjoint parts whose outputs concatenate.
+    /// Process only shard I of N (0-based), e.g. 0/4: consecutive disjoint parts whose outputs,
+    /// concatenated in shard order, are the rows of the run without --shard.
     #[arg(long, value_name = "I/N")]
     shard: Option<aegis::data::inputs::Shard>,
     /// Clouds per device submission: they share one pyramid, one encoder pass and one
