@@ -630,7 +630,7 @@ fn broken_fixture_files() {
         ),
         (
             "broken_nan.ply",
-            "3 points have NaN or infinite coordinates; drop them first (`aegis subsample`, `pyramid`, `extract` and `info` take --drop-invalid)",
+            "3 points have NaN or infinite coordinates; drop them first: `aegis subsample IN.ply OUT.ply --drop-invalid` writes the cloud without them, grid-subsampled at 0.04 m as ScanNetPR's clouds are (`extract`, `pyramid` and `info` take --drop-invalid too)",
         ),
         ("broken_truncated_binary.ply", "truncated body"),
     ];
@@ -866,7 +866,7 @@ fn nan_and_infinite_coordinates() {
     let msg = problem(&file("ascii", &el, text), &STRICT);
     assert!(
         msg.ends_with(
-            "2 points have NaN or infinite coordinates; drop them first (`aegis subsample`, `pyramid`, `extract` and `info` take --drop-invalid)"
+            "2 points have NaN or infinite coordinates; drop them first: `aegis subsample IN.ply OUT.ply --drop-invalid` writes the cloud without them, grid-subsampled at 0.04 m as ScanNetPR's clouds are (`extract`, `pyramid` and `info` take --drop-invalid too)"
         ),
         "{msg}"
     );

@@ -851,8 +851,10 @@ fn rows_to_cloud(
             "points have"
         };
         return Err(format!(
-            "{invalid} {noun} NaN or infinite coordinates; drop them first (`aegis \
-             subsample`, `pyramid`, `extract` and `info` take --drop-invalid)"
+            "{invalid} {noun} NaN or infinite coordinates; drop them first: `aegis subsample \
+             IN.ply OUT.ply --drop-invalid` writes the cloud without them, grid-subsampled at \
+             0.04 m as ScanNetPR's clouds are (`extract`, `pyramid` and `info` take \
+             --drop-invalid too)"
         ));
     }
     if valid.is_empty() {

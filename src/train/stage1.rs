@@ -553,6 +553,9 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
             "the train split has no usable cloud",
         ));
     }
+    // An unlabelled data set fails on its first cloud, before a calibration is written
+    // beside it.
+    crate::train::batch::read_labelled(&train.select(&[0])[0])?;
     let val = Dataset::open(&cfg.data, Split::Val)?;
     let key = run_key(cfg, max_points, &train);
     let mut st = start(&run_dir, &model_cfg, cfg, &key)?;

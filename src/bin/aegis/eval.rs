@@ -199,6 +199,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     }
     let (name, dim, desc) = match (&args.descriptors, &args.ids, &args.method) {
         (Some(d), Some(i), None) => {
+            for (flag, p) in [("--descriptors", d), ("--ids", i)] {
+                if p.is_dir() {
+                    anyhow::bail!("{flag} {}: is a folder, not a file", p.display());
+                }
+            }
             let file = DescriptorFile::read(d, i)?;
             let mut index = data.split_index()?;
             let aligned = align_descriptors(&set, &file, |id| index.is_cloud(id))?;

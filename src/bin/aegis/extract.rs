@@ -261,8 +261,8 @@ fn list_inputs(args: &Args) -> anyhow::Result<Listed> {
     inputs.retain(|p| seen.insert(p.canonicalize().unwrap_or_else(|_| p.clone())));
     if inputs.len() < listed {
         eprintln!(
-            "note: {} input(s) named more than once (by overlapping --input paths) are \
-             described once",
+            "note: {} input(s) named more than once (by overlapping --input paths or symbolic \
+             links) are described once",
             listed - inputs.len()
         );
     }

@@ -151,6 +151,11 @@ fn preset(args: &Args) -> anyhow::Result<Preset> {
     Ok(args.preset.or(recorded).unwrap_or(Preset::Paper))
 }
 
+/// "1 epoch", "3 epochs".
+fn epochs(n: usize) -> String {
+    format!("{n} epoch{}", if n == 1 { "" } else { "s" })
+}
+
 /// `--epochs` of a stage-1 run that does not say.
 const STAGE1_EPOCHS: u64 = 1;
 
@@ -179,9 +184,9 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
     };
 
     eprintln!(
-        "stage 1: preset {}, {} epochs, batch {}, on {}",
+        "stage 1: preset {}, {}, batch {}, on {}",
         cfg.preset,
-        cfg.epochs,
+        epochs(cfg.epochs as usize),
         cfg.batch,
         gpu.adapter().name
     );
@@ -206,14 +211,19 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
             args.out.join(aegis::train::MODEL_FILE).display()
         ),
         None => {
-            let done =
-                aegis::train::Checkpoint::load(&args.out.join(aegis::train::CHECKPOINT_FILE))
-                    .map_or(cfg.epochs, |c| c.epoch);
-            eprintln!(
-                "nothing to do: the run in {} has done {done} epochs (asked --epochs {})",
-                args.out.display(),
-                cfg.epochs
-            )
+            match aegis::train::Checkpoint::load(&args.out.join(aegis::train::CHECKPOINT_FILE)) {
+                Ok(c) => eprintln!(
+                    "nothing to do: the run in {} has done {} (asked --epochs {})",
+                    args.out.display(),
+                    epochs(c.epoch as usize),
+                    cfg.epochs
+                ),
+                Err(_) => eprintln!(
+                    "nothing to do: --epochs {} trains nothing; no run was started in {}",
+                    cfg.epochs,
+                    args.out.display()
+                ),
+            }
         }
     }
     Ok(())
@@ -300,18 +310,18 @@ fn stage2_entry(args: &Args) -> anyhow::Result<()> {
         ..opts
     };
     eprintln!(
-        "stage 2: preset {}, {} epochs, on {}",
+        "stage 2: preset {}, {}, on {}",
         opts.preset,
-        opts.epochs,
+        epochs(opts.epochs),
         gpu.adapter().name
     );
     let report = aegis::train::stage2::run(&gpu, &opts)?;
     if let Some(last) = report.epochs.last() {
         if last.epoch > opts.epochs {
             eprintln!(
-                "nothing to do: the run in {} has done {} epochs (asked --epochs {})",
+                "nothing to do: the run in {} has done {} (asked --epochs {})",
                 args.out.display(),
-                last.epoch,
+                epochs(last.epoch),
                 opts.epochs
             );
         }
