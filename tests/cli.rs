@@ -854,22 +854,27 @@ fn extract_writes_the_same_bits_at_any_batch_size() {
         "{err}"
     );
     assert!(!npy.exists());
+    let b0 = dir.join("b0.npy");
+    let o = aegis(&[
+        "extract",
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        &files[0],
+        "--out",
+        b0.to_str().unwrap(),
+        "--batch",
+        "0",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(
-        aegis(&[
-            "extract",
-            "--weights",
-            w.to_str().unwrap(),
-            "--input",
-            &files[0],
-            "--out",
-            dir.join("b0.npy").to_str().unwrap(),
-            "--batch",
-            "0"
-        ])
-        .status
-        .code(),
+        o.status.code(),
         Some(2),
-        "--batch 0 is a usage error"
+        "--batch 0 is a usage error: {err}"
+    );
+    assert!(
+        err.contains("--batch") && err.contains("at least 1"),
+        "{err}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -36,7 +36,7 @@ pub struct Args {
     weights: Option<PathBuf>,
     /// With --weights: clouds described per device submission (the same descriptors at any
     /// batch when the weights carry neighbour limits; memory grows with the batch).
-    #[arg(long, value_name = "B", default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, value_name = "B", default_value_t = 8, value_parser = crate::at_least_one::<u64>)]
     batch: u64,
     /// With --weights: neighbour limits per level, e.g. 40,40,60,60,60 (default: the weights'
     /// own, else none, and then clouds go one at a time).

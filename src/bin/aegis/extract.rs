@@ -48,7 +48,7 @@ pub struct Args {
     /// Clouds per device submission: they share one pyramid, one encoder pass and one
     /// readback. Memory grows with it; the descriptors do not change with it. Needs neighbour
     /// limits (the weights' or --limits); without them clouds go one at a time.
-    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 8, value_parser = crate::at_least_one::<u64>)]
     batch: u64,
     /// Clouds read ahead of the device at most (besides the batch being described).
     #[arg(long, default_value_t = 8)]

@@ -124,6 +124,17 @@ fn clean_up_on_interrupt() {
 #[cfg(not(unix))]
 fn clean_up_on_interrupt() {}
 
+/// A count flag that must be at least 1 (`--batch`, `--max-tuples`, ...): clap's own range
+/// check would say "0 is not in 1..18446744073709551615".
+pub fn at_least_one<T: std::str::FromStr + TryFrom<u8> + PartialOrd>(s: &str) -> Result<T, String> {
+    let one = T::try_from(1).map_err(|_| "a count".to_string())?;
+    match s.trim().parse::<T>() {
+        Ok(v) if v >= one => Ok(v),
+        Ok(_) => Err("must be at least 1".into()),
+        Err(_) => Err(format!("{s:?} is not a whole number")),
+    }
+}
+
 /// Says on stderr which scenes of `split` of the data set at `data` other split lists name
 /// too (a model trained on one split has seen them); nothing when the set cannot be opened,
 /// which the command itself then reports.

@@ -45,7 +45,7 @@ pub struct Args {
     #[arg(long, value_name = "A,B,C,D,E", value_delimiter = ',')]
     pub limits: Option<Vec<usize>>,
     /// Also write a checkpoint every this many steps (one is always written per epoch).
-    #[arg(long, value_name = "S", value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, value_name = "S", value_parser = crate::at_least_one::<u64>)]
     pub checkpoint_every: Option<u64>,
     /// Seed of the initialisation, the data order and the point caps.
     #[arg(long, default_value_t = 0)]
@@ -67,7 +67,7 @@ pub struct Args {
     #[arg(long, default_value = "paper")]
     pub other_negative: aegis::train::stage2::OtherNegative,
     /// Stage 2: tuples per epoch at most (default: one per anchor).
-    #[arg(long, value_name = "N", value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    #[arg(long, value_name = "N", value_parser = crate::at_least_one::<usize>)]
     pub max_tuples: Option<usize>,
     /// Initial learning rate: stage 1's SGD (default: the paper's 1e-2, x 0.1^(1/150) per
     /// epoch), stage 2's Adam (default: the paper's 1e-4, x 0.9 per epoch).
