@@ -1194,10 +1194,11 @@ fn extract_names_the_inputs_that_hold_no_cloud() {
 fn extract_skips_a_cloud_whose_descriptor_is_not_finite() {
     let (dir, w) = extract_dir("nan");
     let mut weights = aegis::model::Weights::load(std::path::Path::new(&w)).unwrap();
-    let bias = weights
-        .get_mut("vlad_layer.FC_2.bias")
-        .expect("the tiny head has vlad_layer.FC_2.bias");
-    bias.data.fill(f32::NAN);
+    // Finite weights (a NaN in the file is refused when it is read) whose products overflow.
+    let fc = weights
+        .get_mut("vlad_layer.FC_2.weight")
+        .expect("the tiny head has vlad_layer.FC_2.weight");
+    fc.data.fill(f32::MAX);
     let nan = dir.join("nan.safetensors");
     weights.save(&nan).unwrap();
     let out = dir.join("o.npy");
@@ -1630,15 +1631,14 @@ fn eval_of_non_finite_descriptors_is_an_error_naming_the_file_and_the_cloud() {
 }
 
 #[test]
-fn eval_with_nan_weights_is_an_error_naming_the_weights_and_the_cloud() {
+fn eval_with_weights_that_overflow_is_an_error_naming_the_weights_and_the_cloud() {
     let dir = synth("evalnanw", 6, 3);
     let w = dir.join("w.safetensors");
     aegis_ok(&["init", "--preset", "tiny", "--out", w.to_str().unwrap()]);
     let mut weights = aegis::model::Weights::load(&w).unwrap();
-    let names: Vec<String> = weights.iter().map(|(n, _)| n.to_string()).collect();
-    for n in &names {
-        weights.get_mut(n).unwrap().data.fill(f32::NAN);
-    }
+    // Finite weights whose products overflow to non-finite descriptors.
+    let fc = weights.get_mut("vlad_layer.FC_2.weight").unwrap();
+    fc.data.fill(f32::MAX);
     weights.save(&w).unwrap();
     let out = aegis(&[
         "eval",

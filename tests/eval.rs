@@ -112,7 +112,7 @@ fn ties_break_by_database_order() {
 
 #[test]
 fn recall_is_cumulative_over_top_three_only() {
-    // Five database entries (scans b..e and a/0); the right one is 4th nearest: a miss at all k.
+    // Four database entries (a/0 and scans b..d); the right one is 4th nearest: a miss at all k.
     let mut kfs = vec![kf("a", 0, 0.0), kf("a", 1, 0.1)];
     for s in ["b", "c", "d"] {
         kfs.push(kf(s, 0, 0.0));
