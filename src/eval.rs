@@ -539,9 +539,9 @@ pub fn align_descriptors(
         return Err(Error::dataset(
             ids_file,
             format!(
-                "{} ids are clouds of no split of the data set (first: {first}, id {} of the file): \
-                 misspelt, or descriptors of other clouds (an id is sceneXXXX_YY/<frame id>, \
-                 as aegis extract writes them)",
+                "{} ids are clouds of no split of the data set (first: {first}, id {} of the \
+                 file): misspelt, or descriptors of other clouds (an id is \
+                 sceneXXXX_YY/<frame id>, as aegis extract writes them)",
                 unknown.len(),
                 row + 1
             ),

@@ -86,8 +86,8 @@ fn natural_order(a: &Path, b: &Path) -> std::cmp::Ordering {
 }
 
 /// Every cloud named by `inputs`: a file is taken as it is; a folder (a ScanNetPR root, a scan,
-/// any tree) contributes its `.ply` files in natural order (frame 15 before frame 120). A path that does not exist is an
-/// error naming it.
+/// any tree) contributes its `.ply` files in natural order (frame 15 before frame 120). A path
+/// that does not exist is an error naming it.
 pub fn expand(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     let mut seen = HashSet::new();

@@ -441,7 +441,10 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     }
     bar.finish_and_clear();
     if colourless > COLOURLESS_NAMED {
-        eprintln!("note: {colourless} clouds in all had no colour (the first {COLOURLESS_NAMED} are named above)");
+        eprintln!(
+            "note: {colourless} clouds in all had no colour (the first {COLOURLESS_NAMED} are \
+             named above)"
+        );
     }
     reader
         .join()
