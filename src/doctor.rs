@@ -141,8 +141,9 @@ pub fn known_values(gpu: &Gpu) -> Result<std::result::Result<String, String>> {
     })
 }
 
-/// The LCG the loop kernel runs, replayed on the host.
-fn lcg(seed: u32, trips: u32) -> u32 {
+/// The LCG the loop kernel runs, replayed on the host: the checksum it leaves after `trips`
+/// trips from `seed`.
+pub fn lcg(seed: u32, trips: u32) -> u32 {
     (0..trips).fold(seed, |a, _| {
         a.wrapping_mul(1664525).wrapping_add(1013904223)
     })
@@ -153,8 +154,14 @@ pub fn loop_trips(gpu: &Gpu, trips: u32) -> Result<std::result::Result<String, S
     let out = gpu.upload(&[u32::MAX, 0u32], &[2])?;
     gpu.run(&LOOP, &[], &params(trips, 12345), &[out.bind()], 1)?;
     let got: Vec<u32> = gpu.read(&out)?;
+    Ok(loop_verdict(trips, [got[0], got[1]]))
+}
+
+/// What [`loop_trips`] says of a kernel asked for `trips` trips (seed 12345) that counted
+/// `got[0]` trips and left the checksum `got[1]`: exact, or the trips the driver ran.
+pub fn loop_verdict(trips: u32, got: [u32; 2]) -> std::result::Result<String, String> {
     let want = lcg(12345, trips);
-    Ok(if got[0] == trips && got[1] == want {
+    if got == [trips, want] {
         Ok(format!("{trips} trips exact"))
     } else {
         Err(format!(
@@ -162,7 +169,7 @@ pub fn loop_trips(gpu: &Gpu, trips: u32) -> Result<std::result::Result<String, S
             got[0],
             if got[1] == want { "right" } else { "wrong" }
         ))
-    })
+    }
 }
 
 /// A fill over more than 65,535 workgroups: the 2-D grid split must cover every element.

@@ -87,6 +87,16 @@ fn loop_test_detects_a_short_count() {
     let gpu = common::gpu();
     assert!(doctor::loop_trips(&gpu, 65_536).unwrap().is_ok());
     assert!(doctor::loop_trips(&gpu, 1).unwrap().is_ok());
+    // What a driver that stops loops early leaves (Mesa 22.3 stops at 65,535 trips): the
+    // count, or the checksum of the trips it did run, gives it away.
+    let exact = doctor::loop_verdict(200_000, [0, 0]).unwrap_err();
+    assert!(exact.contains("ran 0"), "{exact}");
+    let stopped = doctor::lcg(12345, 65_535);
+    assert!(doctor::loop_verdict(65_535, [65_535, stopped]).is_ok());
+    let short = doctor::loop_verdict(200_000, [65_535, stopped]).unwrap_err();
+    assert!(short.contains("ran 65535"), "{short}");
+    let e = doctor::loop_verdict(200_000, [200_000, stopped]).unwrap_err();
+    assert!(e.contains("checksum wrong"), "{e}");
 }
 
 #[test]

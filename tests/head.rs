@@ -392,7 +392,10 @@ fn heads_with_a_gpus_kernels_match_the_reference() {
         "matmul_subgroup_vec4_store",
     ];
     let fused = ["attend_fused", "attend_fused_dq", "attend_fused_dkv"];
-    common::assert_kernels(&gpu, &["matmul_tiled", "softmax_rows"], &subgroup);
+    // delta_rows and softmax_bwd are the blocked attention's own (NetVLAD has a softmax_rows
+    // too, so that name says nothing about the attention).
+    let blocked = ["matmul_tiled", "delta_rows", "softmax_bwd"];
+    common::assert_kernels(&gpu, &blocked, &subgroup);
     common::assert_kernels(&gpu, &[], &fused);
 }
 
@@ -638,7 +641,7 @@ fn paper_heads_with_a_gpus_kernels_match_the_reference() {
     paper_heads(&gpu);
     common::assert_kernels(
         &gpu,
-        &["matmul_tiled", "softmax_rows"],
+        &["matmul_tiled", "delta_rows", "softmax_bwd"],
         &["matmul_subgroup"],
     );
 }

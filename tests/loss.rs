@@ -171,8 +171,18 @@ fn predictions_take_the_first_maximum() {
     let gpu = common::gpu();
     let mut rng = Rng::new(74);
     for &(n, c) in &[(1usize, 1usize), (7, 3), (1000, 20)] {
-        // A coarse grid of values makes ties common.
-        let logits: Vec<f32> = (0..n * c).map(|_| rng.below(4) as f32).collect();
+        // A coarse grid of values makes ties common; most are negative and some rows wholly
+        // so, which a maximum started at 0 would get wrong.
+        let logits: Vec<f32> = (0..n * c)
+            .map(|i| {
+                let v = rng.below(5) as f32 - 5.0;
+                if (i / c) % 3 == 0 {
+                    v
+                } else {
+                    v + 3.0
+                }
+            })
+            .collect();
         let x = gpu.upload(&logits, &[n, c]).unwrap();
         let mut r = gpu.recorder("predictions");
         let pred = loss::predictions(&mut r, &x).unwrap();

@@ -227,8 +227,17 @@ fn a_million_raw_points_and_a_matrix_past_one_binding() {
     };
     let l0 = level0(&gpu, std::slice::from_ref(&raw), &cfg).unwrap();
     let want = aegis::cpu::voxel::grid_subsample(&raw.points, None, None, 0.04);
-    assert_eq!(l0[0].len(), want.len());
-    build(&gpu, &l0, &cfg).unwrap().download(&gpu).unwrap();
+    assert_eq!(l0[0].len(), want.points.len());
+    for (i, (a, b)) in l0[0].points.iter().zip(&want.points).enumerate() {
+        for k in 0..3 {
+            assert!(
+                (a[k] - b[k]).abs() <= 1e-6 * b[k].abs().max(1.0),
+                "level 0 point {i}: {a:?} against {b:?}"
+            );
+        }
+    }
+    // The levels above it and their matrices, against the CPU as for small clouds.
+    compare(&gpu, std::slice::from_ref(&raw), &cfg);
     // A neighbour matrix of the raw points: 1e6 x 40 u32 = 160 MB, over lavapipe's 128 MiB
     // binding (imposed on any adapter), so the search writes it in chunks.
     let limit = 40;

@@ -104,6 +104,32 @@ fn active_and_inactive_hinges() {
     for c in 0..dim {
         second[last * dim + c] = second[(1 + shape.positives) * dim + c];
     }
+    // The premise: the first hinge (margin 0.5) is zero for every negative, the second one
+    // (margin 0.2) is not for the negative that n* sits on.
+    let row = |v: &[f32], r: usize| v[r * dim..(r + 1) * dim].to_vec();
+    let dist = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y) * (x - y))
+            .sum::<f32>()
+            .sqrt()
+    };
+    let anchor = row(&second, 0);
+    let d_pos = (1..=shape.positives)
+        .map(|r| dist(&anchor, &row(&second, r)))
+        .fold(f32::INFINITY, f32::min);
+    let negatives = 1 + shape.positives..1 + shape.positives + shape.negatives;
+    let star = row(&second, last);
+    for r in negatives.clone() {
+        assert!(
+            0.5 + d_pos < dist(&anchor, &row(&second, r)),
+            "first hinge of {r}"
+        );
+    }
+    let d_star = negatives
+        .map(|r| dist(&star, &row(&second, r)))
+        .fold(f32::INFINITY, f32::min);
+    assert!(0.2 + d_pos > d_star, "the second hinge is not active");
     for kind in KINDS {
         let case = Case {
             shape,
