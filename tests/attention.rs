@@ -169,6 +169,13 @@ fn every_matrix_kernel_gives_the_same_attention() {
     check(&plain, &case, &MhaOptions::default());
 }
 
+/// Whether the fused kernels take heads `width` wide here: skipped with a note where the
+/// adapter lacks them, and required on 8-lane lavapipe, where they are the default.
+fn fused_runs(gpu: &Gpu, width: usize) -> bool {
+    let what = format!("fused attention, heads {width} wide");
+    common::subgroup_kernel(gpu, AttnKernel::Fused.available(gpu, width), &[8], &what)
+}
+
 #[test]
 fn attention_weight_dropout_matches_the_reference_with_the_host_mask() {
     let gpu = common::gpu();
@@ -182,7 +189,7 @@ fn attention_weight_dropout_matches_the_reference_with_the_host_mask() {
             ..MhaOptions::default()
         };
         check(&gpu, &case, &opts);
-        if AttnKernel::Fused.available(&gpu, d / HEADS) {
+        if fused_runs(&gpu, d / HEADS) {
             let fused = MhaOptions {
                 kernel: Some(AttnKernel::Fused),
                 ..opts
@@ -224,7 +231,7 @@ fn two_thousand_tokens_stream_through_query_blocks() {
         ..MhaOptions::default()
     };
     check(&gpu, &case, &opts);
-    if AttnKernel::Fused.available(&gpu, 64 / HEADS) {
+    if fused_runs(&gpu, 64 / HEADS) {
         let fused = MhaOptions {
             kernel: Some(AttnKernel::Fused),
             ..MhaOptions::default()
@@ -249,7 +256,7 @@ fn the_fused_kernel_matches_the_reference_at_every_head_width_it_takes() {
     ];
     let mut ran = 0;
     for (i, &(n, d)) in sizes.iter().enumerate() {
-        if !AttnKernel::Fused.available(&gpu, d / HEADS) {
+        if !fused_runs(&gpu, d / HEADS) {
             continue;
         }
         for drop in [None, Some(dropout)] {
@@ -369,7 +376,7 @@ fn stacked_segments_attend_only_within_themselves() {
         (32, AttnKernel::Blocked, Some(0.25)),
         (16, AttnKernel::Fused, Some(0.25)),
     ] {
-        if !kernel.available(&gpu, d / HEADS) {
+        if kernel == AttnKernel::Fused && !fused_runs(&gpu, d / HEADS) {
             continue;
         }
         let dropout = drop.map(|p| AttnDropout { p, seed: 77 });
