@@ -1,4 +1,4 @@
-// Pointwise activations, dropout, residual adds and row-wise L2 normalisation.
+// Pointwise activations, dropout and residual adds.
 //
 // - unary / unary_inplace: one invocation per element, y = f(x) with f one of
 //   LEAKY: LeakyReLU with `slope` (ReLU is slope 0);
@@ -9,7 +9,6 @@
 //   ADD: z = a + b (in place: z += a);
 //   ACT_BACKWARD: z = b * f'(a) (in place: z *= f'(a)) with `a` the activation's input or output
 //   (the two have the same sign for slope >= 0, so either serves).
-// - l2_rows_forward / l2_rows_backward: one invocation per row, y = x / max(|x|, eps).
 
 struct Params {
     n: u32,
@@ -123,61 +122,5 @@ fn binary_inplace(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
         iz[i] *= derivative(ia[i]);
     } else {
         iz[i] += ia[i];
-    }
-}
-
-// ---- row-wise L2 normalisation (n = rows, base = cols, slope = eps) ----------------------
-
-@group(0) @binding(1) var<storage, read> lx: array<f32>;
-@group(0) @binding(2) var<storage, read_write> ly: array<f32>;
-@group(0) @binding(3) var<storage, read_write> lnorm: array<f32>;
-
-// One invocation: one row's norm (unclamped, for the backward) and y = x / max(norm, eps).
-@compute @workgroup_size(WG)
-fn l2_rows_forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let row = linear_id(gid, nwg);
-    if row >= params.n {
-        return;
-    }
-    let c = params.base;
-    let at = row * c;
-    var ss = 0.0;
-    for (var k = 0u; k < c; k++) {
-        let v = lx[at + k];
-        ss += v * v;
-    }
-    let norm = sqrt(ss);
-    let inv = 1.0 / max(norm, params.slope);
-    for (var k = 0u; k < c; k++) {
-        ly[at + k] = lx[at + k] * inv;
-    }
-    lnorm[row] = norm;
-}
-
-@group(0) @binding(1) var<storage, read> gy: array<f32>;
-@group(0) @binding(2) var<storage, read> gnorm: array<f32>;
-@group(0) @binding(3) var<storage, read> gdy: array<f32>;
-@group(0) @binding(4) var<storage, read_write> gdx: array<f32>;
-
-// One invocation: one row of dx = (dy - y (y . dy)) / norm, or dy / eps where clamped.
-@compute @workgroup_size(WG)
-fn l2_rows_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let row = linear_id(gid, nwg);
-    if row >= params.n {
-        return;
-    }
-    let c = params.base;
-    let at = row * c;
-    let norm = gnorm[row];
-    let eps = params.slope;
-    var ydy = 0.0;
-    if norm > eps {
-        for (var k = 0u; k < c; k++) {
-            ydy += gy[at + k] * gdy[at + k];
-        }
-    }
-    let inv = 1.0 / max(norm, eps);
-    for (var k = 0u; k < c; k++) {
-        gdx[at + k] = (gdy[at + k] - gy[at + k] * ydy) * inv;
     }
 }

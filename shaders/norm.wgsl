@@ -18,7 +18,6 @@ struct Params {
     momentum: f32,
     eps: f32,
     // bit 0: bn_finish VAR updates the running statistics; GRAD adds to dweight and dbias.
-    //        bn_dx: training backward (through the batch statistics).
     flags: u32,
     _pad0: u32,
 }
@@ -191,8 +190,8 @@ fn bn_apply(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
 @group(0) @binding(5) var<storage, read> dx_sums: array<f32>;
 @group(0) @binding(6) var<storage, read_write> dx_out: array<f32>;
 
-// One invocation: dx for one element. Training: inv_std w (dy - (sum dy + xhat sum dy xhat) / N);
-// inference: the affine map's derivative dy w inv_std.
+// One invocation: dx for one element through the batch statistics,
+// inv_std w (dy - (sum dy + xhat sum dy xhat) / N).
 @compute @workgroup_size(WG)
 fn bn_dx(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = linear_id(gid, nwg);
@@ -202,12 +201,9 @@ fn bn_dx(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
     let c = params.cols;
     let col = i % c;
     let inv_std = dx_stats[c + col];
-    var g = dx_dy[i];
-    if (params.flags & 1u) != 0u {
-        let xhat = (dx_x[i] - dx_stats[col]) * inv_std;
-        let inv_n = 1.0 / f32(max(params.rows, 1u));
-        g -= inv_n * (dx_sums[col] + xhat * dx_sums[c + col]);
-    }
+    let xhat = (dx_x[i] - dx_stats[col]) * inv_std;
+    let inv_n = 1.0 / f32(max(params.rows, 1u));
+    let g = dx_dy[i] - inv_n * (dx_sums[col] + xhat * dx_sums[c + col]);
     dx_out[i] = dx_weight[col] * inv_std * g;
 }
 

@@ -1,12 +1,11 @@
-//! Activations, dropout, residual adds and row-wise L2 normalisation on the GPU against the f64
-//! references of `cpu::activation` and `cpu::netvlad`: awkward sizes (1, 7, 65, 1000), in-place
-//! and out-of-place variants, dropout reproducible for a seed with the right keep ratio, and the
-//! clamped zero row of the L2 normalisation. Outputs are poisoned with NaN first.
+//! Activations, dropout and residual adds on the GPU against the f64 references of
+//! `cpu::activation`: awkward sizes (1, 7, 65, 1000), in-place and out-of-place variants, and
+//! dropout reproducible for a seed with the right keep ratio. Outputs are poisoned with NaN
+//! first.
 
 mod common;
 
 use aegis::cpu::activation as reference;
-use aegis::cpu::netvlad::{l2_normalize_bwd, l2_normalize_fwd};
 use aegis::gpu::DType;
 use aegis::ops::activation::{self, Dropout, DROPOUT_P, LEAKY_SLOPE};
 use aegis::ops::elementwise;
@@ -203,34 +202,4 @@ fn residual_adds_match() {
     );
     let mut r = gpu.recorder("bad add");
     assert!(activation::add_inplace(&mut r, &a, &b).is_err());
-}
-
-#[test]
-fn l2_normalize_rows_matches_cpu() {
-    let gpu = common::gpu();
-    let mut rng = Rng::new(54);
-    for &(n, c) in &[(1, 1), (7, 3), (65, 33), (1000, 7), (3, 1024)] {
-        let mut xh = values(&mut rng, n * c);
-        // Row 0 is zero: its norm is clamped at eps and the backward divides by eps.
-        xh[..c].iter_mut().for_each(|v| *v = 0.0);
-        let dyh = values(&mut rng, n * c);
-        let [x, dy] = [&xh, &dyh].map(|v| gpu.upload(v, &[n, c]).unwrap());
-        let (y, dx) = (poisoned(&gpu, &[n, c]), poisoned(&gpu, &[n, c]));
-        let mut r = gpu.recorder("l2 rows");
-        let norms = activation::l2_normalize_rows(&mut r, &x, &y).unwrap();
-        activation::l2_normalize_rows_backward(&mut r, &y, &norms, &dy, &dx).unwrap();
-        r.submit().unwrap();
-        let (mut want_y, mut want_dx, mut want_n) = (Vec::new(), Vec::new(), Vec::new());
-        for (xr, gr) in xh.chunks(c).zip(dyh.chunks(c)) {
-            let (yr, norm) = l2_normalize_fwd(&f64s(xr));
-            want_dx.extend(l2_normalize_bwd(&yr, norm, &f64s(gr)));
-            want_y.extend(yr);
-            want_n.push(norm);
-        }
-        let what = format!("l2 rows {n}x{c}");
-        common::assert_close(&read(&gpu, &y), &f32s(&want_y), REL, ABS, &what);
-        common::assert_close(&read(&gpu, &norms), &f32s(&want_n), REL, ABS, &what);
-        // The clamped row's gradient is dy / 1e-12: compare relatively.
-        common::assert_close(&read(&gpu, &dx), &f32s(&want_dx), 1e-4, 1e-5, &what);
-    }
 }

@@ -272,17 +272,6 @@ fn batch_norm_gradients() {
         check("bn train dx", &x, &g.dx, |v| f(v, &w, &b));
         check("bn train dw", &w, &g.dweight, |v| f(&x, v, &b));
         check("bn train db", &b, &g.dbias, |v| f(&x, &w, v));
-        let rm = random_vec(&mut rng, c, 1.0);
-        let rv: Vec<f64> = random_vec(&mut rng, c, 0.5)
-            .iter()
-            .map(|v| 1.0 + v)
-            .collect();
-        let g = batch_norm_eval_bwd(&x, c, &rm, &rv, &w, &wy);
-        let f =
-            |x: &[f64], w: &[f64], b: &[f64]| dot(&batch_norm_eval_fwd(x, c, &rm, &rv, w, b), &wy);
-        check("bn eval dx", &x, &g.dx, |v| f(v, &w, &b));
-        check("bn eval dw", &w, &g.dweight, |v| f(&x, v, &b));
-        check("bn eval db", &b, &g.dbias, |v| f(&x, &w, v));
     }
 }
 

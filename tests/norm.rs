@@ -215,27 +215,34 @@ fn batch_norm_backward_matches_cpu() {
             let x = gpu.upload(&xh, &[n, c]).unwrap();
             let dy = gpu.upload(&dyh, &[n, c]).unwrap();
             let (xd, dyd, w) = (f64s(&xh), f64s(&dyh), layer.host(0));
-            // Inference first: the training forward moves the running statistics.
-            let zeros = vec![0.0f32; c];
-            let prior = common::uniform(&mut rng, c, -1.0, 1.0);
-            let g = Grads::new(&gpu, n, c, Some((&prior, &zeros)));
-            let mut r = gpu.recorder("bn eval backward");
-            norm::batch_norm_eval_backward(&mut r, &layer.bn(), &x, &dy, &g.view(true)).unwrap();
-            r.submit().unwrap();
-            let want =
-                reference::batch_norm_eval_bwd(&xd, c, &layer.host(2), &layer.host(3), &w, &dyd);
-            g.check(&gpu, &want, [&prior, &zeros], &format!("bn eval {n}x{c}"));
-
-            let g = Grads::new(&gpu, n, c, None);
-            let y = gpu.empty(&[n, c], DType::F32).unwrap();
-            let mut r = gpu.recorder("bn train backward");
-            let stats = norm::batch_norm_train_forward(&mut r, &layer.bn(), &x, &y).unwrap();
-            norm::batch_norm_train_backward(&mut r, &x, &dy, &layer.dev[0], &stats, &g.view(false))
-                .unwrap();
-            r.submit().unwrap();
             let (_, st) = reference::batch_norm_train_fwd(&xd, n, c, &w, &layer.host(1));
             let want = reference::batch_norm_train_bwd(&xd, c, &st, &w, &dyd);
-            g.check(&gpu, &want, [&zeros, &zeros], &format!("bn train {n}x{c}"));
+            // Overwriting, and adding to earlier gradients as the model's blocks do.
+            let zeros = vec![0.0f32; c];
+            let prior_w = common::uniform(&mut rng, c, -1.0, 1.0);
+            let prior_b = common::uniform(&mut rng, c, -1.0, 1.0);
+            for accumulate in [false, true] {
+                let priors = accumulate.then_some((&prior_w[..], &prior_b[..]));
+                let g = Grads::new(&gpu, n, c, priors);
+                let y = gpu.empty(&[n, c], DType::F32).unwrap();
+                let mut r = gpu.recorder("bn train backward");
+                let stats = norm::batch_norm_train_forward(&mut r, &layer.bn(), &x, &y).unwrap();
+                let view = g.view(accumulate);
+                norm::batch_norm_train_backward(&mut r, &x, &dy, &layer.dev[0], &stats, &view)
+                    .unwrap();
+                r.submit().unwrap();
+                let added: [&[f32]; 2] = if accumulate {
+                    [&prior_w, &prior_b]
+                } else {
+                    [&zeros, &zeros]
+                };
+                g.check(
+                    &gpu,
+                    &want,
+                    added,
+                    &format!("bn train {n}x{c} ({accumulate})"),
+                );
+            }
         }
     }
 }

@@ -252,17 +252,11 @@ fn row_concatenation_matches_cpu() {
         .collect();
     let total: usize = lens.iter().sum();
     let y = poisoned(&gpu, &[total, c]);
-    let grads: Vec<Tensor> = lens.iter().map(|&n| poisoned(&gpu, &[n, c])).collect();
     let mut r = gpu.recorder("concat rows");
     pool::concat_rows(&mut r, &dev.iter().collect::<Vec<_>>(), &y).unwrap();
-    pool::concat_rows_backward(&mut r, &y, &grads.iter().collect::<Vec<_>>()).unwrap();
     r.submit().unwrap();
     let host: Vec<Vec<f64>> = parts.iter().map(|p| f64s(p)).collect();
     let refs: Vec<&[f64]> = host.iter().map(|p| p.as_slice()).collect();
     let want = reference::concat_rows_fwd(&refs);
     assert_eq!(read(&gpu, &y), f32s(&want));
-    let split = reference::concat_rows_bwd(&want, &lens.map(|n| n * c));
-    for (g, w) in grads.iter().zip(&split) {
-        assert_eq!(read(&gpu, g), f32s(w));
-    }
 }

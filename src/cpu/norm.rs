@@ -171,37 +171,6 @@ pub fn batch_norm_train_bwd(
     NormGrads { dx, dweight, dbias }
 }
 
-/// Batch norm backward in inference mode (a per-channel affine map).
-pub fn batch_norm_eval_bwd(
-    x: &[f64],
-    c: usize,
-    running_mean: &[f64],
-    running_var: &[f64],
-    weight: &[f64],
-    dy: &[f64],
-) -> NormGrads {
-    let inv_std: Vec<f64> = running_var
-        .iter()
-        .map(|v| 1.0 / (v + NORM_EPS).sqrt())
-        .collect();
-    let mut dweight = vec![0.0; c];
-    let mut dbias = vec![0.0; c];
-    let mut dx = vec![0.0; x.len()];
-    for ((dr, xr), gr) in dx
-        .chunks_exact_mut(c)
-        .zip(x.chunks_exact(c))
-        .zip(dy.chunks_exact(c))
-    {
-        for ch in 0..c {
-            let xhat = (xr[ch] - running_mean[ch]) * inv_std[ch];
-            dweight[ch] += gr[ch] * xhat;
-            dbias[ch] += gr[ch];
-            dr[ch] = gr[ch] * weight[ch] * inv_std[ch];
-        }
-    }
-    NormGrads { dx, dweight, dbias }
-}
-
 /// Layer norm over the last dimension `c` of `x` (`[n, c]`): returns `y` and per-row stats.
 pub fn layer_norm_fwd(x: &[f64], c: usize, weight: &[f64], bias: &[f64]) -> (Vec<f64>, NormStats) {
     assert!(

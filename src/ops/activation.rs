@@ -1,6 +1,5 @@
-//! Pointwise activations, dropout, residual adds and row-wise L2 normalisation on the device
-//! (`shaders/activation.wgsl`). The CPU references are [`crate::cpu::activation`] and
-//! [`crate::cpu::netvlad::l2_normalize_fwd`].
+//! Pointwise activations, dropout and residual adds on the device (`shaders/activation.wgsl`).
+//! The CPU reference is [`crate::cpu::activation`].
 //!
 //! - LeakyReLU (slope 0.1 in KPFCNN) and ReLU share one kernel (ReLU is slope 0). Their
 //!   backward takes either the forward input or its output: for a slope `>= 0` both have the
@@ -18,9 +17,6 @@ pub const LEAKY_SLOPE: f32 = crate::cpu::activation::LEAKY_SLOPE as f32;
 
 /// Dropout probability of the attention head in training.
 pub const DROPOUT_P: f32 = crate::cpu::activation::DROPOUT_P as f32;
-
-/// Epsilon of the L2 normalisation (`F.normalize`).
-pub const L2_EPS: f32 = 1e-12;
 
 #[repr(C)]
 #[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
@@ -61,18 +57,6 @@ const BINARY_INPLACE: Kernel = Kernel {
     shader: Shader::Activation,
     entry: "binary_inplace",
     bindings: &[U, R, W],
-    workgroup: 256,
-};
-const L2_FORWARD: Kernel = Kernel {
-    shader: Shader::Activation,
-    entry: "l2_rows_forward",
-    bindings: &[U, R, W, W],
-    workgroup: 256,
-};
-const L2_BACKWARD: Kernel = Kernel {
-    shader: Shader::Activation,
-    entry: "l2_rows_backward",
-    bindings: &[U, R, R, R, W],
     workgroup: 256,
 };
 
@@ -257,61 +241,4 @@ pub fn dropout(r: &mut Recorder<'_>, x: &Tensor, y: &Tensor, d: Dropout) -> Resu
 /// Record dropout in place (`y *= mask(seed)`); also its own backward on the gradient.
 pub fn dropout_inplace(r: &mut Recorder<'_>, y: &Tensor, d: Dropout) -> Result<()> {
     pointwise(r, &UNARY_INPLACE, dropout_params(d)?, &[y])
-}
-
-fn rows(x: &Tensor, what: &str) -> Result<(usize, usize)> {
-    match (x.shape(), x.dtype()) {
-        (&[n, c], DType::F32) => Ok((n, c)),
-        (s, d) => Err(Error::Invalid(format!(
-            "{what}: expected a 2-D f32 tensor, got {s:?} {d:?}"
-        ))),
-    }
-}
-
-fn expect_shape(t: &Tensor, shape: &[usize], what: &str) -> Result<()> {
-    if t.shape() != shape || t.dtype() != DType::F32 {
-        return Err(Error::Invalid(format!(
-            "{what} is {:?} {:?}, expected {shape:?} f32",
-            t.shape(),
-            t.dtype()
-        )));
-    }
-    Ok(())
-}
-
-fn l2_params(n: usize, c: usize) -> Params {
-    Params {
-        n: n as u32,
-        base: c as u32,
-        slope: L2_EPS,
-        ..Params::default()
-    }
-}
-
-/// Record `y[i] = x[i] / max(|x[i]|, 1e-12)` for every row of `x` (`[N, C]`); returns the
-/// unclamped norms (`[N]`) for the backward.
-pub fn l2_normalize_rows(r: &mut Recorder<'_>, x: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let (n, c) = rows(x, "l2_normalize_rows")?;
-    expect_shape(y, &[n, c], "l2_normalize_rows output")?;
-    let norms = r.gpu().empty(&[n], DType::F32)?;
-    let binds = [x.bind(), y.bind(), norms.bind()];
-    r.dispatch(&L2_FORWARD, &[], &l2_params(n, c), &binds, n as u32)?;
-    Ok(norms)
-}
-
-/// Record the backward of [`l2_normalize_rows`] from its output `y` and `norms`:
-/// `dx = (dy - y (y . dy)) / norm`, or `dy / eps` where the norm was clamped.
-pub fn l2_normalize_rows_backward(
-    r: &mut Recorder<'_>,
-    y: &Tensor,
-    norms: &Tensor,
-    dy: &Tensor,
-    dx: &Tensor,
-) -> Result<()> {
-    let (n, c) = rows(y, "l2_normalize_rows_backward")?;
-    expect_shape(norms, &[n], "l2 norms")?;
-    expect_shape(dy, &[n, c], "l2 dy")?;
-    expect_shape(dx, &[n, c], "l2 dx")?;
-    let binds = [y.bind(), norms.bind(), dy.bind(), dx.bind()];
-    r.dispatch(&L2_BACKWARD, &[], &l2_params(n, c), &binds, n as u32)
 }

@@ -295,12 +295,11 @@ fn param_grads(
 fn bn_dx(
     r: &mut Recorder<'_>,
     (rows, cols): (usize, usize),
-    train: bool,
     (x, dy, weight, stats, sums): (&Tensor, &Tensor, &Tensor, &Tensor, &Tensor),
     dx: &Tensor,
 ) -> Result<()> {
     expect_len(dx, rows * cols, "batch norm dx")?;
-    let p = params(rows, cols, 0, u32::from(train));
+    let p = params(rows, cols, 0, 0);
     let n = invocations(rows * cols, "batch norm dx")?;
     r.dispatch(
         &BN_DX,
@@ -334,26 +333,7 @@ pub fn batch_norm_train_backward(
     let tensors = (x, dy, stats);
     let sums = param_grads(r, shape, Partial::GradChannel, tensors, grads)?;
     match grads.dx {
-        Some(dx) => bn_dx(r, shape, true, (x, dy, weight, stats, &sums), dx),
-        None => Ok(()),
-    }
-}
-
-/// Record the inference-mode batch norm backward (a per-channel affine map of the running
-/// statistics).
-pub fn batch_norm_eval_backward(
-    r: &mut Recorder<'_>,
-    bn: &BatchNorm<'_>,
-    x: &Tensor,
-    dy: &Tensor,
-    grads: &NormGradients<'_>,
-) -> Result<()> {
-    let shape = features(x, "batch norm backward")?;
-    check_layer(bn, shape.1)?;
-    let stats = eval_stats(r, bn, shape)?;
-    let sums = param_grads(r, shape, Partial::GradChannel, (x, dy, &stats), grads)?;
-    match grads.dx {
-        Some(dx) => bn_dx(r, shape, false, (x, dy, bn.weight, &stats, &sums), dx),
+        Some(dx) => bn_dx(r, shape, (x, dy, weight, stats, &sums), dx),
         None => Ok(()),
     }
 }

@@ -319,20 +319,3 @@ pub fn concat_rows(r: &mut Recorder<'_>, parts: &[&Tensor], y: &Tensor) -> Resul
     }
     Ok(())
 }
-
-/// Record the backward of [`concat_rows`]: `dy` is split into the parts' gradients in order.
-pub fn concat_rows_backward(r: &mut Recorder<'_>, dy: &Tensor, parts: &[&Tensor]) -> Result<()> {
-    let total: usize = parts.iter().map(|t| t.len()).sum();
-    if total != dy.len() {
-        return Err(Error::Invalid(format!(
-            "concat_rows_backward: parts hold {total} elements, dy {:?}",
-            dy.shape()
-        )));
-    }
-    let mut at = 0;
-    for t in parts {
-        r.copy(dy, at, t, 0, t.len())?;
-        at += t.len();
-    }
-    Ok(())
-}
