@@ -168,7 +168,28 @@ fn a_cluster_whose_residual_vanishes_uses_the_clamped_norm() {
         cache.col_norms
     );
     common::assert_close(&got.y, &f32s(&y), REL, ABS, "clamped y");
-    assert!(got.dx.iter().all(|v| v.is_finite()), "dx {:?}", got.dx);
+    // The clamped columns' gradients are g / eps, up to ~1e12: compared relatively, each
+    // tensor against its own scale.
+    let (dx, mut grads) = reference::netvlad_bwd(&case.w, &case.x, case.n, &cache, &case.dy);
+    let scaled = |got: &[f32], want: &[f64], what: &str| {
+        let scale = want.iter().fold(0f64, |m, v| m.max(v.abs())) as f32;
+        common::assert_close(got, &f32s(want), 1e-3, 1e-4 * scale.max(1.0), what);
+    };
+    scaled(&got.dx, &dx, "clamped dx");
+    let mut got_grads = got.grads;
+    for ((name, want), (_, g)) in grads.tensors_mut().into_iter().zip(got_grads.tensors_mut()) {
+        if name.starts_with("FC_1") {
+            // The assignment's gradient da_0 = x . dV_0 - c_0 . dV_0 subtracts two terms near
+            // 1e25 here (both norms clamped: dV ~ g / eps^2) that are equal in exact arithmetic
+            // (c_0 = x); in f32 their rounding swamps the softmax's O(0.1) terms, which the
+            // reference, forming x - c_0 first, keeps. Only this doubly clamped case (V near 0
+            // in every cluster, so the descriptor's own norm is clamped too) meets it: finite
+            // is what can be asked.
+            assert!(g.iter().all(|v| v.is_finite()), "clamped d{name}");
+            continue;
+        }
+        scaled(&f32s(g), want, &format!("clamped d{name}"));
+    }
 }
 
 #[test]
@@ -287,6 +308,9 @@ fn stacked_clouds_give_each_its_own_descriptor() {
     let y = gpu.zeros(&[2, 5], DType::F32).unwrap();
     let mut r = gpu.recorder("netvlad bad segments");
     assert!(vlad::netvlad_forward_segments(&mut r, &w, &x, &[2, 3], &y, None).is_err());
-    assert!(vlad::netvlad_forward_segments(&mut r, &w, &x, &[3, 3, 0], &y, None).is_err());
+    // A cloud of no tokens, with a result of the right size for three clouds.
+    let y3 = gpu.zeros(&[3, 5], DType::F32).unwrap();
+    let e = vlad::netvlad_forward_segments(&mut r, &w, &x, &[3, 3, 0], &y3, None).unwrap_err();
+    assert!(e.to_string().contains("no tokens"), "{e}");
     assert!(vlad::netvlad_forward_segments(&mut r, &w, &x, &[3, 3], &y, None).is_ok());
 }

@@ -332,6 +332,12 @@ pub fn netvlad_forward_segments(
             "netvlad: segments {segments:?} do not split {n} rows"
         )));
     }
+    // A cloud without tokens has no descriptor (the head refuses such clouds first).
+    if segments.contains(&0) {
+        return Err(Error::Invalid(format!(
+            "netvlad: segments {segments:?}: a cloud of no tokens has no descriptor"
+        )));
+    }
     check_vector(y, b * w.out_dim, "y")?;
     let gpu = r.gpu();
     let (d, k, o) = (w.dim, w.clusters, w.out_dim);
@@ -353,22 +359,16 @@ pub fn netvlad_forward_segments(
     let assign = gpu.empty(&[n, k], DType::F32)?;
     let nt = spec(Trans::No, Trans::Yes, Some(&w.fc1_bias), 0.0, variant);
     matmul::matmul(r, x, &w.fc1_weight, &assign, nt)?;
-    if n > 0 {
-        run(
-            r,
-            &SOFTMAX,
-            &params([n, k, 0, 0], 0.0),
-            [&assign, &assign],
-            &[],
-            n,
-        )?;
-    }
+    run(
+        r,
+        &SOFTMAX,
+        &params([n, k, 0, 0], 0.0),
+        [&assign, &assign],
+        &[],
+        n,
+    )?;
 
     let intra = gpu.empty(&[b, d, k], DType::F32)?;
-    if segments.contains(&0) {
-        // An empty cloud's x^T a is 0; the products below skip it.
-        r.zero(&intra);
-    }
     let mut start = 0;
     for (c, &len) in segments.iter().enumerate() {
         // x_c^T a_c, [D, K]: the product sums over the cloud's tokens.
@@ -376,9 +376,7 @@ pub fn netvlad_forward_segments(
         let a = View::strided(&assign, len, k, k, start * k);
         let out = View::strided(&intra, d, k, k, c * d * k);
         let tn = spec(Trans::Yes, Trans::No, None, 0.0, variant);
-        if len > 0 {
-            matmul::matmul_batched(r, xs, a, out, 1, tn)?;
-        }
+        matmul::matmul_batched(r, xs, a, out, 1, tn)?;
         start += len;
     }
     let mass = gpu.empty(&[b, k], DType::F32)?;
@@ -549,18 +547,16 @@ pub fn netvlad_backward(
     let dlogits = gpu.empty(&[n, k], DType::F32)?;
     let mut start = 0;
     for (c, &len) in cache.segments.iter().enumerate() {
-        if len > 0 {
-            let dv_c = View::strided(&dv, d, k, k, c * d * k);
-            let xs = View::strided(x, len, d, d, start * d);
-            let out = View::strided(&dlogits, len, k, k, start * k);
-            let nn = spec(Trans::No, Trans::No, None, 0.0, variant);
-            matmul::matmul_batched(r, xs, dv_c, out, 1, nn)?;
-            if let Some(dx) = grads.dx {
-                let a = View::strided(&cache.assign, len, k, k, start * k);
-                let out = View::strided(dx, len, d, d, start * d);
-                let nt = spec(Trans::No, Trans::Yes, None, beta, variant);
-                matmul::matmul_batched(r, a, dv_c, out, 1, nt)?;
-            }
+        let dv_c = View::strided(&dv, d, k, k, c * d * k);
+        let xs = View::strided(x, len, d, d, start * d);
+        let out = View::strided(&dlogits, len, k, k, start * k);
+        let nn = spec(Trans::No, Trans::No, None, 0.0, variant);
+        matmul::matmul_batched(r, xs, dv_c, out, 1, nn)?;
+        if let Some(dx) = grads.dx {
+            let a = View::strided(&cache.assign, len, k, k, start * k);
+            let out = View::strided(dx, len, d, d, start * d);
+            let nt = spec(Trans::No, Trans::Yes, None, beta, variant);
+            matmul::matmul_batched(r, a, dv_c, out, 1, nt)?;
         }
         start += len;
     }
