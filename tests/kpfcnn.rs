@@ -15,7 +15,7 @@ use aegis::cpu::kpconv::{
 };
 use aegis::cpu::linear::{linear_bwd, linear_fwd};
 use aegis::cpu::norm::{batch_norm_train_bwd, batch_norm_train_fwd, NormStats};
-use aegis::cpu::pool::{max_pool_bwd, max_pool_fwd};
+use aegis::cpu::pool::{concat_channels_fwd, max_pool_bwd, max_pool_fwd, nearest_upsample_fwd};
 use aegis::data::{read_ply, Cloud, ReadOptions};
 use aegis::gpu::{DType, Tensor};
 use aegis::model::kpfcnn::{input_features, Kpfcnn, Levels, Mode};
@@ -537,6 +537,73 @@ fn paper_encoder_matches_the_cpu_composition() {
         7,
         vec![fixture_cloud()],
     ));
+}
+
+/// The decoder (nearest upsampling, the skip concatenation, the unaries) and the segmentation
+/// head (head_mlp, head_softmax) against a CPU composition, from the GPU encoder's outputs: the
+/// logits, on two clouds, for both presets.
+#[test]
+fn decoder_and_logits_match_the_cpu_composition() {
+    decoder_matches(&setup_with(8, two_clouds()));
+    decoder_matches(&setup_preset(gpu(), Preset::Paper, 9, two_clouds()));
+}
+
+fn decoder_matches(s: &Setup) {
+    let mut r = s.gpu.recorder("forward");
+    let fwd = s
+        .model
+        .forward(&mut r, &s.levels, &s.features, Mode::Train)
+        .unwrap();
+    r.submit().unwrap();
+    let blocks = s.cfg.encoder_blocks();
+    let out_of = |i: usize| f64s(&s.gpu.read::<f32>(&fwd.blocks[i].out).unwrap());
+    let out_level = |b: &EncoderBlock| b.level + usize::from(b.kind == BlockKind::ResnetStrided);
+    let mut x = out_of(blocks.len() - 1);
+    let mut cx = blocks.last().unwrap().output_width();
+    let unaries = s.cfg.decoder_unaries();
+    assert!(!unaries.is_empty());
+    for u in &unaries {
+        let here = &s.host.levels[u.level];
+        let ups = here.upsamples.as_ref().expect("upsample matrix");
+        let n = here.points.len();
+        let up = nearest_upsample_fwd(&x, cx, &ups.index, ups.stride);
+        assert_eq!(up.len(), n * cx, "decoder {}: upsampled rows", u.index);
+        // The skip: the last encoder block whose output is at this level.
+        let skip_at = blocks
+            .iter()
+            .rposition(|b| out_level(b) == u.level)
+            .unwrap();
+        let cs = blocks[skip_at].output_width();
+        let cat = concat_channels_fwd(&up, cx, &out_of(skip_at), cs);
+        assert_eq!(cx + cs, u.in_dim, "decoder {}: widths", u.index);
+        let p = Params {
+            w: &s.weights,
+            prefix: format!("decoder_blocks.{}", u.index),
+        };
+        let lin = linear_fwd(&cat, n, &p.get("mlp.weight"), None, u.in_dim, u.out_dim);
+        x = stage(lin, n, u.out_dim, p.bn("batch_norm"), true).y;
+        cx = u.out_dim;
+    }
+    let n0 = s.host.levels[0].points.len();
+    let head = |x: &[f64], prefix: &str, cin: usize, cout: usize, act: bool| {
+        let p = Params {
+            w: &s.weights,
+            prefix: prefix.into(),
+        };
+        let b = p.get("batch_norm.bias");
+        let y = linear_fwd(x, n0, &p.get("mlp.weight"), Some(&b), cin, cout);
+        if act {
+            leaky_relu_fwd(&y, LEAKY_SLOPE)
+        } else {
+            y
+        }
+    };
+    let hidden = s.cfg.first_features_dim;
+    let h = head(&x, "head_mlp", cx, hidden, true);
+    let logits = head(&h, "head_softmax", hidden, s.cfg.classes, false);
+    let got = s.gpu.read::<f32>(&fwd.logits).unwrap();
+    let what = format!("{} logits", s.cfg.preset);
+    assert_close(&got, &f32s(&logits), 2e-3, 2e-3, &what);
 }
 
 /// One resnet block (unary1 + shortcut unary) and one strided block (max-pool shortcut):
