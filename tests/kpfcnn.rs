@@ -783,6 +783,46 @@ fn whole_network_gradient_matches_finite_differences() {
         );
         assert!(a.abs() > 1e-4, "{name}: gradient {a} too small to test");
     }
+    // Along each tensor's whole gradient g (the unit direction g / |g|) the derivative is |g|:
+    // a sum over every entry, far above the f32 loss's noise, so a term missing from a few
+    // entries or a wrong scale shows. Tensors behind LeakyReLU kinks and max-pool or nearest-
+    // kernel-point switches close to the input (blocks 0, 1 and 6's offset convolution) bend
+    // too much over the step for it; they keep the per-entry check above, and blocks 1 and 2
+    // have exact CPU backwards. Block 8's offset bias goes through the whole deformable chain
+    // (offsets, deformed kernel points, fitting and repulsion).
+    let smooth = [
+        "head_softmax.batch_norm.bias",
+        "head_mlp.mlp.weight",
+        "decoder_blocks.7.mlp.weight",
+        "decoder_blocks.1.batch_norm.batch_norm.weight",
+        "encoder_blocks.13.unary2.mlp.weight",
+        "encoder_blocks.12.unary_shortcut.batch_norm.batch_norm.bias",
+        "encoder_blocks.8.KPConv.offset_bias",
+        "encoder_blocks.6.KPConv.weights",
+        "encoder_blocks.2.KPConv.weights",
+    ];
+    let eps = 3e-3f64;
+    for name in smooth {
+        let t = p.get(name).unwrap();
+        let g = s.gpu.read::<f32>(p.grad(name).unwrap()).unwrap();
+        let norm = g.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>().sqrt();
+        let orig = s.gpu.read::<f32>(t).unwrap();
+        let at = |delta: f64| {
+            let v: Vec<f32> = orig
+                .iter()
+                .zip(&g)
+                .map(|(o, gi)| o + (delta * f64::from(*gi) / norm) as f32)
+                .collect();
+            s.gpu.write(t, &v).unwrap();
+            gradient_loss(&s, false)
+        };
+        let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+        s.gpu.write(t, &orig).unwrap();
+        assert!(
+            (fd - norm).abs() <= 0.03 * norm,
+            "{name}: derivative along the gradient {fd}, |gradient| {norm}"
+        );
+    }
 }
 
 /// The strided shortcut's max-pool sees each cloud's matrix at the reference's width
