@@ -136,6 +136,36 @@ fn dropout_matches_its_host_twin_and_the_cpu_reference() {
     }
 }
 
+/// Dropout over a tensor past one storage binding runs in chunks, each starting its mask at
+/// its own first element: every element keeps the mask it has in one piece (here a binding of
+/// 64 KiB imposed on the device, so 50,001 floats take four chunks), in place too.
+#[test]
+fn dropout_past_one_binding_keeps_each_elements_mask() {
+    let gpu = common::gpu_binding_limit(64 * 1024);
+    let n = 50_001;
+    assert!((n * 4) as u64 > gpu.caps().max_storage_binding);
+    let mut rng = Rng::new(53);
+    let xh = values(&mut rng, n);
+    let d = Dropout {
+        seed: 0x5eed,
+        p: DROPOUT_P,
+    };
+    let x = gpu.upload(&xh, &[n]).unwrap();
+    let y = poisoned(&gpu, &[n]);
+    let y_in = gpu.upload(&xh, &[n]).unwrap();
+    let mut r = gpu.recorder("dropout in chunks");
+    activation::dropout(&mut r, &x, &y, d).unwrap();
+    activation::dropout_inplace(&mut r, &y_in, d).unwrap();
+    r.submit().unwrap();
+    let want: Vec<f32> = xh
+        .iter()
+        .enumerate()
+        .map(|(i, v)| v * activation::dropout_scale(d, i as u32))
+        .collect();
+    assert_eq!(read(&gpu, &y), want);
+    assert_eq!(read(&gpu, &y_in), want);
+}
+
 #[test]
 fn dropout_is_reproducible_and_keeps_nine_in_ten() {
     let gpu = common::gpu();

@@ -248,8 +248,9 @@ impl Device {
     }
 }
 
-/// Forward and backward on the device; returns `(y, dx, dw, dkernel)`.
-fn run_gpu(gpu: &Gpu, p: &Problem, accumulate_from: Option<f32>) -> [Vec<f32>; 4] {
+/// Forward and backward on the device; returns `(y, dx, dw, dkernel)` (`dx` left poisoned
+/// without `with_dx`, as the first block's convolution runs: its input needs no gradient).
+fn run_gpu(gpu: &Gpu, p: &Problem, accumulate_from: Option<f32>, with_dx: bool) -> [Vec<f32>; 4] {
     let d = Device::of(gpu, p);
     let geo = d.geo(p);
     let (nq, ns) = (p.nq(), p.ns());
@@ -273,7 +274,7 @@ fn run_gpu(gpu: &Gpu, p: &Problem, accumulate_from: Option<f32>) -> [Vec<f32>; 4
         f: &f,
     };
     let grads = KpConvGrads {
-        dx: Some(&dx),
+        dx: with_dx.then_some(&dx),
         dw: Some(&dw),
         dkernel: p.per_query.then_some(&dk),
         accumulate: accumulate_from.is_some(),
@@ -297,12 +298,24 @@ fn check(gpu: &Gpu, p: &Problem, what: &str) {
     let (x, w) = (to64s(&p.x), to64s(&p.w));
     let y = reference::kpconv_fwd(&geo, &x, p.cin, &w, p.cout);
     let g = reference::kpconv_bwd(&geo, &x, p.cin, &w, p.cout, &to64s(&p.dy));
-    let [gy, gdx, gdw, gdk] = run_gpu(gpu, p, None);
+    let [gy, gdx, gdw, gdk] = run_gpu(gpu, p, None, true);
     common::assert_close(&gy, &to32(&y), REL, ABS, &format!("{what}: y"));
     common::assert_close(&gdx, &to32(&g.dx), REL, ABS, &format!("{what}: dx"));
     common::assert_close(&gdw, &to32(&g.dw), REL, ABS, &format!("{what}: dw"));
     if let Some(dk) = &g.dkernel {
         common::assert_close(&gdk, &flat(dk), REL, 1e-3, &format!("{what}: dkernel"));
+    }
+    // Without dx (the first block's convolution): the same weight and kernel gradients.
+    let [_, _, gdw, gdk] = run_gpu(gpu, p, None, false);
+    common::assert_close(&gdw, &to32(&g.dw), REL, ABS, &format!("{what}: dw, no dx"));
+    if let Some(dk) = &g.dkernel {
+        common::assert_close(
+            &gdk,
+            &flat(dk),
+            REL,
+            1e-3,
+            &format!("{what}: dkernel, no dx"),
+        );
     }
 }
 
@@ -349,7 +362,7 @@ fn backward_accumulates_into_existing_gradients() {
         p.cout,
         &to64s(&p.dy),
     );
-    let [_, gdx, gdw, gdk] = run_gpu(&gpu, &p, Some(0.25));
+    let [_, gdx, gdw, gdk] = run_gpu(&gpu, &p, Some(0.25), true);
     let plus = |v: &[f64]| v.iter().map(|&x| x as f32 + 0.25).collect::<Vec<f32>>();
     common::assert_close(&gdx, &plus(&g.dx), REL, ABS, "accumulated dx");
     common::assert_close(&gdw, &plus(&g.dw), REL, ABS, "accumulated dw");
@@ -385,7 +398,7 @@ fn hand_made_matrix_gives_known_values() {
             .collect(),
         dy: vec![1.0, 2.0],
     };
-    let [y, dx, dw, _] = run_gpu(&gpu, &p, None);
+    let [y, dx, dw, _] = run_gpu(&gpu, &p, None, true);
     // Row 0: F = 1 * (10, 20) + 0.5 * (2, 4) = (11, 22); y = 11 + 66 = 77. Row 1: F = (1, -1).
     common::assert_close(&y, &[77.0, -2.0], 1e-6, 1e-5, "hand-made y");
     // dF[0, 0, :] = dy * W[0] = (1, 3) and (2, 6); dx[s] = h * dF of the rows naming s.
