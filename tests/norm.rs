@@ -1,7 +1,8 @@
 //! Batch norm and layer norm on the GPU against the f64 reference of `cpu::norm`: training and
-//! inference forward (with the running update), both backward passes, accumulation into the
-//! parameter gradients, awkward sizes (1, 7, 65, 1000 rows; 1, 3, 33 channels; layer norm up
-//! to 1024 wide) and bit-for-bit reproducibility. Outputs are poisoned with NaN first.
+//! inference forward (with the running update), the training backward of batch norm and the
+//! backward of layer norm, accumulation into the parameter gradients, awkward sizes (1, 7, 65,
+//! 1000 rows; 1, 3, 33 channels; layer norm up to 1024 wide) and bit-for-bit reproducibility.
+//! Outputs are poisoned with NaN first.
 
 mod common;
 
