@@ -128,6 +128,28 @@ fn info_json_on_a_real_open3d_file() {
 /// `aegis info X | head -0`: the reader is gone before the first line. The process must end
 /// as Unix tools do (by SIGPIPE), not panic with exit code 101 and a backtrace.
 #[cfg(unix)]
+/// A file with some colour channels but not all three has no colour to aegis, and info says
+/// which one is missing.
+#[test]
+fn info_names_a_missing_colour_channel() {
+    let dir = fresh_dir("info-rg");
+    let ply = dir.join("rg.ply");
+    std::fs::write(
+        &ply,
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n\
+         property float z\nproperty uchar red\nproperty uchar green\nend_header\n\
+         0 0 0 1 2\n1 0 0 3 4\n",
+    )
+    .unwrap();
+    let out = aegis_ok(&["info", ply.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("colour    no (red and green without blue"),
+        "{text}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn a_closed_stdout_ends_the_process_quietly() {
     use std::os::unix::process::ExitStatusExt;

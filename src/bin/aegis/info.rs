@@ -66,11 +66,36 @@ fn summary_text(file: &std::path::Path, ply: &PlyCloud) -> String {
         );
     }
     s += &format!("  fields    {}\n", fields.join(" "));
-    s += &format!("  colour    {}\n", yes_no(ply.cloud.colors.is_some()));
+    s += &format!("  colour    {}\n", colour_text(ply));
     s += &format!("  labels    {}\n", yes_no(ply.cloud.labels.is_some()));
     s += &format!("  bbox min  {}\n", vec3(lo));
     s += &format!("  bbox max  {}\n", vec3(hi));
     s
+}
+
+/// "yes", or "no" with the colour channels the file does have when it has some but not all
+/// three of one naming (red/green without blue, say: aegis reads no colour from it).
+fn colour_text(ply: &PlyCloud) -> String {
+    if ply.cloud.colors.is_some() {
+        return "yes".into();
+    }
+    let families = [
+        ["red", "green", "blue"],
+        ["diffuse_red", "diffuse_green", "diffuse_blue"],
+    ];
+    let has = |n: &str| ply.fields.iter().any(|f| f.name == n);
+    for family in families {
+        let present: Vec<&str> = family.iter().copied().filter(|n| has(n)).collect();
+        if !present.is_empty() {
+            let missing: Vec<&str> = family.iter().copied().filter(|n| !has(n)).collect();
+            return format!(
+                "no ({} without {}: all three are needed)",
+                present.join(" and "),
+                missing.join(" and ")
+            );
+        }
+    }
+    "no".into()
 }
 
 fn vec3(v: [f32; 3]) -> String {
