@@ -27,6 +27,9 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>, seen: &mut HashSet<PathBuf>) -> Resu
             .any(|p| p.file_name().is_some_and(|n| n == name))
     };
     let has_zero_mean = named("input_pcd_0mean");
+    // A ScanNetPR root (scans/ beside views/) is read from scans/ alone: a copy of a data set
+    // kept inside it (a demo's data/, say) would give every cloud id twice.
+    let is_root = named("scans") && named("views");
     // A scan without its network inputs: its un-meaned clouds would be described under the
     // scan's ids, as if they were the inputs.
     if !has_zero_mean && named("input_pcd") && named("pose") {
@@ -37,6 +40,9 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>, seen: &mut HashSet<PathBuf>) -> Resu
         ));
     }
     for p in entries {
+        if is_root && p.file_name().is_none_or(|n| n != "scans") {
+            continue;
+        }
         if p.is_dir() {
             if has_zero_mean && p.file_name().is_some_and(|n| n == "input_pcd") {
                 continue;
@@ -199,6 +205,25 @@ mod tests {
         let (a, b) = (Path::new("s_015.ply"), Path::new("s_15.ply"));
         assert_ne!(natural_order(a, b), std::cmp::Ordering::Equal);
         assert_eq!(natural_order(a, b), natural_order(b, a).reverse());
+    }
+
+    /// A root with another data set kept inside it lists its own scans/ only.
+    #[test]
+    fn a_root_is_read_from_its_scans_only() {
+        let root = crate::scratch_dir("root-in-root");
+        for base in [root.clone(), root.join("data")] {
+            let frames = base.join("scans/scene0001_00/input_pcd_0mean");
+            std::fs::create_dir_all(&frames).unwrap();
+            std::fs::create_dir_all(base.join("views")).unwrap();
+            std::fs::write(frames.join("scene0001_00_0_sub.ply"), b"ply\n").unwrap();
+        }
+        std::fs::write(root.join("notes.ply"), b"ply\n").unwrap();
+        let files = expand(std::slice::from_ref(&root)).unwrap();
+        let want = root.join("scans/scene0001_00/input_pcd_0mean/scene0001_00_0_sub.ply");
+        assert_eq!(files, vec![want]);
+        // The inner data set given itself is read.
+        assert_eq!(expand(&[root.join("data")]).unwrap().len(), 1);
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]
