@@ -107,6 +107,19 @@ fn relu_of_the_shorthand_is_slope_zero() {
     }
 }
 
+/// `xh` through dropout `d` on the device, out of place (into a poisoned output) and in place.
+fn both_dropouts(gpu: &Gpu, xh: &[f32], d: Dropout) -> (Vec<f32>, Vec<f32>) {
+    let n = xh.len();
+    let x = gpu.upload(xh, &[n]).unwrap();
+    let y = poisoned(gpu, &[n]);
+    let y_in = gpu.upload(xh, &[n]).unwrap();
+    let mut r = gpu.recorder("dropout");
+    activation::dropout(&mut r, &x, &y, d).unwrap();
+    activation::dropout_inplace(&mut r, &y_in, d).unwrap();
+    r.submit().unwrap();
+    (read(gpu, &y), read(gpu, &y_in))
+}
+
 #[test]
 fn dropout_matches_its_host_twin_and_the_cpu_reference() {
     let gpu = common::gpu();
@@ -117,22 +130,16 @@ fn dropout_matches_its_host_twin_and_the_cpu_reference() {
             seed: rng.below(1 << 30) as u32,
             p: DROPOUT_P,
         };
-        let x = gpu.upload(&xh, &[n]).unwrap();
-        let y = poisoned(&gpu, &[n]);
-        let y_in = gpu.upload(&xh, &[n]).unwrap();
-        let mut r = gpu.recorder("dropout");
-        activation::dropout(&mut r, &x, &y, d).unwrap();
-        activation::dropout_inplace(&mut r, &y_in, d).unwrap();
-        r.submit().unwrap();
+        let (y, y_in) = both_dropouts(&gpu, &xh, d);
         let mask: Vec<f64> = (0..n)
             .map(|i| activation::dropout_scale(d, i as u32) as f64)
             .collect();
         let want = f32s(&reference::dropout_fwd(&f64s(&xh), Some(&mask)));
         let what = format!("dropout n {n}");
-        common::assert_close(&read(&gpu, &y), &want, REL, ABS, &what);
+        common::assert_close(&y, &want, REL, ABS, &what);
         // The backward is the same masking of the gradient.
         let back = f32s(&reference::dropout_bwd(&f64s(&xh), Some(&mask)));
-        common::assert_close(&read(&gpu, &y_in), &back, REL, ABS, &what);
+        common::assert_close(&y_in, &back, REL, ABS, &what);
     }
 }
 
@@ -150,20 +157,14 @@ fn dropout_past_one_binding_keeps_each_elements_mask() {
         seed: 0x5eed,
         p: DROPOUT_P,
     };
-    let x = gpu.upload(&xh, &[n]).unwrap();
-    let y = poisoned(&gpu, &[n]);
-    let y_in = gpu.upload(&xh, &[n]).unwrap();
-    let mut r = gpu.recorder("dropout in chunks");
-    activation::dropout(&mut r, &x, &y, d).unwrap();
-    activation::dropout_inplace(&mut r, &y_in, d).unwrap();
-    r.submit().unwrap();
+    let (y, y_in) = both_dropouts(&gpu, &xh, d);
     let want: Vec<f32> = xh
         .iter()
         .enumerate()
         .map(|(i, v)| v * activation::dropout_scale(d, i as u32))
         .collect();
-    assert_eq!(read(&gpu, &y), want);
-    assert_eq!(read(&gpu, &y_in), want);
+    assert_eq!(y, want);
+    assert_eq!(y_in, want);
 }
 
 #[test]

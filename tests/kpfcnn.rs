@@ -18,7 +18,7 @@ use aegis::cpu::norm::{batch_norm_train_bwd, batch_norm_train_fwd, NormStats};
 use aegis::cpu::pool::{concat_channels_fwd, max_pool_bwd, max_pool_fwd, nearest_upsample_fwd};
 use aegis::data::{read_ply, Cloud, ReadOptions};
 use aegis::gpu::{DType, Tensor};
-use aegis::model::kpfcnn::{input_features, Kpfcnn, Levels, Mode};
+use aegis::model::kpfcnn::{input_features, BlockTape, Forward, Kpfcnn, Levels, Mode};
 use aegis::model::{init_model, BlockKind, EncoderBlock, ModelConfig, Preset, Weights};
 use aegis::ops::loss::cross_entropy;
 use aegis::ops::pyramid::{build, level0, PyramidConfig};
@@ -54,6 +54,30 @@ struct Setup {
     features: Tensor,
     labels: Tensor,
     host_features: Vec<f64>,
+}
+
+impl Setup {
+    /// The encoder in training mode, recorded and submitted: one tape per block.
+    fn encode(&self) -> Vec<BlockTape> {
+        let mut r = self.gpu.recorder("encode");
+        let tapes = self
+            .model
+            .encode(&mut r, &self.levels, &self.features, Mode::Train)
+            .unwrap();
+        r.submit().unwrap();
+        tapes
+    }
+
+    /// The whole network in `mode`, recorded and submitted.
+    fn forward(&self, mode: Mode) -> Forward {
+        let mut r = self.gpu.recorder("forward");
+        let fwd = self
+            .model
+            .forward(&mut r, &self.levels, &self.features, mode)
+            .unwrap();
+        r.submit().unwrap();
+        fwd
+    }
 }
 
 fn setup(seed: u64) -> Setup {
@@ -487,12 +511,7 @@ fn encoder_blocks_match(s: &Setup) {
         narrowed,
         "no cloud has a narrower max-pool matrix: the test would not see it"
     );
-    let mut r = s.gpu.recorder("encode");
-    let tapes = s
-        .model
-        .encode(&mut r, &s.levels, &s.features, Mode::Train)
-        .unwrap();
-    r.submit().unwrap();
+    let tapes = s.encode();
     let blocks = s.cfg.encoder_blocks();
     let mut x = s.host_features.clone();
     for b in blocks.iter().take(7) {
@@ -549,12 +568,7 @@ fn decoder_and_logits_match_the_cpu_composition() {
 }
 
 fn decoder_matches(s: &Setup) {
-    let mut r = s.gpu.recorder("forward");
-    let fwd = s
-        .model
-        .forward(&mut r, &s.levels, &s.features, Mode::Train)
-        .unwrap();
-    r.submit().unwrap();
+    let fwd = s.forward(Mode::Train);
     let blocks = s.cfg.encoder_blocks();
     let out_of = |i: usize| f64s(&s.gpu.read::<f32>(&fwd.blocks[i].out).unwrap());
     let out_level = |b: &EncoderBlock| b.level + usize::from(b.kind == BlockKind::ResnetStrided);
@@ -624,12 +638,7 @@ fn resnet_and_strided_block_backward_with_a_gpus_kernels_match_the_cpu() {
 fn block_backward_matches(s: &Setup) {
     let blocks = s.cfg.encoder_blocks();
     let mut rng = Rng::new(9);
-    let mut r = s.gpu.recorder("encode");
-    let tapes = s
-        .model
-        .encode(&mut r, &s.levels, &s.features, Mode::Train)
-        .unwrap();
-    r.submit().unwrap();
+    let tapes = s.encode();
     for index in [1usize, 2] {
         let b = &blocks[index];
         let x_dev = &tapes[index].x;
@@ -674,12 +683,7 @@ fn forward_is_finite_and_deterministic(s: &Setup) {
     for mode in [Mode::Eval, Mode::Train] {
         let mut runs = Vec::new();
         for _ in 0..2 {
-            let mut r = s.gpu.recorder("forward");
-            let fwd = s
-                .model
-                .forward(&mut r, &s.levels, &s.features, mode)
-                .unwrap();
-            r.submit().unwrap();
+            let fwd = s.forward(mode);
             runs.push(s.gpu.read::<f32>(&fwd.logits).unwrap());
         }
         assert_eq!(runs[0].len(), s.levels.level(0).n * s.cfg.classes);

@@ -138,6 +138,15 @@ fn centroid_cache_is_written_reused_and_invalidated() {
     std::fs::remove_dir_all(&root).unwrap();
 }
 
+/// The test split of the root at `root`, read without the centroid cache.
+fn test_split(root: &Path) -> SceneSet {
+    ScanNetPR::open(root)
+        .unwrap()
+        .without_cache()
+        .load_split(Split::Test)
+        .unwrap()
+}
+
 fn err_of(root: &Path, split: Split) -> String {
     ScanNetPR::open(root)
         .unwrap()
@@ -170,11 +179,7 @@ fn missing_paths_are_errors_that_name_them() {
     let e = err_of(&root, Split::Test);
     assert!(e.contains("pose/30.txt") && e.contains("12 numbers"), "{e}");
     std::fs::write(scene.join("pose/30.txt"), "-inf -inf -inf -inf\n".repeat(4)).unwrap();
-    let set = ScanNetPR::open(&root)
-        .unwrap()
-        .without_cache()
-        .load_split(Split::Test)
-        .unwrap();
+    let set = test_split(&root);
     assert_eq!(set.frames.len(), 4);
     assert_eq!(
         set.skipped,
@@ -225,11 +230,7 @@ fn with_a_hollow_scene(tag: &str, part: &str) -> (PathBuf, SceneSet) {
         "scene9001_00\nscene9000_00\n",
     )
     .unwrap();
-    let set = ScanNetPR::open(&root)
-        .unwrap()
-        .without_cache()
-        .load_split(Split::Test)
-        .unwrap();
+    let set = test_split(&root);
     (root, set)
 }
 
@@ -258,11 +259,7 @@ fn a_keyframe_without_its_network_input_is_reported() {
     copy_dir(Path::new(FIXTURE), &root);
     let scene = root.join("scans/scene9000_00");
     std::fs::remove_file(scene.join("input_pcd_0mean/scene9000_00_30_sub.ply")).unwrap();
-    let set = ScanNetPR::open(&root)
-        .unwrap()
-        .without_cache()
-        .load_split(Split::Test)
-        .unwrap();
+    let set = test_split(&root);
     let frames: Vec<u32> = set.frames.iter().map(|f| f.frame).collect();
     assert_eq!(frames, vec![0, 15, 45, 60]);
     assert_eq!(set.skipped.len(), 1, "{:?}", set.skipped);
