@@ -794,19 +794,13 @@ fn whole_network_gradient_matches_finite_differences() {
     // too much over the step for it; they keep the per-entry check above, and blocks 1 and 2
     // have exact CPU backwards. Block 8's offset bias goes through the whole deformable chain
     // (offsets, deformed kernel points, fitting and repulsion).
-    let smooth = [
-        "head_softmax.batch_norm.bias",
-        "head_mlp.mlp.weight",
-        "decoder_blocks.7.mlp.weight",
-        "decoder_blocks.1.batch_norm.batch_norm.weight",
-        "encoder_blocks.13.unary2.mlp.weight",
-        "encoder_blocks.12.unary_shortcut.batch_norm.batch_norm.bias",
-        "encoder_blocks.8.KPConv.offset_bias",
-        "encoder_blocks.6.KPConv.weights",
-        "encoder_blocks.2.KPConv.weights",
+    let bent = [
+        "encoder_blocks.6.KPConv.offset_conv.weights",
+        "encoder_blocks.1.unary1.mlp.weight",
+        "encoder_blocks.0.KPConv.weights",
     ];
     let eps = 3e-3f64;
-    for name in smooth {
+    for name in names.into_iter().filter(|n| !bent.contains(n)) {
         let t = p.get(name).unwrap();
         let g = s.gpu.read::<f32>(p.grad(name).unwrap()).unwrap();
         let norm = g.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>().sqrt();
