@@ -1,0 +1,196 @@
+// The operand loads of the subgroup matrix product on llvmpipe, isolated (examples/matmul_loads.rs;
+// BENCHMARKS.md, "What the loads cost"). Every entry point is the 32 x 32 subgroup tile of
+// shaders/matmul_subgroup.wgsl (32 rows x 4 columns a lane, rows of A shared by subgroupBroadcast,
+// k in steps of 4) on dense operands, m and n multiples of 32, k of 8, and differs only in how A
+// and B reach the registers:
+// - mm_storage: vec4 storage loads, A [m, k], B [k, n] (the production kernel's TA = TB = 0);
+// - mm_l1: the same loads with the k index wrapped into the first 16, so the operands stay in L1
+//   (what the loads cost as instructions, not as memory traffic);
+// - mm_noload: the operands loaded once before the loop and rotated in registers (the arithmetic
+//   and accumulator spills alone; its result is not a product);
+// - mm_texture: textureLoad from rgba32float textures (A [m, k / 4], B [k, n / 4] texels);
+// - mm_uniform: mm_l1 from uniform buffers (64 KiB at most here, so not a product either);
+// - mm_storage_bt and mm_u64_bt: B stored [n, k], loaded as vec4<f32> or as vec4<u64> (8 floats
+//   a load, unpacked with shifts), so that each lane-load brings twice the data.
+struct P { m: u32, k: u32, n: u32, pad: u32 }
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read_write> c4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> a4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> b4: array<vec4<f32>>;
+@group(0) @binding(4) var ta: texture_2d<f32>;
+@group(0) @binding(5) var tb: texture_2d<f32>;
+
+fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x4<f32>) {
+    (*acc)[0] += b * subgroupBroadcast(a[0], 0u);
+    (*acc)[1] += b * subgroupBroadcast(a[1], 0u);
+    (*acc)[2] += b * subgroupBroadcast(a[2], 0u);
+    (*acc)[3] += b * subgroupBroadcast(a[3], 0u);
+    (*acc)[4] += b * subgroupBroadcast(a[0], 1u);
+    (*acc)[5] += b * subgroupBroadcast(a[1], 1u);
+    (*acc)[6] += b * subgroupBroadcast(a[2], 1u);
+    (*acc)[7] += b * subgroupBroadcast(a[3], 1u);
+    (*acc)[8] += b * subgroupBroadcast(a[0], 2u);
+    (*acc)[9] += b * subgroupBroadcast(a[1], 2u);
+    (*acc)[10] += b * subgroupBroadcast(a[2], 2u);
+    (*acc)[11] += b * subgroupBroadcast(a[3], 2u);
+    (*acc)[12] += b * subgroupBroadcast(a[0], 3u);
+    (*acc)[13] += b * subgroupBroadcast(a[1], 3u);
+    (*acc)[14] += b * subgroupBroadcast(a[2], 3u);
+    (*acc)[15] += b * subgroupBroadcast(a[3], 3u);
+    (*acc)[16] += b * subgroupBroadcast(a[0], 4u);
+    (*acc)[17] += b * subgroupBroadcast(a[1], 4u);
+    (*acc)[18] += b * subgroupBroadcast(a[2], 4u);
+    (*acc)[19] += b * subgroupBroadcast(a[3], 4u);
+    (*acc)[20] += b * subgroupBroadcast(a[0], 5u);
+    (*acc)[21] += b * subgroupBroadcast(a[1], 5u);
+    (*acc)[22] += b * subgroupBroadcast(a[2], 5u);
+    (*acc)[23] += b * subgroupBroadcast(a[3], 5u);
+    (*acc)[24] += b * subgroupBroadcast(a[0], 6u);
+    (*acc)[25] += b * subgroupBroadcast(a[1], 6u);
+    (*acc)[26] += b * subgroupBroadcast(a[2], 6u);
+    (*acc)[27] += b * subgroupBroadcast(a[3], 6u);
+    (*acc)[28] += b * subgroupBroadcast(a[0], 7u);
+    (*acc)[29] += b * subgroupBroadcast(a[1], 7u);
+    (*acc)[30] += b * subgroupBroadcast(a[2], 7u);
+    (*acc)[31] += b * subgroupBroadcast(a[3], 7u);
+}
+
+fn store(row0: u32, c0: u32, acc: ptr<function, array<vec4<f32>, 32>>) {
+    for (var i = 0u; i < 32u; i++) {
+        c4[((row0 + i) * p.n + c0) / 4u] = (*acc)[i];
+    }
+}
+
+@compute @workgroup_size(8)
+fn mm_storage(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let col_tiles = p.n / 32u;
+    let row0 = (wg.x / col_tiles) * 32u;
+    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
+    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let lda4 = p.k / 4u;
+    let ldb4 = p.n / 4u;
+    var acc: array<vec4<f32>, 32>;
+    for (var s = 0u; s < p.k / 4u; s++) {
+        let sa = r * lda4 + vec4<u32>(s);
+        let a = mat4x4<f32>(a4[sa.x], a4[sa.y], a4[sa.z], a4[sa.w]);
+        let sb = (vec4<u32>(s * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * ldb4 + vec4<u32>(c0 / 4u);
+        let b = mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]);
+        accumulate(&acc, a, b);
+    }
+    store(row0, c0, &acc);
+}
+
+@compute @workgroup_size(8)
+fn mm_texture(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let col_tiles = p.n / 32u;
+    let row0 = (wg.x / col_tiles) * 32u;
+    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
+    let r = i32(row0 + lane * 4u);
+    let cx = i32(c0 / 4u);
+    var acc: array<vec4<f32>, 32>;
+    for (var s = 0u; s < p.k / 4u; s++) {
+        let x = i32(s);
+        let a = mat4x4<f32>(
+            textureLoad(ta, vec2<i32>(x, r), 0),
+            textureLoad(ta, vec2<i32>(x, r + 1), 0),
+            textureLoad(ta, vec2<i32>(x, r + 2), 0),
+            textureLoad(ta, vec2<i32>(x, r + 3), 0),
+        );
+        let y = i32(s * 4u);
+        let b = mat4x4<f32>(
+            textureLoad(tb, vec2<i32>(cx, y), 0),
+            textureLoad(tb, vec2<i32>(cx, y + 1), 0),
+            textureLoad(tb, vec2<i32>(cx, y + 2), 0),
+            textureLoad(tb, vec2<i32>(cx, y + 3), 0),
+        );
+        accumulate(&acc, a, b);
+    }
+    store(row0, c0, &acc);
+}
+
+@compute @workgroup_size(8)
+fn mm_noload(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let col_tiles = p.n / 32u;
+    let row0 = (wg.x / col_tiles) * 32u;
+    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
+    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let lda4 = p.k / 4u;
+    let ldb4 = p.n / 4u;
+    var acc: array<vec4<f32>, 32>;
+    let sa = r * lda4;
+    var a = mat4x4<f32>(a4[sa.x], a4[sa.y], a4[sa.z], a4[sa.w]);
+    let sb = vec4<u32>(0u, 1u, 2u, 3u) * ldb4 + vec4<u32>(c0 / 4u);
+    var b = mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]);
+    for (var s = 0u; s < p.k / 4u; s++) {
+        accumulate(&acc, a, b);
+        a[0] = a[0].yzwx;
+        b[1] = b[1].wxyz;
+    }
+    store(row0, c0, &acc);
+}
+
+// B^T stored [n, k] (viewed as b4: vec4 along k), A [m, k].
+@compute @workgroup_size(8)
+fn mm_storage_bt(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let col_tiles = p.n / 32u;
+    let row0 = (wg.x / col_tiles) * 32u;
+    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
+    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let cols = vec4<u32>(c0) + vec4<u32>(0u, 1u, 2u, 3u);
+    let ld4 = p.k / 4u;
+    var acc: array<vec4<f32>, 32>;
+    for (var s = 0u; s < p.k / 4u; s++) {
+        let sa = r * ld4 + vec4<u32>(s);
+        let a = mat4x4<f32>(a4[sa.x], a4[sa.y], a4[sa.z], a4[sa.w]);
+        let sb = cols * ld4 + vec4<u32>(s);
+        let b = transpose(mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]));
+        accumulate(&acc, a, b);
+    }
+    store(row0, c0, &acc);
+}
+
+// The storage kernel with k-indices wrapped into the first 16 (L1-resident operands).
+@compute @workgroup_size(8)
+fn mm_l1(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let col_tiles = p.n / 32u;
+    let row0 = (wg.x / col_tiles) * 32u;
+    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
+    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let lda4 = p.k / 4u;
+    let ldb4 = p.n / 4u;
+    var acc: array<vec4<f32>, 32>;
+    for (var s = 0u; s < p.k / 4u; s++) {
+        let w = s & 3u;
+        let sa = r * lda4 + vec4<u32>(w);
+        let a = mat4x4<f32>(a4[sa.x], a4[sa.y], a4[sa.z], a4[sa.w]);
+        let sb = (vec4<u32>(w * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * ldb4 + vec4<u32>(c0 / 4u);
+        let b = mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]);
+        accumulate(&acc, a, b);
+    }
+    store(row0, c0, &acc);
+}
+
+// Uniform buffers: lavapipe allows 64 KiB, 16 k values of 1024 rows of A and 16 rows of 1024
+// columns of B.
+@group(0) @binding(8) var<uniform> au: array<vec4<f32>, 4096>;
+@group(0) @binding(9) var<uniform> bu: array<vec4<f32>, 4096>;
+
+// mm_l1 with both operands from uniform buffers, whose loads llvmpipe gathers without a branch
+// per lane (rows wrapped at 1024, columns at 1024; not a product).
+@compute @workgroup_size(8)
+fn mm_uniform(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let col_tiles = p.n / 32u;
+    let row0 = (wg.x / col_tiles) * 32u;
+    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
+    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    var acc: array<vec4<f32>, 32>;
+    for (var s = 0u; s < p.k / 4u; s++) {
+        let w = s & 3u;
+        let sa = (r & vec4<u32>(1023u)) * 4u + vec4<u32>(w);
+        let a = mat4x4<f32>(au[sa.x], au[sa.y], au[sa.z], au[sa.w]);
+        let sb = (vec4<u32>(w * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * 256u + vec4<u32>((c0 / 4u) & 255u);
+        let b = mat4x4<f32>(bu[sb.x], bu[sb.y], bu[sb.z], bu[sb.w]);
+        accumulate(&acc, a, b);
+    }
+    store(row0, c0, &acc);
+}
