@@ -1,17 +1,21 @@
 // The operand loads of the subgroup matrix product on llvmpipe, isolated (examples/matmul_loads.rs;
-// BENCHMARKS.md, "What the loads cost"). Every entry point is the 32 x 32 subgroup tile of
+// BENCHMARKS.md, "Matrix products"). Every entry point is the 32 x 32 subgroup tile of
 // shaders/matmul_subgroup.wgsl (32 rows x 4 columns a lane, rows of A shared by subgroupBroadcast,
-// k in steps of 4) on dense operands, m and n multiples of 32, k of 8, and differs only in how A
-// and B reach the registers:
-// - mm_storage: vec4 storage loads, A [m, k], B [k, n] (the production kernel's TA = TB = 0);
-// - mm_l1: the same loads with the k index wrapped into the first 16, so the operands stay in L1
-//   (what the loads cost as instructions, not as memory traffic);
-// - mm_noload: the operands loaded once before the loop and rotated in registers (the arithmetic
-//   and accumulator spills alone; its result is not a product);
+// k in steps of 4) on dense operands, m and n multiples of 32, k of 8, subgroups of 8, and
+// differs only in how A and B reach the registers:
+// - mm_storage: vec4 storage loads, A [m, k], B [k, n]: the production kernel's loop for TA = TB
+//   = 0, without its clamps for ragged edges, batches, bias and beta (which the host's check
+//   and the timings show cost nothing measurable at these shapes);
+// - mm_l1: the same loads with the k index wrapped into the first 16, so each lane reads the
+//   same 64 bytes of its rows again and again (what the loads cost when the data is near);
+// - mm_uniform: mm_l1's pattern from uniform buffers, which llvmpipe gathers without a branch
+//   per lane (64 KiB at most there, so not a product);
 // - mm_texture: textureLoad from rgba32float textures (A [m, k / 4], B [k, n / 4] texels);
-// - mm_uniform: mm_l1 from uniform buffers (64 KiB at most here, so not a product either);
-// - mm_storage_bt and mm_u64_bt: B stored [n, k], loaded as vec4<f32> or as vec4<u64> (8 floats
-//   a load, unpacked with shifts), so that each lane-load brings twice the data.
+// - mm_storage_bt: B stored [n, k], read as vec4<f32> along k;
+// - mm_u64_bt (matmul_loads_int64.wgsl, appended where the adapter has 64-bit integers): the
+//   same read as vec4<u64>, so each lane-load brings twice the data;
+// - mm_noload: the operands loaded once before the loop and rotated in registers every step,
+//   so nothing is loop-invariant (the arithmetic and accumulator spills alone; not a product).
 struct P { m: u32, k: u32, n: u32, pad: u32 }
 @group(0) @binding(0) var<uniform> p: P;
 @group(0) @binding(1) var<storage, read_write> c4: array<vec4<f32>>;
@@ -123,8 +127,8 @@ fn mm_noload(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_
     var b = mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]);
     for (var s = 0u; s < p.k / 4u; s++) {
         accumulate(&acc, a, b);
-        a[0] = a[0].yzwx;
-        b[1] = b[1].wxyz;
+        a = mat4x4<f32>(a[1].yzwx, a[2].yzwx, a[3].yzwx, a[0].yzwx);
+        b = mat4x4<f32>(b[1].wxyz, b[2].wxyz, b[3].wxyz, b[0].wxyz);
     }
     store(row0, c0, &acc);
 }
@@ -149,7 +153,7 @@ fn mm_storage_bt(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocat
     store(row0, c0, &acc);
 }
 
-// The storage kernel with k-indices wrapped into the first 16 (L1-resident operands).
+// mm_storage with the k index wrapped into the first 16: each lane rereads 64 bytes of each row.
 @compute @workgroup_size(8)
 fn mm_l1(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let col_tiles = p.n / 32u;
@@ -170,13 +174,13 @@ fn mm_l1(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) 
     store(row0, c0, &acc);
 }
 
-// Uniform buffers: lavapipe allows 64 KiB, 16 k values of 1024 rows of A and 16 rows of 1024
-// columns of B.
+// Uniform buffers of lavapipe's largest size, 64 KiB: the first 16,384 floats of A and of B,
+// read as 16 k values of 1024 rows and 16 rows of 1024 columns (only the access pattern matters).
 @group(0) @binding(8) var<uniform> au: array<vec4<f32>, 4096>;
 @group(0) @binding(9) var<uniform> bu: array<vec4<f32>, 4096>;
 
-// mm_l1 with both operands from uniform buffers, whose loads llvmpipe gathers without a branch
-// per lane (rows wrapped at 1024, columns at 1024; not a product).
+// mm_l1's pattern with both operands from uniform buffers, whose loads llvmpipe gathers without
+// a branch per lane (rows and columns wrapped at 1024; not a product).
 @compute @workgroup_size(8)
 fn mm_uniform(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let col_tiles = p.n / 32u;

@@ -1,10 +1,12 @@
 """Same-machine baseline for `cargo bench --bench head -- "gpu (forward|backward)/3300"`:
 PyTorch's multi-head attention at the size of the paper's transformer layer (3300 tokens,
 width 1024, 4 heads; in-projection, scaled dot-product attention, out-projection, no dropout),
-forward without autograd, and the backward pass as (forward + backward) - (forward with
-autograd), best of REPEATS after one warm-up, on the threads torch picks (the machine's cores).
+forward without autograd and with it (keeping what the backward pass needs, as aegis's forward
+does in training), and the backward pass as (forward + backward) - (forward with autograd), best
+of REPEATS after one warm-up, on the threads torch picks (the machine's cores), with the CPU
+instruction set its kernels dispatched to.
 
-    pip install torch numpy
+    pip install torch
     python3 benches/baselines/attention.py [REPEATS]
 """
 import sys
@@ -44,7 +46,8 @@ def main():
     forward_backward = best(both, repeats)
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
-        f"attention {N} x {D}, {HEADS} heads: forward {forward:.3f} s, "
+        f"{torch.backends.cpu.get_cpu_capability()}, attention {N} x {D}, {HEADS} heads: "
+        f"forward {forward:.3f} s ({forward_graph:.3f} s with autograd), "
         f"backward {forward_backward - forward_graph:.3f} s "
         f"(forward + backward {forward_backward:.3f} s)"
     )
