@@ -65,32 +65,44 @@ fn store(row0: u32, c0: u32, acc: ptr<function, array<vec4<f32>, 32>>) {
     }
 }
 
+// Where one lane works: its tile's first row and its first column of C, the 4 rows of A it
+// loads (and broadcasts to the other lanes) and its 4 columns. Tiles run along n first.
+struct Tile {
+    row0: u32,
+    c0: u32,
+    rows: vec4<u32>,
+    cols: vec4<u32>,
+}
+
+fn tile(wg: u32, lane: u32) -> Tile {
+    let col_tiles = p.n / 32u;
+    let row0 = (wg / col_tiles) * 32u;
+    let c0 = (wg % col_tiles) * 32u + lane * 4u;
+    let q = vec4<u32>(0u, 1u, 2u, 3u);
+    return Tile(row0, c0, vec4<u32>(row0 + lane * 4u) + q, vec4<u32>(c0) + q);
+}
+
 @compute @workgroup_size(8)
 fn mm_storage(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
-    let col_tiles = p.n / 32u;
-    let row0 = (wg.x / col_tiles) * 32u;
-    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
-    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let t = tile(wg.x, lane);
     let lda4 = p.k / 4u;
     let ldb4 = p.n / 4u;
     var acc: array<vec4<f32>, 32>;
     for (var s = 0u; s < p.k / 4u; s++) {
-        let sa = r * lda4 + vec4<u32>(s);
+        let sa = t.rows * lda4 + vec4<u32>(s);
         let a = mat4x4<f32>(a4[sa.x], a4[sa.y], a4[sa.z], a4[sa.w]);
-        let sb = (vec4<u32>(s * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * ldb4 + vec4<u32>(c0 / 4u);
+        let sb = (vec4<u32>(s * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * ldb4 + vec4<u32>(t.c0 / 4u);
         let b = mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]);
         accumulate(&acc, a, b);
     }
-    store(row0, c0, &acc);
+    store(t.row0, t.c0, &acc);
 }
 
 @compute @workgroup_size(8)
 fn mm_texture(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
-    let col_tiles = p.n / 32u;
-    let row0 = (wg.x / col_tiles) * 32u;
-    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
-    let r = i32(row0 + lane * 4u);
-    let cx = i32(c0 / 4u);
+    let t = tile(wg.x, lane);
+    let r = i32(t.rows.x);
+    let cx = i32(t.c0 / 4u);
     var acc: array<vec4<f32>, 32>;
     for (var s = 0u; s < p.k / 4u; s++) {
         let x = i32(s);
@@ -109,69 +121,59 @@ fn mm_texture(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation
         );
         accumulate(&acc, a, b);
     }
-    store(row0, c0, &acc);
+    store(t.row0, t.c0, &acc);
 }
 
 @compute @workgroup_size(8)
 fn mm_noload(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
-    let col_tiles = p.n / 32u;
-    let row0 = (wg.x / col_tiles) * 32u;
-    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
-    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let t = tile(wg.x, lane);
     let lda4 = p.k / 4u;
     let ldb4 = p.n / 4u;
     var acc: array<vec4<f32>, 32>;
-    let sa = r * lda4;
+    let sa = t.rows * lda4;
     var a = mat4x4<f32>(a4[sa.x], a4[sa.y], a4[sa.z], a4[sa.w]);
-    let sb = vec4<u32>(0u, 1u, 2u, 3u) * ldb4 + vec4<u32>(c0 / 4u);
+    let sb = vec4<u32>(0u, 1u, 2u, 3u) * ldb4 + vec4<u32>(t.c0 / 4u);
     var b = mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]);
     for (var s = 0u; s < p.k / 4u; s++) {
         accumulate(&acc, a, b);
         a = mat4x4<f32>(a[1].yzwx, a[2].yzwx, a[3].yzwx, a[0].yzwx);
         b = mat4x4<f32>(b[1].wxyz, b[2].wxyz, b[3].wxyz, b[0].wxyz);
     }
-    store(row0, c0, &acc);
+    store(t.row0, t.c0, &acc);
 }
 
 // B^T stored [n, k] (viewed as b4: vec4 along k), A [m, k].
 @compute @workgroup_size(8)
 fn mm_storage_bt(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
-    let col_tiles = p.n / 32u;
-    let row0 = (wg.x / col_tiles) * 32u;
-    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
-    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
-    let cols = vec4<u32>(c0) + vec4<u32>(0u, 1u, 2u, 3u);
+    let t = tile(wg.x, lane);
     let ld4 = p.k / 4u;
     var acc: array<vec4<f32>, 32>;
     for (var s = 0u; s < p.k / 4u; s++) {
-        let sa = r * ld4 + vec4<u32>(s);
+        let sa = t.rows * ld4 + vec4<u32>(s);
         let a = mat4x4<f32>(a4[sa.x], a4[sa.y], a4[sa.z], a4[sa.w]);
-        let sb = cols * ld4 + vec4<u32>(s);
+        let sb = t.cols * ld4 + vec4<u32>(s);
         let b = transpose(mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]));
         accumulate(&acc, a, b);
     }
-    store(row0, c0, &acc);
+    store(t.row0, t.c0, &acc);
 }
 
 // mm_storage with the k index wrapped into the first 16: each lane rereads 64 bytes of each row.
 @compute @workgroup_size(8)
 fn mm_l1(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
-    let col_tiles = p.n / 32u;
-    let row0 = (wg.x / col_tiles) * 32u;
-    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
-    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let t = tile(wg.x, lane);
     let lda4 = p.k / 4u;
     let ldb4 = p.n / 4u;
     var acc: array<vec4<f32>, 32>;
     for (var s = 0u; s < p.k / 4u; s++) {
         let w = s & 3u;
-        let sa = r * lda4 + vec4<u32>(w);
+        let sa = t.rows * lda4 + vec4<u32>(w);
         let a = mat4x4<f32>(a4[sa.x], a4[sa.y], a4[sa.z], a4[sa.w]);
-        let sb = (vec4<u32>(w * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * ldb4 + vec4<u32>(c0 / 4u);
+        let sb = (vec4<u32>(w * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * ldb4 + vec4<u32>(t.c0 / 4u);
         let b = mat4x4<f32>(b4[sb.x], b4[sb.y], b4[sb.z], b4[sb.w]);
         accumulate(&acc, a, b);
     }
-    store(row0, c0, &acc);
+    store(t.row0, t.c0, &acc);
 }
 
 // Uniform buffers of lavapipe's largest size, 64 KiB: the first 16,384 floats of A and of B,
@@ -183,18 +185,15 @@ fn mm_l1(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) 
 // a branch per lane (rows and columns wrapped at 1024; not a product).
 @compute @workgroup_size(8)
 fn mm_uniform(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
-    let col_tiles = p.n / 32u;
-    let row0 = (wg.x / col_tiles) * 32u;
-    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
-    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let t = tile(wg.x, lane);
     var acc: array<vec4<f32>, 32>;
     for (var s = 0u; s < p.k / 4u; s++) {
         let w = s & 3u;
-        let sa = (r & vec4<u32>(1023u)) * 4u + vec4<u32>(w);
+        let sa = (t.rows & vec4<u32>(1023u)) * 4u + vec4<u32>(w);
         let a = mat4x4<f32>(au[sa.x], au[sa.y], au[sa.z], au[sa.w]);
-        let sb = (vec4<u32>(w * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * 256u + vec4<u32>((c0 / 4u) & 255u);
+        let sb = (vec4<u32>(w * 4u) + vec4<u32>(0u, 1u, 2u, 3u)) * 256u + vec4<u32>((t.c0 / 4u) & 255u);
         let b = mat4x4<f32>(bu[sb.x], bu[sb.y], bu[sb.z], bu[sb.w]);
         accumulate(&acc, a, b);
     }
-    store(row0, c0, &acc);
+    store(t.row0, t.c0, &acc);
 }

@@ -22,20 +22,16 @@ fn hi4(x: vec4<u64>) -> vec4<f32> {
 
 @compute @workgroup_size(8)
 fn mm_u64_bt(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
-    let col_tiles = p.n / 32u;
-    let row0 = (wg.x / col_tiles) * 32u;
-    let c0 = (wg.x % col_tiles) * 32u + lane * 4u;
-    let r = vec4<u32>(row0 + lane * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
-    let cols = vec4<u32>(c0) + vec4<u32>(0u, 1u, 2u, 3u);
+    let t = tile(wg.x, lane);
     let ld8 = p.k / 8u;
     var acc: array<vec4<f32>, 32>;
     for (var s = 0u; s < p.k / 8u; s++) {
-        let sa = r * ld8 + vec4<u32>(s);
+        let sa = t.rows * ld8 + vec4<u32>(s);
         let x0 = a8[sa.x];
         let x1 = a8[sa.y];
         let x2 = a8[sa.z];
         let x3 = a8[sa.w];
-        let sb = cols * ld8 + vec4<u32>(s);
+        let sb = t.cols * ld8 + vec4<u32>(s);
         let y0 = b8[sb.x];
         let y1 = b8[sb.y];
         let y2 = b8[sb.z];
@@ -45,5 +41,5 @@ fn mm_u64_bt(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_
         accumulate(&acc, mat4x4<f32>(hi4(x0), hi4(x1), hi4(x2), hi4(x3)),
             transpose(mat4x4<f32>(hi4(y0), hi4(y1), hi4(y2), hi4(y3))));
     }
-    store(row0, c0, &acc);
+    store(t.row0, t.c0, &acc);
 }
