@@ -89,19 +89,17 @@ fn feature_shaders_need_their_feature() {
     }
 }
 
-/// The shaders of examples/matmul_loads.rs, which live beside it rather than in shaders/: the
-/// main file alone (an adapter without 64-bit integers) and with its int64 part appended.
+include!("../examples/matmul_loads/source.rs");
+
+/// The shader of examples/matmul_loads/, which lives beside it rather than in shaders/: without
+/// its int64 part (an adapter without 64-bit integers) and with it.
 #[test]
 fn the_load_probe_example_shaders_validate() {
-    let main = include_str!("../examples/matmul_loads.wgsl");
-    let int64 = format!(
-        "{main}\n{}",
-        include_str!("../examples/matmul_loads_int64.wgsl")
-    );
-    for (source, caps) in [
-        (main.to_string(), Capabilities::SUBGROUP),
-        (int64, Capabilities::SUBGROUP | Capabilities::SHADER_INT64),
+    for (int64, caps) in [
+        (false, Capabilities::SUBGROUP),
+        (true, Capabilities::SUBGROUP | Capabilities::SHADER_INT64),
     ] {
+        let source = matmul_loads_source(int64);
         let module = naga::front::wgsl::parse_str(&source)
             .unwrap_or_else(|e| panic!("matmul_loads: {}", e.emit_to_string(&source)));
         Validator::new(ValidationFlags::all(), caps)

@@ -1,4 +1,4 @@
-// mm_u64_bt of examples/matmul_loads.wgsl, appended to it only where the adapter has 64-bit
+// mm_u64_bt of matmul_loads.wgsl, appended to it only where the adapter has 64-bit
 // integers (wgpu's SHADER_INT64): B stored [n, k], both operands read as vec4<u64>, 8 floats a
 // lane-load, each step of 8 along k two steps of the shared tile. The low half of a u64 is the
 // earlier float (little-endian); as A and B are unpacked alike along k, a swapped order would

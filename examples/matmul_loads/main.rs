@@ -1,6 +1,6 @@
 //! What the operand loads of the subgroup matrix product cost on the chosen adapter: the
 //! production kernel beside variants of its 32 x 32 tile that differ only in how A and B reach
-//! the registers (examples/matmul_loads.wgsl says what each does), in GFLOP/s, alternated in
+//! the registers (matmul_loads.wgsl beside this file says what each does), in GFLOP/s, alternated in
 //! rounds so that a slow moment of a shared machine hits every variant alike.
 //!
 //! Run: `cargo run --release --example matmul_loads [M K N]` (default 1024 1024 1024; M and N
@@ -21,8 +21,7 @@ use anyhow::{bail, Context};
 use wgpu::util::DeviceExt;
 use wgpu::BufferUsages as U;
 
-const SHADER: &str = include_str!("matmul_loads.wgsl");
-const SHADER_INT64: &str = include_str!("matmul_loads_int64.wgsl");
+include!("source.rs");
 
 /// How a variant's B is stored.
 #[derive(Clone, Copy, PartialEq)]
@@ -91,11 +90,7 @@ impl Probe {
                 memory_hints: wgpu::MemoryHints::Performance,
                 trace: wgpu::Trace::Off,
             }))?;
-        let source = if int64 {
-            format!("{SHADER}\n{SHADER_INT64}")
-        } else {
-            SHADER.to_string()
-        };
+        let source = matmul_loads_source(int64);
         let desc = || wgpu::ShaderModuleDescriptor {
             label: Some("matmul_loads"),
             source: wgpu::ShaderSource::Wgsl(source.as_str().into()),
@@ -236,24 +231,24 @@ fn main() -> anyhow::Result<()> {
     let gb_rows = gpu.upload(&b, &[k, n])?;
     let gb_t = gpu.upload(&b, &[n, k])?;
     let gc = gpu.empty(&[m, n], DType::F32)?;
-    let production = |b: &Tensor, tb: Trans| -> anyhow::Result<(f64, Vec<f32>)> {
+    // One submission of the production product of A and `b` into gc.
+    let production = |b: &Tensor, tb: Trans| -> anyhow::Result<Duration> {
         let spec = MatmulSpec {
             tb,
             variant: Some(Variant::Subgroup),
             ..MatmulSpec::default()
         };
-        let seconds = best_of(|| {
-            let t = Instant::now();
-            let mut r = gpu.recorder("matmul_loads");
-            matmul::matmul(&mut r, &ga, b, &gc, spec)?;
-            r.submit()?;
-            gpu.wait()?;
-            Ok(t.elapsed())
-        })?;
-        Ok((seconds, gpu.read::<f32>(&gc)?))
+        let t = Instant::now();
+        let mut r = gpu.recorder("matmul_loads");
+        matmul::matmul(&mut r, &ga, b, &gc, spec)?;
+        r.submit()?;
+        gpu.wait()?;
+        Ok(t.elapsed())
     };
-    let (_, reference_rows) = production(&gb_rows, Trans::No)?;
-    let (_, reference_t) = production(&gb_t, Trans::Yes)?;
+    production(&gb_rows, Trans::No)?;
+    let reference_rows = gpu.read::<f32>(&gc)?;
+    production(&gb_t, Trans::Yes)?;
+    let reference_t = gpu.read::<f32>(&gc)?;
     let mut pick = Rng::new(2);
     for _ in 0..64 {
         let (i, j) = (pick.below(m), pick.below(n));
@@ -370,7 +365,7 @@ fn main() -> anyhow::Result<()> {
     println!("{m} x {k} x {n}, best of 5 submissions each, three rounds");
     for round in 1..=3 {
         println!("round {round}");
-        let (seconds, _) = production(&gb_rows, Trans::No)?;
+        let seconds = best_of(|| production(&gb_rows, Trans::No))?;
         println!(
             "  {:<20} {:>6.1} GFLOP/s",
             "production",

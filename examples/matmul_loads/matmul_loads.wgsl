@@ -1,4 +1,4 @@
-// The operand loads of the subgroup matrix product on llvmpipe, isolated (examples/matmul_loads.rs;
+// The operand loads of the subgroup matrix product on llvmpipe, isolated (main.rs beside it;
 // BENCHMARKS.md, "Matrix products"). Every entry point is the 32 x 32 subgroup tile of
 // shaders/matmul_subgroup.wgsl (32 rows x 4 columns a lane, rows of A shared by subgroupBroadcast,
 // k in steps of 4) on dense operands, m and n multiples of 32, k of 8, subgroups of 8, and
@@ -24,40 +24,8 @@ struct P { m: u32, k: u32, n: u32, pad: u32 }
 @group(0) @binding(4) var ta: texture_2d<f32>;
 @group(0) @binding(5) var tb: texture_2d<f32>;
 
-fn accumulate(acc: ptr<function, array<vec4<f32>, 32>>, a: mat4x4<f32>, b: mat4x4<f32>) {
-    (*acc)[0] += b * subgroupBroadcast(a[0], 0u);
-    (*acc)[1] += b * subgroupBroadcast(a[1], 0u);
-    (*acc)[2] += b * subgroupBroadcast(a[2], 0u);
-    (*acc)[3] += b * subgroupBroadcast(a[3], 0u);
-    (*acc)[4] += b * subgroupBroadcast(a[0], 1u);
-    (*acc)[5] += b * subgroupBroadcast(a[1], 1u);
-    (*acc)[6] += b * subgroupBroadcast(a[2], 1u);
-    (*acc)[7] += b * subgroupBroadcast(a[3], 1u);
-    (*acc)[8] += b * subgroupBroadcast(a[0], 2u);
-    (*acc)[9] += b * subgroupBroadcast(a[1], 2u);
-    (*acc)[10] += b * subgroupBroadcast(a[2], 2u);
-    (*acc)[11] += b * subgroupBroadcast(a[3], 2u);
-    (*acc)[12] += b * subgroupBroadcast(a[0], 3u);
-    (*acc)[13] += b * subgroupBroadcast(a[1], 3u);
-    (*acc)[14] += b * subgroupBroadcast(a[2], 3u);
-    (*acc)[15] += b * subgroupBroadcast(a[3], 3u);
-    (*acc)[16] += b * subgroupBroadcast(a[0], 4u);
-    (*acc)[17] += b * subgroupBroadcast(a[1], 4u);
-    (*acc)[18] += b * subgroupBroadcast(a[2], 4u);
-    (*acc)[19] += b * subgroupBroadcast(a[3], 4u);
-    (*acc)[20] += b * subgroupBroadcast(a[0], 5u);
-    (*acc)[21] += b * subgroupBroadcast(a[1], 5u);
-    (*acc)[22] += b * subgroupBroadcast(a[2], 5u);
-    (*acc)[23] += b * subgroupBroadcast(a[3], 5u);
-    (*acc)[24] += b * subgroupBroadcast(a[0], 6u);
-    (*acc)[25] += b * subgroupBroadcast(a[1], 6u);
-    (*acc)[26] += b * subgroupBroadcast(a[2], 6u);
-    (*acc)[27] += b * subgroupBroadcast(a[3], 6u);
-    (*acc)[28] += b * subgroupBroadcast(a[0], 7u);
-    (*acc)[29] += b * subgroupBroadcast(a[1], 7u);
-    (*acc)[30] += b * subgroupBroadcast(a[2], 7u);
-    (*acc)[31] += b * subgroupBroadcast(a[3], 7u);
-}
+// accumulate() is not here: source.rs beside this file puts the production kernel's own, from
+// shaders/matmul_subgroup.wgsl, in front of this file, so the tiles do exactly its arithmetic.
 
 fn store(row0: u32, c0: u32, acc: ptr<function, array<vec4<f32>, 32>>) {
     for (var i = 0u; i < 32u; i++) {
