@@ -42,6 +42,8 @@ pub struct DemoConfig {
     pub keyframes_per_scan: usize,
     /// Stage-1 epochs.
     pub stage1_epochs: u64,
+    /// Stage-1 weight of the deformation regularisers ([`Stage1Config::deform_fitting_power`]).
+    pub deform_fitting_power: f64,
     /// Stage-2 epochs (each head variant).
     pub stage2_epochs: usize,
     /// Stage-2 tuples per epoch at most.
@@ -92,6 +94,13 @@ impl DemoConfig {
             // 5-epoch one, with the same stage 2 (BENCHMARKS.md, "A longer stage 1"); 15 epochs
             // gained a little more for 70 s more.
             stage1_epochs: 10,
+            // The reference's 1. On the demo's 600-point clouds the regularisers are 7-8 times
+            // the cross-entropy, but a tenth of their weight did not give clearly better heads:
+            // over four seeds the attention head's R@1 on the demo's split moved by +6.1, -7.9,
+            // -4.8 and +6.7 points, and over those splits and 60 unseen rooms it found 389
+            // queries of 1,444 against 353 (BENCHMARKS.md, "The deformation regularisers at the
+            // demo's budget").
+            deform_fitting_power: crate::model::kpfcnn::DEFORM_FITTING_POWER,
             stage2_epochs: 3,
             // Alone, a tuple of the attention head costs 10 head passes (1.2-2.2 s on
             // llvmpipe); in shared batches of 6 about 4 (0.5-0.6 s).
@@ -209,6 +218,12 @@ pub fn check(cfg: &DemoConfig) -> Result<()> {
     for (attention, dir) in HEADS {
         stage2_options(cfg, &cfg.out, &cfg.out, attention, dir).check()?;
     }
+    if !(cfg.deform_fitting_power.is_finite() && cfg.deform_fitting_power >= 0.0) {
+        return Err(Error::Invalid(format!(
+            "--deform-fitting-power must be finite and >= 0, got {}",
+            cfg.deform_fitting_power
+        )));
+    }
     let (val_rooms, test_rooms) = cfg.split_rooms();
     // Stage 2's tuples draw n* from a third room (SPEC.md 5).
     if cfg.rooms < val_rooms + test_rooms + 3 {
@@ -292,6 +307,7 @@ pub fn run(gpu: &Gpu, cfg: &DemoConfig) -> Result<DemoReport> {
     // (BENCHMARKS.md, "Recall at the demo's budget"): 270 steps learn no turn-invariant
     // features, only blurred ones.
     s1.augment = Augmentation::NONE;
+    s1.deform_fitting_power = cfg.deform_fitting_power;
     s1.progress = cfg.progress;
     stage1::run(gpu, &s1)?;
     let stage1_model = cfg.out.join("stage1").join("model.safetensors");

@@ -214,7 +214,8 @@ fn bad_flags_are_named_not_the_files_beside_them() {
         out,
     ];
     let s2_unaugmented = [&s2[..], &["--no-augment"]].concat();
-    let cases: [(&[&str], &str); 11] = [
+    let s2_deform = [&s2[..], &["--deform-fitting-power", "0.5"]].concat();
+    let cases: [(&[&str], &str); 12] = [
         (
             &[
                 "eval",
@@ -232,6 +233,7 @@ fn bad_flags_are_named_not_the_files_beside_them() {
             "--no-attention, --hard-negatives applies to stage 2 only",
         ),
         (&s2_unaugmented, "--no-augment applies to stage 1 only"),
+        (&s2_deform, "--deform-fitting-power applies to stage 1 only"),
         (
             &[
                 "features",

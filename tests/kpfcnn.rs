@@ -703,10 +703,11 @@ fn forward_is_finite_and_deterministic(s: &Setup) {
     }
 }
 
-/// The loss whose exact gradient the backward pass computes: cross-entropy + sum of
-/// (2 fit + rep / 2). The training loss adds the whole repulsion term, but its gradient (the
-/// reference's) detaches the partner points, which for this symmetric pair sum is exactly half
-/// the full derivative. Also records the backward pass when `backward`.
+/// The loss whose exact gradient the backward pass computes: cross-entropy + the model's deform
+/// fitting power times the sum of (2 fit + rep / 2). The training loss adds the whole
+/// repulsion term, but its gradient (the reference's) detaches the partner points, which for
+/// this symmetric pair sum is exactly half the full derivative. Also records the backward pass
+/// when `backward`.
 fn gradient_loss(s: &Setup, backward: bool) -> f64 {
     let mut r = s.gpu.recorder("loss");
     if backward {
@@ -723,12 +724,77 @@ fn gradient_loss(s: &Setup, backward: bool) -> f64 {
     }
     r.submit().unwrap();
     let mut loss = s.gpu.read::<f32>(&ce).unwrap()[0] as f64;
+    let power = s.model.deform_fitting_power();
     for (fit, rep) in fwd.regularisers() {
         let f = s.gpu.read::<f32>(&fit).unwrap()[0] as f64;
         let p = s.gpu.read::<f32>(&rep).unwrap()[0] as f64;
-        loss += 2.0 * f + 0.5 * p;
+        loss += power * (2.0 * f + 0.5 * p);
     }
     loss
+}
+
+/// The gradient of `name` from the last backward pass, at its largest entry: `(index, value)`.
+fn largest_entry(s: &Setup, name: &str) -> (usize, f32) {
+    let g = s
+        .gpu
+        .read::<f32>(s.model.params().grad(name).unwrap())
+        .unwrap();
+    let (i, &v) = g
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+        .unwrap();
+    (i, v)
+}
+
+/// Central difference (eps 1e-3) of [`gradient_loss`] at entry `i` of `name` against the
+/// backward pass's `analytic` value, with the tolerance of
+/// [`whole_network_gradient_matches_finite_differences`].
+fn check_entry(s: &Setup, name: &str, i: usize, analytic: f32) {
+    let eps = 1e-3f32;
+    let t = s.model.params().get(name).unwrap();
+    let orig = s.gpu.read::<f32>(t).unwrap();
+    let at = |delta: f32| {
+        let mut v = orig.clone();
+        v[i] += delta;
+        s.gpu.write(t, &v).unwrap();
+        gradient_loss(s, false)
+    };
+    let fd = (at(eps) - at(-eps)) / (2.0 * eps as f64);
+    s.gpu.write(t, &orig).unwrap();
+    let a = analytic as f64;
+    let tol = (0.06 * (fd.abs() + a.abs())).max(5e-3);
+    assert!(
+        (fd - a).abs() <= tol,
+        "{name}[{i}]: finite difference {fd}, backward {a} (tol {tol})"
+    );
+    assert!(a.abs() > 1e-4, "{name}: gradient {a} too small to test");
+}
+
+/// Central difference (eps 3e-3) of [`gradient_loss`] along the unit direction of `name`'s
+/// whole gradient from the last backward pass, against its norm (within 3%).
+fn check_direction(s: &Setup, name: &str) {
+    let eps = 3e-3f64;
+    let p = s.model.params();
+    let t = p.get(name).unwrap();
+    let g = s.gpu.read::<f32>(p.grad(name).unwrap()).unwrap();
+    let norm = g.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>().sqrt();
+    let orig = s.gpu.read::<f32>(t).unwrap();
+    let at = |delta: f64| {
+        let v: Vec<f32> = orig
+            .iter()
+            .zip(&g)
+            .map(|(o, gi)| o + (delta * f64::from(*gi) / norm) as f32)
+            .collect();
+        s.gpu.write(t, &v).unwrap();
+        gradient_loss(s, false)
+    };
+    let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+    s.gpu.write(t, &orig).unwrap();
+    assert!(
+        (fd - norm).abs() <= 0.03 * norm,
+        "{name}: derivative along the gradient {fd}, |gradient| {norm}"
+    );
 }
 
 /// Central differences (f32, eps 1e-3) of the whole loss ([`gradient_loss`]) at the
@@ -754,38 +820,15 @@ fn whole_network_gradient_matches_finite_differences() {
         "encoder_blocks.1.unary1.mlp.weight",
         "encoder_blocks.0.KPConv.weights",
     ];
-    let p = s.model.params();
     let picked: Vec<(&str, usize, f32)> = names
         .iter()
         .map(|&n| {
-            let g = s.gpu.read::<f32>(p.grad(n).unwrap()).unwrap();
-            let (i, &v) = g
-                .iter()
-                .enumerate()
-                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
-                .unwrap();
+            let (i, v) = largest_entry(&s, n);
             (n, i, v)
         })
         .collect();
-    let eps = 1e-3f32;
     for (name, i, analytic) in picked {
-        let t = p.get(name).unwrap();
-        let orig = s.gpu.read::<f32>(t).unwrap();
-        let at = |delta: f32| {
-            let mut v = orig.clone();
-            v[i] += delta;
-            s.gpu.write(t, &v).unwrap();
-            gradient_loss(&s, false)
-        };
-        let fd = (at(eps) - at(-eps)) / (2.0 * eps as f64);
-        s.gpu.write(t, &orig).unwrap();
-        let a = analytic as f64;
-        let tol = (0.06 * (fd.abs() + a.abs())).max(5e-3);
-        assert!(
-            (fd - a).abs() <= tol,
-            "{name}[{i}]: finite difference {fd}, backward {a} (tol {tol})"
-        );
-        assert!(a.abs() > 1e-4, "{name}: gradient {a} too small to test");
+        check_entry(&s, name, i, analytic);
     }
     // Along each tensor's whole gradient g (the unit direction g / |g|) the derivative is |g|:
     // a sum over every entry, far above the f32 loss's noise, so a term missing from a few
@@ -799,28 +842,51 @@ fn whole_network_gradient_matches_finite_differences() {
         "encoder_blocks.1.unary1.mlp.weight",
         "encoder_blocks.0.KPConv.weights",
     ];
-    let eps = 3e-3f64;
     for name in names.into_iter().filter(|n| !bent.contains(n)) {
-        let t = p.get(name).unwrap();
-        let g = s.gpu.read::<f32>(p.grad(name).unwrap()).unwrap();
-        let norm = g.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>().sqrt();
-        let orig = s.gpu.read::<f32>(t).unwrap();
-        let at = |delta: f64| {
-            let v: Vec<f32> = orig
-                .iter()
-                .zip(&g)
-                .map(|(o, gi)| o + (delta * f64::from(*gi) / norm) as f32)
-                .collect();
-            s.gpu.write(t, &v).unwrap();
-            gradient_loss(&s, false)
-        };
-        let fd = (at(eps) - at(-eps)) / (2.0 * eps);
-        s.gpu.write(t, &orig).unwrap();
-        assert!(
-            (fd - norm).abs() <= 0.03 * norm,
-            "{name}: derivative along the gradient {fd}, |gradient| {norm}"
-        );
+        check_direction(&s, name);
     }
+}
+
+/// The deform fitting power weighs the regularisers' gradient as it weighs their loss: at 0
+/// (the cross-entropy alone) and 0.25 the gradients of the deformable chain (block 8's offset
+/// bias along its gradient, block 6's offset convolution and block 9's KPConv at their
+/// largest entries) match central differences of that loss, and block 8's offset-bias
+/// gradient differs from the one at the reference's 1 by more than the check's tolerance.
+#[test]
+fn deform_fitting_power_weighs_the_regularisers_gradient() {
+    let mut s = setup(4);
+    let bias = "encoder_blocks.8.KPConv.offset_bias";
+    gradient_loss(&s, true);
+    let g1 = s
+        .gpu
+        .read::<f32>(s.model.params().grad(bias).unwrap())
+        .unwrap();
+    for power in [0.0, 0.25] {
+        s.model.set_deform_fitting_power(power).unwrap();
+        gradient_loss(&s, true);
+        let g = s
+            .gpu
+            .read::<f32>(s.model.params().grad(bias).unwrap())
+            .unwrap();
+        let norm = |v: &[f32]| v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+        let diff: Vec<f32> = g.iter().zip(&g1).map(|(a, b)| a - b).collect();
+        assert!(
+            norm(&diff) > 0.1 * norm(&g1),
+            "power {power}: the offset-bias gradient {} is within 10% of power 1's {}",
+            norm(&g),
+            norm(&g1)
+        );
+        check_direction(&s, bias);
+        for name in [
+            "encoder_blocks.6.KPConv.offset_conv.weights",
+            "encoder_blocks.9.KPConv.weights",
+        ] {
+            let (i, v) = largest_entry(&s, name);
+            check_entry(&s, name, i, v);
+        }
+    }
+    assert!(s.model.set_deform_fitting_power(-1.0).is_err());
+    assert!(s.model.set_deform_fitting_power(f64::NAN).is_err());
 }
 
 /// The strided shortcut's max-pool sees each cloud's matrix at the reference's width

@@ -218,8 +218,11 @@ fn the_learning_rate_option_sets_the_schedule() {
     assert!(trained(BASE_LR, "paper") != trained(0.03, "faster"));
 }
 
+/// Class weights follow the label frequencies and change training; so does the deform fitting
+/// power; a checkpoint resumes under neither another weighting nor another power, and bad values
+/// are refused by their flag's name.
 #[test]
-fn class_weights_follow_the_label_frequencies() {
+fn class_weights_and_the_regularisers_weight_change_training() {
     use aegis::train::stage1::{balanced_class_weights, class_counts};
     // Shares 0.9 and 0.1: raw weights 0.9^-0.5 and 0.1^-0.5, scaled to a mean of 1 per point.
     let w = balanced_class_weights(&[900, 100, 0], 0.5);
@@ -255,13 +258,17 @@ fn class_weights_follow_the_label_frequencies() {
     assert!(rare > 0 && common > 0, "{counts:?} -> {w:?}");
 
     let gpu = gpu();
-    let trained = |power: f64, out: &str| {
+    let trained = |power: f64, deform: f64, out: &str| {
         let mut c = quick_config(&root, &dir.0, out);
         c.class_weight_power = power;
+        c.deform_fitting_power = deform;
         run(&gpu, &c).unwrap();
         tensors(&dir.0.join(out).join("model.safetensors"))
     };
-    assert!(trained(0.0, "plain") != trained(0.5, "weighted"));
+    let plain = trained(0.0, 1.0, "plain");
+    assert!(plain != trained(0.5, 1.0, "weighted"));
+    // The regularisers' weight changes what the step does too.
+    assert!(plain != trained(0.0, 0.1, "light-regularisers"));
     // A checkpoint of one weighting does not resume under another.
     let mut other = quick_config(&root, &dir.0, "weighted");
     other.epochs = 2;
@@ -272,6 +279,14 @@ fn class_weights_follow_the_label_frequencies() {
     other.class_weight_power = f64::NAN;
     let err = run(&gpu, &other).unwrap_err().to_string();
     assert!(err.contains("--class-weights"), "{err}");
+    // Nor under another weight of the deformation regularisers.
+    other.class_weight_power = 0.5;
+    other.deform_fitting_power = 0.1;
+    let err = run(&gpu, &other).unwrap_err().to_string();
+    assert!(err.contains("deform_fitting_power 1 (asked: 0.1)"), "{err}");
+    other.deform_fitting_power = -1.0;
+    let err = run(&gpu, &other).unwrap_err().to_string();
+    assert!(err.contains("--deform-fitting-power"), "{err}");
 }
 
 /// Two epochs straight, one epoch then `--resume` to two, and a run killed after 3 steps (a

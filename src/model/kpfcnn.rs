@@ -93,7 +93,8 @@ pub struct Forward {
 
 impl Forward {
     /// The regulariser losses of the deformable blocks (training mode), `(fit, rep)` `[1]`
-    /// each; the training loss adds `2 fit + rep` of each (KEYS.md 5.5).
+    /// each; the training loss adds `deform_fitting_power * (2 fit + rep)` of each (KEYS.md
+    /// 5.5; [`Kpfcnn::set_deform_fitting_power`]).
     pub fn regularisers(&self) -> Vec<(Tensor, Tensor)> {
         self.blocks
             .iter()
@@ -102,8 +103,13 @@ impl Forward {
     }
 }
 
-/// The weight of the fitting loss in the training loss (`deform_fitting_power * 2`).
+/// The weight of the fitting loss in the regularisers `2 fit + rep` (the training loss weighs
+/// their sum by the deform fitting power).
 pub const FIT_LOSS_WEIGHT: f64 = FIT_WEIGHT;
+
+/// KPConv's `deform_fitting_power`, the weight of the deformation regularisers in the training
+/// loss: 1 in the reference and by default ([`Kpfcnn::set_deform_fitting_power`]).
+pub const DEFORM_FITTING_POWER: f64 = 1.0;
 
 /// Input features `[N, in_features]` of stacked level-0 clouds: `[1, r, g, b]` (colours in
 /// `[0, 1]`; `[1, 0, 0, 0]` for a cloud without colours) or `[1]` for a one-channel model.
@@ -175,6 +181,7 @@ pub struct Kpfcnn {
     decoder: Vec<DecoderUnary>,
     params: DeviceParams,
     has_decoder: bool,
+    deform_fitting_power: f32,
 }
 
 /// Index of the encoder block whose output is the skip connection of level `l`: the last
@@ -209,7 +216,27 @@ impl Kpfcnn {
             decoder: cfg.decoder_unaries(),
             params: DeviceParams::upload(gpu, weights, keys)?,
             has_decoder,
+            deform_fitting_power: DEFORM_FITTING_POWER as f32,
         })
+    }
+
+    /// Weigh the deformation regularisers of training forwards by `power` (KPConv's
+    /// `deform_fitting_power`; [`DEFORM_FITTING_POWER`] until set): the loss whose gradient
+    /// the backward pass computes is the cross-entropy plus `power * (2 fit + rep)` of each
+    /// deformable block. 0 leaves the offsets to the cross-entropy alone.
+    pub fn set_deform_fitting_power(&mut self, power: f64) -> Result<()> {
+        if !(power.is_finite() && power >= 0.0) {
+            return Err(Error::Invalid(format!(
+                "the deform fitting power must be finite and >= 0, got {power}"
+            )));
+        }
+        self.deform_fitting_power = power as f32;
+        Ok(())
+    }
+
+    /// The weight of the deformation regularisers ([`Kpfcnn::set_deform_fitting_power`]).
+    pub fn deform_fitting_power(&self) -> f64 {
+        f64::from(self.deform_fitting_power)
     }
 
     /// The configuration.
@@ -289,7 +316,15 @@ impl Kpfcnn {
         let mut tapes: Vec<BlockTape> = Vec::with_capacity(self.blocks.len());
         for b in &self.blocks {
             let x = tapes.last().map_or(features, |t| &t.out).clone();
-            tapes.push(block::forward(r, &self.params, b, levels, &x, mode)?);
+            tapes.push(block::forward(
+                r,
+                &self.params,
+                b,
+                levels,
+                &x,
+                mode,
+                self.deform_fitting_power,
+            )?);
         }
         Ok(tapes)
     }
@@ -559,6 +594,14 @@ impl Kpfcnn {
             .blocks
             .get(index)
             .ok_or_else(|| Error::Invalid(format!("no encoder block {index}")))?;
-        block::forward(r, &self.params, b, levels, x, mode)
+        block::forward(
+            r,
+            &self.params,
+            b,
+            levels,
+            x,
+            mode,
+            self.deform_fitting_power,
+        )
     }
 }

@@ -1,7 +1,8 @@
 //! Stage 1: semantic segmentation training of KP-FCNN on a ScanNetPR split (SPEC.md 3): SGD
 //! (lr 1e-2 decayed by 0.1^(1/150) per epoch, momentum 0.98, weight decay 1e-3, offsets at a
 //! tenth of the rate, gradient values clipped at 100) on cross-entropy plus the deformation
-//! regularisers; a validation pass per epoch; checkpoints that a resumed run continues from bit
+//! regularisers (weighed by KPConv's `deform_fitting_power`, 1 by default); a validation pass
+//! per epoch; checkpoints that a resumed run continues from bit
 //! for bit.
 //!
 //! Reproducibility: the order of epoch `e` and every batch's point-cap draw come from the
@@ -25,6 +26,7 @@ use std::time::Instant;
 use crate::data::augment::Augmentation;
 use crate::data::scannetpr::Split;
 use crate::gpu::Gpu;
+use crate::model::kpfcnn::DEFORM_FITTING_POWER;
 use crate::model::{init_weights, kpfcnn_keys, ModelConfig, Preset, Weights};
 use crate::pyramid::{Calibration, LEVELS};
 use crate::rng::Rng;
@@ -63,6 +65,12 @@ pub struct Stage1Config {
     pub class_weight_power: f64,
     /// What each training cloud is augmented by ([`Augmentation::NONE`]: nothing).
     pub augment: Augmentation,
+    /// Weight of the deformation regularisers in the loss (KPConv's `deform_fitting_power`;
+    /// [`DEFORM_FITTING_POWER`], the reference's 1, by default). Small clouds have few points
+    /// near the kernel points of the coarse levels, so there the regularisers are several
+    /// times the cross-entropy (BENCHMARKS.md, "The deformation regularisers at the demo's
+    /// budget").
+    pub deform_fitting_power: f64,
     /// Initial weights (KP-FCNN tensors; more are ignored); `None`: a fresh seeded init.
     pub init: Option<PathBuf>,
     /// Continue from `RUN/checkpoint.safetensors` when there is one.
@@ -100,6 +108,7 @@ impl Stage1Config {
             lr: trainer::BASE_LR,
             class_weight_power: 0.0,
             augment: Augmentation::KPCONV,
+            deform_fitting_power: DEFORM_FITTING_POWER,
             init: None,
             resume: false,
             limits: None,
@@ -122,7 +131,7 @@ pub struct EpochRecord {
     /// Mean training loss over the epoch's steps.
     pub loss: f64,
     /// Its cross-entropy part (the rest is the deformable blocks' fitting and repulsion
-    /// regularisers).
+    /// regularisers, times the deform fitting power).
     #[serde(default)]
     pub cross_entropy: f64,
     /// Training accuracy over the epoch (training mode, before each update).
@@ -260,6 +269,12 @@ fn check_resumable(path: &Path, ck: &Checkpoint, cfg: &Stage1Config, key: &RunKe
             "augment",
             format!("{:?}", cfg.augment),
             Some(format!("{:?}", Augmentation::NONE)),
+        ),
+        // Checkpoints from before the option weighed the regularisers by 1.
+        (
+            "deform_fitting_power",
+            cfg.deform_fitting_power.to_string(),
+            Some(DEFORM_FITTING_POWER.to_string()),
         ),
     ] {
         let got = ck.extra.get(key).cloned().or(absent);
@@ -537,6 +552,12 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
     if cfg.max_points == Some(0) {
         return Err(Error::Invalid("--max-points must be at least 1".into()));
     }
+    if !(cfg.deform_fitting_power.is_finite() && cfg.deform_fitting_power >= 0.0) {
+        return Err(Error::Invalid(format!(
+            "--deform-fitting-power must be finite and >= 0, got {}",
+            cfg.deform_fitting_power
+        )));
+    }
     if !(cfg.class_weight_power.is_finite() && cfg.class_weight_power >= 0.0) {
         return Err(Error::Invalid(format!(
             "--class-weights must be a finite power >= 0, got {}",
@@ -578,6 +599,7 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
     st.weights.meta.limits = Some(limits);
     st.weights.meta.max_points = max_points;
     let mut trainer = Trainer::new(gpu, &model_cfg, &st.weights, limits, max_points)?;
+    trainer.set_deform_fitting_power(cfg.deform_fitting_power)?;
     if cfg.class_weight_power != 0.0 {
         let counts = class_counts(&train, model_cfg.classes, CLASS_COUNT_CLOUDS)?;
         let w = balanced_class_weights(&counts, cfg.class_weight_power);
@@ -765,6 +787,10 @@ fn checkpoint(
         cfg.class_weight_power.to_string(),
     );
     extra.insert("augment".into(), format!("{:?}", cfg.augment));
+    extra.insert(
+        "deform_fitting_power".into(),
+        cfg.deform_fitting_power.to_string(),
+    );
     for (k, v) in key {
         extra.insert(k.to_string(), v.clone());
     }

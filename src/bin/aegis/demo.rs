@@ -42,6 +42,10 @@ pub struct Args {
     /// Stage-1 epochs (default 10).
     #[arg(long, value_name = "N")]
     stage1_epochs: Option<u64>,
+    /// Stage 1: weight of the deformation regularisers (`aegis train
+    /// --deform-fitting-power`; default 1, the reference's).
+    #[arg(long, value_name = "P")]
+    deform_fitting_power: Option<f64>,
     /// Stage-2 epochs of each head variant (default 3).
     #[arg(long, value_name = "N")]
     stage2_epochs: Option<usize>,
@@ -79,6 +83,9 @@ pub fn run_demo(args: &Args) -> anyhow::Result<()> {
     cfg.val_rooms = args.val_rooms;
     cfg.test_rooms = args.test_rooms;
     cfg.stage1_epochs = args.stage1_epochs.unwrap_or(cfg.stage1_epochs);
+    cfg.deform_fitting_power = args
+        .deform_fitting_power
+        .unwrap_or(cfg.deform_fitting_power);
     cfg.stage2_epochs = args.stage2_epochs.unwrap_or(cfg.stage2_epochs);
     cfg.stage2_tuples = args.tuples.unwrap_or(cfg.stage2_tuples);
     cfg.max_points = args.max_points.unwrap_or(cfg.max_points);

@@ -82,6 +82,12 @@ pub struct Args {
     /// the vertical axis, per-axis scales in [0.9, 1.1), a mirror of x, 1 mm of jitter).
     #[arg(long)]
     pub no_augment: bool,
+    /// Stage 1: weight of the deformable blocks' fitting and repulsion regularisers in the
+    /// loss (KPConv's deform_fitting_power; 1, the reference's, by default; 0: the offsets
+    /// follow the cross-entropy alone). On clouds of a few hundred points they are several
+    /// times the cross-entropy.
+    #[arg(long, value_name = "P", default_value_t = aegis::model::kpfcnn::DEFORM_FITTING_POWER)]
+    pub deform_fitting_power: f64,
     /// Stage 2: start NetVLAD from k-means centres of the untrained head's tokens (the NetVLAD
     /// paper's initialisation) instead of the reference's random centres.
     #[arg(long)]
@@ -174,6 +180,7 @@ fn stage1_entry(args: &Args) -> anyhow::Result<()> {
         progress: true,
         lr: args.lr.unwrap_or(aegis::train::stage1::trainer::BASE_LR),
         class_weight_power: args.class_weights,
+        deform_fitting_power: args.deform_fitting_power,
         augment: if args.no_augment {
             Augmentation::NONE
         } else {
@@ -255,6 +262,10 @@ fn other_stage_flags(args: &Args) -> anyhow::Result<()> {
             [
                 ("--class-weights", args.class_weights != 0.0),
                 ("--no-augment", args.no_augment),
+                (
+                    "--deform-fitting-power",
+                    args.deform_fitting_power != aegis::model::kpfcnn::DEFORM_FITTING_POWER,
+                ),
                 ("--val-clouds", args.val_clouds.is_some()),
                 ("--batch", args.batch != 4),
                 ("--no-colour", args.no_colour),

@@ -157,6 +157,7 @@ fn conv_forward(
     geo: &BlockGeometry<'_>,
     x: &Tensor,
     mode: Mode,
+    power: f32,
 ) -> Result<ConvOut> {
     let kp = format!("{}.KPConv", prefix(b));
     let train = mode == Mode::Train;
@@ -184,7 +185,7 @@ fn conv_forward(
         deform_kernel_points(r, &offsets, bias, kernel_points, nq, b.extent, &deformed)?;
         let mut dkernel = None;
         if train {
-            let (tape, losses) = regularisers(r, geo, b.extent, &deformed)?;
+            let (tape, losses) = regularisers(r, geo, b.extent, &deformed, power)?;
             dkernel = Some(tape);
             regs = Some(losses);
         }
@@ -212,12 +213,14 @@ fn conv_forward(
 }
 
 /// Record the deformation regularisers of one layer and their gradient w.r.t. the deformed
-/// kernel points (`2 dL_fit + dL_rep`, KEYS.md 5.5), returned as a fresh `[nq * K * 3]` tensor.
+/// kernel points (`power * (2 dL_fit + dL_rep)`, KEYS.md 5.5, `power` the deform fitting
+/// power), returned as a fresh `[nq * K * 3]` tensor; the losses themselves are unweighted.
 fn regularisers(
     r: &mut Recorder<'_>,
     geo: &BlockGeometry<'_>,
     sigma: f32,
     deformed: &Tensor,
+    power: f32,
 ) -> Result<(Tensor, (Tensor, Tensor))> {
     let gpu = r.gpu();
     let nq = geo.nq;
@@ -227,10 +230,10 @@ fn regularisers(
     let rep = gpu.empty(&[1], DType::F32)?;
     let min = min_d2(r, &geo_kp)?;
     fitting_loss(r, &min, nq, sigma, &fit)?;
-    fitting_loss_backward(r, &geo_kp, &min, FIT_WEIGHT as f32, &dkernel, true)?;
+    fitting_loss_backward(r, &geo_kp, &min, FIT_WEIGHT as f32 * power, &dkernel, true)?;
     let grad = RepulsionGrad {
         dkernel: &dkernel,
-        upstream: 1.0,
+        upstream: power,
         accumulate: true,
     };
     repulsion_loss(
@@ -245,7 +248,8 @@ fn regularisers(
     Ok((dkernel, (fit, rep)))
 }
 
-/// Record block `b`'s forward pass on `x` (`[ns, in_dim]`).
+/// Record block `b`'s forward pass on `x` (`[ns, in_dim]`); in training a deformable block's
+/// regulariser gradient is weighed by `power` (the deform fitting power).
 pub fn forward(
     r: &mut Recorder<'_>,
     p: &DeviceParams,
@@ -253,6 +257,7 @@ pub fn forward(
     levels: &Levels,
     x: &Tensor,
     mode: Mode,
+    power: f32,
 ) -> Result<BlockTape> {
     let geo = BlockGeometry::of(b, levels)?;
     if x.shape() != [geo.ns, b.in_dim] {
@@ -279,7 +284,7 @@ pub fn forward(
         None
     };
     let conv_x = unary1.as_ref().map_or_else(|| x.clone(), |u| u.y.clone());
-    let conv_out = conv_forward(r, p, b, &geo, &conv_x, mode)?;
+    let conv_out = conv_forward(r, p, b, &geo, &conv_x, mode, power)?;
     let conv = norm_forward(r, p, &conv_bn(b), conv_out.y, mode, true)?;
     let mut tape = BlockTape {
         x: x.clone(),

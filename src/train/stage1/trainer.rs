@@ -35,11 +35,11 @@ pub fn learning_rate(base: f64, epoch: u64) -> f64 {
 /// What one training step measured.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepStats {
-    /// Training loss: cross-entropy + sum over deformable blocks of (2 fit + rep).
+    /// Training loss: cross-entropy + the deform fitting power times the regularisers.
     pub loss: f64,
     /// The cross-entropy part.
     pub cross_entropy: f64,
-    /// The regulariser part.
+    /// The regularisers, unweighted: the sum over deformable blocks of (2 fit + rep).
     pub regularisers: f64,
     /// Correct predictions among the labelled points (training mode, before the update).
     pub correct: u64,
@@ -117,6 +117,11 @@ impl<'g> Trainer<'g> {
         })
     }
 
+    /// Weigh the deformation regularisers by `power` ([`Kpfcnn::set_deform_fitting_power`]).
+    pub fn set_deform_fitting_power(&mut self, power: f64) -> Result<()> {
+        self.model.set_deform_fitting_power(power)
+    }
+
     /// Weigh the cross-entropy per class (`[classes]`, each finite and `>= 0`; see
     /// [`crate::ops::loss::weighted_cross_entropy`]); `None`: every class weighs 1.
     pub fn set_class_weights(&mut self, weights: Option<&[f32]>) -> Result<()> {
@@ -188,7 +193,7 @@ impl<'g> Trainer<'g> {
             .map(|fr| FIT_LOSS_WEIGHT * f64::from(fr[0]) + f64::from(fr[1]))
             .sum();
         let cross_entropy = f64::from(s[0]);
-        let loss = cross_entropy + regularisers;
+        let loss = cross_entropy + self.model.deform_fitting_power() * regularisers;
         if !loss.is_finite() {
             return Err(Error::Invalid(format!(
                 "training diverged: the loss is {loss} (cross-entropy {cross_entropy}, \
