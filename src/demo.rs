@@ -218,12 +218,7 @@ pub fn check(cfg: &DemoConfig) -> Result<()> {
     for (attention, dir) in HEADS {
         stage2_options(cfg, &cfg.out, &cfg.out, attention, dir).check()?;
     }
-    if !(cfg.deform_fitting_power.is_finite() && cfg.deform_fitting_power >= 0.0) {
-        return Err(Error::Invalid(format!(
-            "--deform-fitting-power must be finite and >= 0, got {}",
-            cfg.deform_fitting_power
-        )));
-    }
+    stage1::check_deform_fitting_power(cfg.deform_fitting_power)?;
     let (val_rooms, test_rooms) = cfg.split_rooms();
     // Stage 2's tuples draw n* from a third room (SPEC.md 5).
     if cfg.rooms < val_rooms + test_rooms + 3 {

@@ -43,6 +43,17 @@ const AUGMENT_STREAM: u64 = 0x6175_676d_656e_7421;
 /// Training clouds an on-the-fly calibration measures at most.
 pub const CALIBRATION_CLOUDS: usize = 64;
 
+/// The error for a `--deform-fitting-power` that is not a finite weight `>= 0` (told before
+/// any work, by `aegis train` and `aegis demo`).
+pub fn check_deform_fitting_power(power: f64) -> Result<()> {
+    if power.is_finite() && power >= 0.0 {
+        return Ok(());
+    }
+    Err(Error::Invalid(format!(
+        "--deform-fitting-power must be finite and >= 0, got {power}"
+    )))
+}
+
 /// What a stage-1 run does.
 #[derive(Clone, Debug)]
 pub struct Stage1Config {
@@ -552,12 +563,7 @@ pub fn run(gpu: &Gpu, cfg: &Stage1Config) -> Result<Vec<EpochRecord>> {
     if cfg.max_points == Some(0) {
         return Err(Error::Invalid("--max-points must be at least 1".into()));
     }
-    if !(cfg.deform_fitting_power.is_finite() && cfg.deform_fitting_power >= 0.0) {
-        return Err(Error::Invalid(format!(
-            "--deform-fitting-power must be finite and >= 0, got {}",
-            cfg.deform_fitting_power
-        )));
-    }
+    check_deform_fitting_power(cfg.deform_fitting_power)?;
     if !(cfg.class_weight_power.is_finite() && cfg.class_weight_power >= 0.0) {
         return Err(Error::Invalid(format!(
             "--class-weights must be a finite power >= 0, got {}",
