@@ -95,11 +95,10 @@ impl DemoConfig {
             // gained a little more for 70 s more.
             stage1_epochs: 10,
             // The reference's 1. On the demo's 600-point clouds the regularisers are 7-8 times
-            // the cross-entropy, but a tenth of their weight did not give clearly better heads:
-            // over four seeds the attention head's R@1 on the demo's split moved by +6.1, -7.9,
-            // -4.8 and +6.7 points, and over those splits and 60 unseen rooms it found 389
-            // queries of 1,444 against 353 (BENCHMARKS.md, "The deformation regularisers at the
-            // demo's budget").
+            // the cross-entropy; at a tenth of their weight the attention head found 438 of
+            // 1,554 queries of 60 unseen rooms at R@1 against 372 over six seeds, better on five
+            // (BENCHMARKS.md, "The deformation regularisers at the demo's budget"), but not yet
+            // on the demo's own split of seed 1, one of the README's tables.
             deform_fitting_power: crate::model::kpfcnn::DEFORM_FITTING_POWER,
             stage2_epochs: 3,
             // Alone, a tuple of the attention head costs 10 head passes (1.2-2.2 s on
