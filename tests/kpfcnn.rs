@@ -733,12 +733,21 @@ fn gradient_loss(s: &Setup, backward: bool) -> f64 {
     loss
 }
 
+/// The gradient of `name` from the last backward pass.
+fn grad_of(s: &Setup, name: &str) -> Vec<f32> {
+    s.gpu
+        .read::<f32>(s.model.params().grad(name).unwrap())
+        .unwrap()
+}
+
+/// The Euclidean norm of `v`, in f64.
+fn norm(v: &[f32]) -> f64 {
+    v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt()
+}
+
 /// The gradient of `name` from the last backward pass, at its largest entry: `(index, value)`.
 fn largest_entry(s: &Setup, name: &str) -> (usize, f32) {
-    let g = s
-        .gpu
-        .read::<f32>(s.model.params().grad(name).unwrap())
-        .unwrap();
+    let g = grad_of(s, name);
     let (i, &v) = g
         .iter()
         .enumerate()
@@ -775,10 +784,9 @@ fn check_entry(s: &Setup, name: &str, i: usize, analytic: f32) {
 /// whole gradient from the last backward pass, against its norm (within 3%).
 fn check_direction(s: &Setup, name: &str) {
     let eps = 3e-3f64;
-    let p = s.model.params();
-    let t = p.get(name).unwrap();
-    let g = s.gpu.read::<f32>(p.grad(name).unwrap()).unwrap();
-    let norm = g.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>().sqrt();
+    let t = s.model.params().get(name).unwrap();
+    let g = grad_of(s, name);
+    let norm = norm(&g);
     let orig = s.gpu.read::<f32>(t).unwrap();
     let at = |delta: f64| {
         let v: Vec<f32> = orig
@@ -857,18 +865,11 @@ fn deform_fitting_power_weighs_the_regularisers_gradient() {
     let mut s = setup(4);
     let bias = "encoder_blocks.8.KPConv.offset_bias";
     gradient_loss(&s, true);
-    let g1 = s
-        .gpu
-        .read::<f32>(s.model.params().grad(bias).unwrap())
-        .unwrap();
+    let g1 = grad_of(&s, bias);
     for power in [0.0, 0.25] {
         s.model.set_deform_fitting_power(power).unwrap();
         gradient_loss(&s, true);
-        let g = s
-            .gpu
-            .read::<f32>(s.model.params().grad(bias).unwrap())
-            .unwrap();
-        let norm = |v: &[f32]| v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+        let g = grad_of(&s, bias);
         let diff: Vec<f32> = g.iter().zip(&g1).map(|(a, b)| a - b).collect();
         assert!(
             norm(&diff) > 0.1 * norm(&g1),
