@@ -94,12 +94,13 @@ impl DemoConfig {
             // 5-epoch one, with the same stage 2 (BENCHMARKS.md, "A longer stage 1"); 15 epochs
             // gained a little more for 70 s more.
             stage1_epochs: 10,
-            // The reference's 1. On the demo's 600-point clouds the regularisers are 7-8 times
-            // the cross-entropy; at a tenth of their weight the attention head found 438 of
-            // 1,554 queries of 60 unseen rooms at R@1 against 372 over six seeds, better on five
-            // (BENCHMARKS.md, "The deformation regularisers at the demo's budget"), but not yet
-            // on the demo's own split of seed 1, one of the README's tables.
-            deform_fitting_power: crate::model::kpfcnn::DEFORM_FITTING_POWER,
+            // A tenth of the reference's 1: on the demo's 600-point clouds the coarse levels hold
+            // a few dozen points and the regularisers were 7-8 times the cross-entropy. Over six
+            // seeds the attention head at 0.1 found 438 of 1,554 queries of 60 unseen rooms at
+            // R@1 against 372 at 1, better on five seeds, and 622 of 2,169 against 552 with the
+            // demo's own splits (the histograms 565; BENCHMARKS.md, "The deformation
+            // regularisers at the demo's budget").
+            deform_fitting_power: 0.1,
             stage2_epochs: 3,
             // Alone, a tuple of the attention head costs 10 head passes (1.2-2.2 s on
             // llvmpipe); in shared batches of 6 about 4 (0.5-0.6 s).

@@ -1365,6 +1365,12 @@ fn a_small_demo_prints_the_four_methods_as_json_and_keeps_its_folder() {
         1,
         "--test-rooms 1: {test_rooms}"
     );
+    // The demo's tenth of the regularisers' weight reaches stage 1.
+    let c = aegis::train::Checkpoint::load(&out.join("stage1/checkpoint.safetensors")).unwrap();
+    assert_eq!(
+        c.extra.get("deform_fitting_power"),
+        Some(&"0.1".to_string())
+    );
     // The point cap and the mining reach both stages' runs.
     for run in ["aegis", "aegis-no-attention"] {
         let w = aegis::model::Weights::load(&out.join(run).join("model.safetensors")).unwrap();

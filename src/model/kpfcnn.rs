@@ -108,7 +108,8 @@ impl Forward {
 pub const FIT_LOSS_WEIGHT: f64 = FIT_WEIGHT;
 
 /// KPConv's `deform_fitting_power`, the weight of the deformation regularisers in the training
-/// loss: 1 in the reference and by default ([`Kpfcnn::set_deform_fitting_power`]).
+/// loss: 1 in the reference and by default ([`Kpfcnn::set_deform_fitting_power`]; the demo
+/// trains at 0.1, [`crate::demo::DemoConfig::new`]).
 pub const DEFORM_FITTING_POWER: f64 = 1.0;
 
 /// Input features `[N, in_features]` of stacked level-0 clouds: `[1, r, g, b]` (colours in

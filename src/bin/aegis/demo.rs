@@ -43,7 +43,8 @@ pub struct Args {
     #[arg(long, value_name = "N")]
     stage1_epochs: Option<u64>,
     /// Stage 1: weight of the deformation regularisers (`aegis train
-    /// --deform-fitting-power`; default 1, the reference's).
+    /// --deform-fitting-power`; default 0.1, a tenth of the reference's 1, which on the demo's
+    /// small clouds outweighs the cross-entropy several times).
     #[arg(long, value_name = "P")]
     deform_fitting_power: Option<f64>,
     /// Stage-2 epochs of each head variant (default 3).
