@@ -103,8 +103,12 @@ impl DemoConfig {
             deform_fitting_power: 0.1,
             stage2_epochs: 3,
             // Alone, a tuple of the attention head costs 10 head passes (1.2-2.2 s on
-            // llvmpipe); in shared batches of 6 about 4 (0.5-0.6 s).
-            stage2_tuples: 80,
+            // llvmpipe); in shared batches of 6 about 4 (0.5-0.6 s). 160 instead of 80 cost the
+            // demo about 20 s and over six seeds found 641 of 2,169 queries at R@1 (the demo's
+            // splits and 60 unseen rooms) against 622, R@3 1,088 against 1,045, better or level
+            // on five (BENCHMARKS.md, "Stage-2 tuples and stage-1 epochs at a tenth of the
+            // regularisers").
+            stage2_tuples: 160,
             // The tiny head in the demo's few hundred tuples: at the paper's 1e-4 it barely
             // moves, at 1e-3 (lone tuples) the post-norm attention head collapses every
             // descriptor onto one point.

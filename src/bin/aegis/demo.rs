@@ -50,7 +50,7 @@ pub struct Args {
     /// Stage-2 epochs of each head variant (default 3).
     #[arg(long, value_name = "N")]
     stage2_epochs: Option<usize>,
-    /// Stage-2 tuples per epoch at most (default 80).
+    /// Stage-2 tuples per epoch at most (default 160).
     #[arg(long, value_name = "N")]
     tuples: Option<usize>,
     /// Points per cloud at most, in both stages and in the evaluation (default 600; the
