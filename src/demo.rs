@@ -91,8 +91,10 @@ impl DemoConfig {
             // 10 epochs of 216 clouds are 540 SGD steps (val mIoU 11.5%; 9.9% after 5). On the
             // seed-0 data the attention head on that encoder scored 23.2 / 16.4 / 34.4 R@1 (the
             // demo's split / 60 unseen rooms' val / test) against 15.2 / 9.0 / 20.0 on the
-            // 5-epoch one, with the same stage 2 (BENCHMARKS.md, "A longer stage 1"); 15 epochs
-            // gained a little more for 70 s more.
+            // 5-epoch one, with the same stage 2 (BENCHMARKS.md, "A longer stage 1"). 15 epochs,
+            // over six seeds with the regularisers below, moved the attention head on one seed
+            // only, for 90-200 s more a demo (BENCHMARKS.md, "Stage-2 tuples and stage-1 epochs
+            // at a tenth of the regularisers").
             stage1_epochs: 10,
             // A tenth of the reference's 1: on the demo's 600-point clouds the coarse levels hold
             // a few dozen points and the regularisers were 7-8 times the cross-entropy. Over six
